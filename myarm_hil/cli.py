@@ -1,0 +1,230 @@
+"""Command line: ``myarm-hil run | plan``.
+
+Every failure the user can fix (a bad file, an unreachable scene, an unknown backend) ends in
+one line ``myarm-hil: error: ...`` and exit code 2, never a traceback. ``run`` exits 0 only
+when the task is done; a fault exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from myarm_hil import __version__
+from myarm_hil.backend import Clock, SimClock, WallClock, open_backend, parse_url
+from myarm_hil.config import (
+    DEFAULT_ROBOT,
+    DEFAULT_SCENE,
+    DEFAULT_SUPERVISOR,
+    SceneConfig,
+    SupervisorConfig,
+    load_robot,
+    load_scene,
+    load_supervisor,
+)
+from myarm_hil.errors import ArmError, PlanError
+from myarm_hil.kinematics.arm import ArmModel
+from myarm_hil.kinematics.lie import log3
+from myarm_hil.supervisor.fsm import Transition
+from myarm_hil.supervisor.loop import RunResult, Supervisor
+from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.planner import make_plan
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="myarm-hil", description="myArm 300 Pi driver and supervisor")
+    p.add_argument("--version", action="version", version=f"myarm-hil {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
+        sp.add_argument("--scene", type=Path, default=DEFAULT_SCENE, help="scene TOML")
+        sp.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML")
+        sp.add_argument(
+            "--rate",
+            type=float,
+            default=None,
+            metavar="HZ",
+            help="control rate (overrides the config)",
+        )
+        sp.add_argument(
+            "--json", action="store_true", help="print one JSON object as the last line of stdout"
+        )
+
+    run = sub.add_parser("run", help="run the pick-and-place task once")
+    common(run)
+    run.add_argument("--backend", default="sim://", metavar="URL", help="backend URL (default sim://)")
+    run.add_argument("--realtime", action="store_true", help="pace the simulator in wall-clock time")
+
+    plan = sub.add_parser("plan", help="validate the plan and print the waypoint table")
+    common(plan)
+    plan.add_argument(
+        "--start",
+        default="home",
+        metavar="Q",
+        help="start configuration: home, zero or degrees d1,...,d7",
+    )
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        model = load_robot(args.robot)
+        scene = load_scene(args.scene)
+        cfg = load_supervisor(args.config, rate_hz=args.rate)
+        if args.command == "plan":
+            return _plan(args, model, scene, cfg)
+        return _run(args, model, scene, cfg)
+    except PlanError as exc:
+        print(f"myarm-hil: plan refused: {exc}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"result": "infeasible", "where": exc.where, "reason": exc.reason}))
+        return 2
+    except ArmError as exc:
+        print(f"myarm-hil: error: {exc}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"result": "error", "error": str(exc)}))
+        return 2
+    except KeyboardInterrupt:
+        print("myarm-hil: interrupted", file=sys.stderr)
+        return 130
+
+
+def _start_q(spec: str, model: ArmModel) -> np.ndarray:
+    if spec == "home":
+        return model.home_q.copy()
+    if spec == "zero":
+        return np.zeros(model.n)
+    try:
+        q = np.radians([float(x) for x in spec.split(",")])
+    except ValueError:
+        raise PlanError("--start", f"{spec!r}: use home, zero or {model.n} comma-separated degrees") from None
+    if q.shape != (model.n,):
+        raise PlanError("--start", f"{spec!r}: needs {model.n} comma-separated degrees")
+    return np.asarray(q)
+
+
+def _plan(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> int:
+    err = sys.stderr
+    plan = make_plan(
+        model, scene, cfg, _start_q(args.start, model), progress=lambda m: print(f"  {m}", file=err)
+    )
+    if args.json:
+        print(json.dumps(_plan_json(plan, model)))
+        return 0
+    print(f"plan for {model.name} ({Path(model.source).name}) in {Path(scene.source).name}: feasible")
+    print(
+        f"{'waypoint':<11} {'x':>7} {'y':>7} {'z':>7}  {'rotation (axis·angle, deg)':<27} "
+        f"{'IK solution q (deg)':<52} {'margin':>7} {'cond':>6}"
+    )
+    for w in plan.waypoints:
+        rv = np.degrees(log3(w.T[:3, :3]))
+        q = " ".join(f"{x:6.1f}" for x in np.degrees(w.q))
+        print(
+            f"{w.name:<11} {w.T[0, 3]:7.3f} {w.T[1, 3]:7.3f} {w.T[2, 3]:7.3f}  "
+            f"[{rv[0]:7.1f} {rv[1]:7.1f} {rv[2]:7.1f}]   {q:<52} {math.degrees(w.margin):6.1f}° {w.cond:6.1f}"
+        )
+    for note in plan.notes:
+        print(f"- {note}")
+    print(f"motion time {plan.duration:.1f} s at {cfg.rate_hz:g} Hz")
+    return 0
+
+
+def _plan_json(plan: Plan, model: ArmModel) -> dict[str, object]:
+    return {
+        "result": "feasible",
+        "robot": model.name,
+        "insertion_depth_m": plan.poses.depth,
+        "grasp_yaw_deg": math.degrees(plan.poses.grasp_yaw),
+        "place_yaw_deg": math.degrees(plan.poses.place_yaw),
+        "cube_goal_position_m": [float(x) for x in plan.poses.T_s_cube_goal[:3, 3]],
+        "duration_s": plan.duration,
+        "waypoints": [
+            {
+                "name": w.name,
+                "position_m": [float(x) for x in w.T[:3, 3]],
+                "rotation_vector_rad": [float(x) for x in log3(w.T[:3, :3])],
+                "q_rad": [float(x) for x in w.q],
+                "margin_rad": w.margin,
+                "cond": w.cond,
+            }
+            for w in plan.waypoints
+        ],
+        "notes": list(plan.notes),
+    }
+
+
+def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> int:
+    scheme, _, _ = parse_url(args.backend)
+    clock: Clock = WallClock() if (args.realtime or scheme != "sim") else SimClock()
+    # With --json, stdout carries only the JSON line: progress goes to stderr.
+    out = sys.stderr if args.json else sys.stdout
+    backend = open_backend(args.backend, model=model, clock=clock)
+    with backend:
+        q_start = backend.read().q
+        print(
+            f"planning on {model.name} from q = {np.round(np.degrees(q_start), 1).tolist()} deg",
+            file=out,
+        )
+        plan = make_plan(model, scene, cfg, q_start, progress=lambda m: print(f"  {m}", file=out))
+
+        def on_transition(tr: Transition) -> None:
+            print(
+                f"  {tr.t:7.2f} s  {tr.source.value} -> {tr.target.value}"
+                + (f"  ({tr.detail})" if tr.detail else ""),
+                file=out,
+                flush=True,
+            )
+
+        sup = Supervisor(backend, model, scene, cfg, plan, clock=clock, on_transition=on_transition)
+        result = sup.run()
+    summary = {
+        **result.summary(),
+        "insertion_depth_m": plan.poses.depth,
+        "plan_notes": list(plan.notes),
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_summary(result, summary, plan)
+    return 0 if result.result == "done" else 1
+
+
+def _print_summary(result: RunResult, s: dict[str, object], plan: Plan) -> None:
+    fault = result.fault
+    print(f"result: {result.result}" + (f" ({fault.code}: {fault.message})" if fault else ""))
+    print(
+        f"  backend    {result.backend} at {result.rate_hz:g} Hz, {result.ticks} ticks, "
+        f"{result.sim_time:.2f} s of motion in {result.wall_time:.2f} s"
+    )
+    print(f"  states     {' -> '.join(result.states)}")
+    final = result.T_s_cube_final[:3, 3]
+    print(
+        f"  cube       at ({final[0]:.4f}, {final[1]:.4f}, {final[2]:.4f}) m, "
+        f"{float(s['cube_position_error_m']) * 1000:.4f} mm / "  # type: ignore[arg-type]
+        f"{float(s['cube_orientation_error_rad']) * 1000:.4f} mrad from its goal "  # type: ignore[arg-type]
+        f"(insertion depth {plan.poses.depth * 1000:.1f} mm)"
+    )
+    print(
+        f"  tracking   peak {result.peak_position_error * 1000:.3f} mm, "
+        f"{result.peak_rotation_error * 1000:.2f} mrad"
+    )
+    print(
+        f"  joints     closest to a limit {math.degrees(result.min_joint_margin):.2f} deg, "
+        f"fastest {result.max_joint_speed:.2f} rad/s"
+    )
+    if result.safety_interventions:
+        print(f"  safety     {result.safety_interventions}")
+    for note in plan.notes:
+        print(f"  plan       {note}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

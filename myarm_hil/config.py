@@ -1,0 +1,512 @@
+"""Configuration: TOML files (stdlib tomllib) → frozen, validated dataclasses.
+
+Three files: the robot model (:func:`load_robot` → :class:`~myarm_hil.kinematics.ArmModel`), the
+scene (:func:`load_scene` → :class:`SceneConfig`) and the supervisor (:func:`load_supervisor` →
+:class:`SupervisorConfig`). Files use degrees where a key says ``_deg``; everything loaded is SI
+(m, rad, s). Every problem raises :class:`~myarm_hil.errors.ConfigError` naming the file, the key,
+the value and what is allowed. Unknown keys are errors too: a typo must not silently fall back
+to a default.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from myarm_hil.errors import ConfigError
+from myarm_hil.kinematics.arm import ArmModel, ChainPoint
+from myarm_hil.kinematics.lie import Array, make_T, rpy_to_R
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+DEFAULT_ROBOT = CONFIG_DIR / "robot-report.toml"
+DEFAULT_SCENE = CONFIG_DIR / "scene.toml"
+DEFAULT_SUPERVISOR = CONFIG_DIR / "supervisor.toml"
+
+_MISSING = object()
+
+
+class _Table:
+    """A TOML table being read: tracks the file and the dotted key for error messages."""
+
+    def __init__(self, file: str, data: dict[str, Any], prefix: str = "") -> None:
+        self.file = file
+        self.data = data
+        self.prefix = prefix
+        self.used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}{name}"
+
+    def fail(self, name: str, value: object, allowed: str) -> ConfigError:
+        return ConfigError(self.file, self.key(name), value, allowed)
+
+    def raw(self, name: str, default: object = _MISSING) -> Any:
+        self.used.add(name)
+        if name in self.data:
+            return self.data[name]
+        if default is _MISSING:
+            raise ConfigError(self.file, self.key(name), "<missing>", "this key is required")
+        return default
+
+    def table(self, name: str, *, required: bool = True) -> _Table:
+        value = self.raw(name, _MISSING if required else {})
+        if not isinstance(value, dict):
+            raise self.fail(name, value, "must be a table")
+        return _Table(self.file, value, f"{self.key(name)}.")
+
+    def number(
+        self,
+        name: str,
+        default: object = _MISSING,
+        *,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+        lo_open: bool = False,
+        unit: str = "",
+    ) -> float:
+        value = self.raw(name, default)
+        return _number(self, name, value, lo, hi, lo_open, unit)
+
+    def vector(self, name: str, n: int, default: object = _MISSING) -> Array:
+        value = self.raw(name, default)
+        if not isinstance(value, list) or len(value) != n:
+            raise self.fail(name, value, f"must be a list of {n} numbers")
+        for i, x in enumerate(value):
+            _number(self, f"{name}[{i}]", x, -math.inf, math.inf, False, "")
+        return np.array(value, dtype=np.float64)
+
+    def string(self, name: str, default: object = _MISSING, *, choices: tuple[str, ...]) -> str:
+        value = self.raw(name, default)
+        if value not in choices:
+            raise self.fail(name, value, "must be one of " + ", ".join(repr(c) for c in choices))
+        return str(value)
+
+    def auto_or_number(self, name: str, default: object, *, lo: float, hi: float, unit: str) -> float | None:
+        value = self.raw(name, default)
+        if value == "auto":
+            return None
+        if isinstance(value, str):
+            raise self.fail(name, value, f'must be "auto" or a number in [{lo}, {hi}] {unit}')
+        return _number(self, name, value, lo, hi, False, unit)
+
+    def finish(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            raise self.fail(extra[0], self.data[extra[0]], "unknown key (check its spelling)")
+
+
+def _number(t: _Table, name: str, value: object, lo: float, hi: float, lo_open: bool, unit: str) -> float:
+    rng = f"({lo}, {hi}]" if lo_open else f"[{lo}, {hi}]"
+    allowed = f"must be a finite number in {rng}{' ' + unit if unit else ''}"
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise t.fail(name, value, allowed)
+    x = float(value)
+    if not math.isfinite(x) or x < lo or x > hi or (lo_open and x <= lo):
+        raise t.fail(name, value, allowed)
+    return x
+
+
+def _read(path: str | Path) -> tuple[str, dict[str, Any]]:
+    p = Path(path)
+    name = str(p)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(name, "<file>", name, "the file does not exist") from None
+    except OSError as exc:
+        raise ConfigError(name, "<file>", name, f"cannot be read ({exc.strerror})") from None
+    try:
+        return name, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(name, "<syntax>", str(exc), "the file is not valid TOML") from None
+
+
+# ------------------------------------------------------------------------------------ robot
+
+
+def load_robot(path: str | Path = DEFAULT_ROBOT) -> ArmModel:
+    """Read a robot file into an :class:`ArmModel` (screw axes 6×n rows [ω; v], M 4×4, SI)."""
+    file, data = _read(path)
+    top = _Table(file, data)
+    r = top.table("robot")
+    name = r.raw("name")
+    if not isinstance(name, str) or not name:
+        raise r.fail("name", name, "must be a non-empty string")
+    axes = r.raw("screw_axes")
+    if not isinstance(axes, list) or not 1 <= len(axes) <= 12:
+        raise r.fail("screw_axes", axes, "must be a list of 1 to 12 rows [wx, wy, wz, vx, vy, vz]")
+    n = len(axes)
+    rows = []
+    for i, row in enumerate(axes):
+        if not isinstance(row, list) or len(row) != 6:
+            raise r.fail(f"screw_axes[{i}]", row, "must be a row of 6 numbers [wx, wy, wz, vx, vy, vz]")
+        vec = np.array(
+            [_number(r, f"screw_axes[{i}][{j}]", x, -10, 10, False, "") for j, x in enumerate(row)]
+        )
+        w = float(np.linalg.norm(vec[:3]))
+        if not (abs(w - 1.0) < 1e-6 or (w < 1e-9 and abs(np.linalg.norm(vec[3:]) - 1.0) < 1e-6)):
+            raise r.fail(f"screw_axes[{i}]", row, "needs a unit rotation axis (or a unit prismatic v)")
+        rows.append(vec)
+    S = np.array(rows).T
+    names = r.raw("joint_names")
+    if not isinstance(names, list) or len(names) != n or not all(isinstance(x, str) for x in names):
+        raise r.fail("joint_names", names, f"must be a list of {n} strings (one per screw axis)")
+    q_min_deg, q_max_deg = r.vector("q_min_deg", n), r.vector("q_max_deg", n)
+    bad = np.nonzero(q_min_deg >= q_max_deg)[0]
+    if bad.size:
+        i = int(bad[0])
+        raise r.fail(
+            f"q_max_deg[{i}]",
+            r.data["q_max_deg"][i],
+            f"must be above q_min_deg[{i}] = {q_min_deg[i]:g}",
+        )
+    q_min, q_max = np.radians(q_min_deg), np.radians(q_max_deg)
+    dq_max = r.vector("dq_max", n)
+    for i, x in enumerate(dq_max):
+        if not 0.0 < x <= 10.0:
+            raise r.fail(f"dq_max[{i}]", float(x), "must be in (0, 10] rad/s")
+    home_deg = r.vector("home_q_deg", n)
+    outside = np.nonzero((home_deg <= q_min_deg) | (home_deg >= q_max_deg))[0]
+    if outside.size:
+        i = int(outside[0])
+        raise r.fail(
+            f"home_q_deg[{i}]",
+            r.data["home_q_deg"][i],
+            f"must be strictly inside the joint limits ({q_min_deg[i]:g}, {q_max_deg[i]:g})",
+        )
+    home = np.radians(home_deg)
+    tool = r.table("tool")
+    M = make_T(rpy_to_R(*np.radians(tool.vector("rpy_deg", 3))), tool.vector("position", 3))
+    tool.finish()
+    links = r.table("links", required=False)
+    radius = links.number("radius", 0.03, lo=0.0, hi=0.2, unit="m")
+    chain = []
+    items = links.raw("chain", [])
+    if not isinstance(items, list):
+        raise links.fail("chain", items, "must be a list of tables {name, joints, position}")
+    for i, item in enumerate(items):
+        if not isinstance(item, dict):
+            raise links.fail(f"chain[{i}]", item, "must be a table {name, joints, position}")
+        c = _Table(file, item, f"{links.key('chain')}[{i}].")
+        cname = c.raw("name")
+        if not isinstance(cname, str):
+            raise c.fail("name", cname, "must be a string")
+        joints = c.number("joints", lo=0, hi=n)
+        if joints != int(joints):
+            raise c.fail("joints", joints, f"must be a whole number 0..{n}")
+        chain.append(ChainPoint(cname, int(joints), c.vector("position", 3)))
+        c.finish()
+    links.finish()
+    r.finish()
+    top.finish()
+    return ArmModel(
+        name=name,
+        screw_axes=S,
+        M=M,
+        q_min=q_min,
+        q_max=q_max,
+        dq_max=dq_max,
+        home_q=home,
+        joint_names=tuple(names),
+        chain=tuple(chain),
+        link_radius=radius,
+        source=file,
+    )
+
+
+# ------------------------------------------------------------------------------------ scene
+
+SEGMENTS = (
+    "home",
+    "hover",
+    "pregrasp",
+    "grasp",
+    "lift",
+    "depart",
+    "semi_final",
+    "place",
+    "retreat",
+    "return",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class SceneConfig:
+    """The task scene, SI units, poses in the world (= robot base) frame {s}.
+
+    ``insertion_depth`` is how far the cube's leading face goes past the hole's entry face
+    [m]; None means "auto": the deepest the arm reaches with ``insertion_margin`` of joint
+    margin. ``grasp_yaw`` / ``place_yaw`` [rad] pick the tool's rotation about its axis among
+    the cube's 90° symmetries; None means "auto": the largest joint margin.
+    """
+
+    source: str
+    table_z: float
+    cube_size: float
+    T_s_cube: Array
+    T_s_box: Array
+    box_size: Array
+    T_s_hole: Array
+    hole_size: float
+    hole_axis: Array
+    R_hole_cube: Array
+    grasp_offset: Array
+    R_cube_tool: Array
+    grasp_yaw: float | None
+    grasp_tolerance: float
+    hover_height: float
+    pregrasp_height: float
+    lift: float
+    depart_distance: float
+    semi_final_standoff: float
+    insertion_depth: float | None
+    min_insertion_depth: float
+    insertion_margin: float
+    retreat: float
+    place_yaw: float | None
+    durations: dict[str, float]
+
+
+def load_scene(path: str | Path = DEFAULT_SCENE) -> SceneConfig:
+    """Read a scene file into a :class:`SceneConfig`."""
+    file, data = _read(path)
+    top = _Table(file, data)
+    table = top.table("table")
+    table_z = table.number("z", 0.0, lo=-1.0, hi=1.0, unit="m")
+    table.finish()
+
+    cube = top.table("cube")
+    cube_size = cube.number("size", lo=0.005, hi=0.2, lo_open=True, unit="m")
+    T_s_cube = make_T(rpy_to_R(*np.radians(cube.vector("rpy_deg", 3, [0, 0, 0]))), cube.vector("position", 3))
+    cube.finish()
+
+    box = top.table("box")
+    box_size = box.vector("size", 3)
+    for i, x in enumerate(box_size):
+        if not 0.0 < x <= 2.0:
+            raise box.fail(f"size[{i}]", float(x), "must be in (0, 2] m")
+    T_s_box = make_T(rpy_to_R(*np.radians(box.vector("rpy_deg", 3, [0, 0, 0]))), box.vector("position", 3))
+    box.finish()
+
+    hole = top.table("hole")
+    T_s_hole = make_T(rpy_to_R(*np.radians(hole.vector("rpy_deg", 3, [0, 0, 0]))), hole.vector("position", 3))
+    hole_size = hole.number("size", lo=0.0, hi=0.5, lo_open=True, unit="m")
+    if hole_size < cube_size - 1e-9:
+        raise hole.fail("size", hole_size, f"must be at least the cube size {cube_size} m")
+    axis = hole.vector("axis", 3, [0, 1, 0])
+    if abs(float(np.linalg.norm(axis)) - 1.0) > 1e-6:
+        raise hole.fail("axis", axis.tolist(), "must be a unit vector (insertion direction, hole frame)")
+    R_hole_cube = rpy_to_R(*np.radians(hole.vector("cube_rpy_deg", 3, [90, 0, 0])))
+    hole.finish()
+
+    grasp = top.table("grasp")
+    grasp_offset = grasp.vector("offset", 3, [0, 0, 0.005])
+    R_cube_tool = rpy_to_R(*np.radians(grasp.vector("tool_rpy_deg", 3, [180, 0, 0])))
+    grasp_yaw = _yaw(grasp, "yaw_deg")
+    grasp_tolerance = grasp.number("tolerance", 0.003, lo=0.0, hi=0.02, lo_open=True, unit="m")
+    grasp.finish()
+
+    mo = top.table("motion")
+    hover = mo.number("hover_height", 0.12, lo=0.0, hi=0.5, unit="m")
+    pregrasp = mo.number("pregrasp_height", 0.04, lo=0.0, hi=0.3, unit="m")
+    if pregrasp > hover:
+        raise mo.fail("pregrasp_height", pregrasp, f"must not exceed hover_height = {hover} m")
+    lift = mo.number("lift", 0.12, lo=0.0, hi=0.5, lo_open=True, unit="m")
+    depart = mo.number("depart_distance", 0.04, lo=0.0, hi=0.3, unit="m")
+    standoff = mo.number("semi_final_standoff", 0.0, lo=0.0, hi=0.2, unit="m")
+    depth = mo.auto_or_number("insertion_depth", "auto", lo=0.0, hi=1.0, unit="m")
+    min_depth = mo.number("min_insertion_depth", 0.01, lo=0.0, hi=1.0, unit="m")
+    if depth is not None and depth < min_depth:
+        raise mo.fail("insertion_depth", depth, f"must be at least min_insertion_depth = {min_depth} m")
+    margin = math.radians(mo.number("insertion_margin_deg", 2.0, lo=0.0, hi=45.0, unit="deg"))
+    retreat = mo.number("retreat", 0.06, lo=0.0, hi=0.3, unit="m")
+    place_yaw = _yaw(mo, "place_yaw_deg")
+    mo.finish()
+
+    timing = top.table("timing", required=False)
+    defaults = {
+        "home": 4.0,
+        "hover": 4.0,
+        "pregrasp": 2.0,
+        "grasp": 1.5,
+        "lift": 2.0,
+        "depart": 6.0,
+        "semi_final": 2.0,
+        "place": 2.0,
+        "retreat": 2.0,
+        "return": 5.0,
+    }
+    durations = {k: timing.number(k, defaults[k], lo=0.05, hi=600.0, unit="s") for k in SEGMENTS}
+    timing.finish()
+    top.finish()
+    return SceneConfig(
+        source=file,
+        table_z=table_z,
+        cube_size=cube_size,
+        T_s_cube=T_s_cube,
+        T_s_box=T_s_box,
+        box_size=box_size,
+        T_s_hole=T_s_hole,
+        hole_size=hole_size,
+        hole_axis=axis,
+        R_hole_cube=R_hole_cube,
+        grasp_offset=grasp_offset,
+        R_cube_tool=R_cube_tool,
+        grasp_yaw=grasp_yaw,
+        grasp_tolerance=grasp_tolerance,
+        hover_height=hover,
+        pregrasp_height=pregrasp,
+        lift=lift,
+        depart_distance=depart,
+        semi_final_standoff=standoff,
+        insertion_depth=depth,
+        min_insertion_depth=min_depth,
+        insertion_margin=margin,
+        retreat=retreat,
+        place_yaw=place_yaw,
+        durations=durations,
+    )
+
+
+def _yaw(t: _Table, name: str) -> float | None:
+    value = t.raw(name, "auto")
+    if value == "auto":
+        return None
+    if isinstance(value, bool) or value not in (0, 90, 180, 270):
+        raise t.fail(name, value, 'must be "auto" or one of 0, 90, 180, 270 (the cube\'s symmetries)')
+    return math.radians(float(value))
+
+
+# ------------------------------------------------------------------------------- supervisor
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Loop, controller, safety and planning settings (SI units)."""
+
+    source: str = "<defaults>"
+    rate_hz: float = 20.0
+    command_timeout: float = 0.1
+    settle_time: float = 1.0
+    gripper_timeout: float = 3.0
+    kp_rotation: float = 2.5
+    kp_translation: float = 4.0
+    damping_max: float = 0.05
+    damping_sigma: float = 0.02
+    null_gain: float = 2.0
+    time_scaling: str = "quintic"
+    discretization: str = "midpoint"
+    joint_margin: float = math.radians(1.0)
+    velocity_share: float = 0.8
+    ddq_max: float = 8.0
+    cond_slow: float = 150.0
+    cond_stop: float = 400.0
+    workspace_min: tuple[float, float, float] = (-0.35, -0.35, 0.0)
+    workspace_max: tuple[float, float, float] = (0.35, 0.35, 0.65)
+    clearance: float = 0.003
+    plan_min_joint_margin: float = math.radians(2.0)
+    plan_max_position_error: float = 0.001
+    plan_max_rotation_error: float = 0.01
+    plan_max_via_points: int = 64
+
+    @property
+    def dt(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.rate_hz
+
+
+def load_supervisor(
+    path: str | Path = DEFAULT_SUPERVISOR, *, rate_hz: float | None = None
+) -> SupervisorConfig:
+    """Read a supervisor file into a :class:`SupervisorConfig`; ``rate_hz`` overrides the file."""
+    file, data = _read(path)
+    top = _Table(file, data)
+    d = SupervisorConfig()
+    lp = top.table("loop", required=False)
+    rate = lp.number("rate_hz", d.rate_hz, lo=1.0, hi=1000.0, unit="Hz")
+    timeout = lp.number("command_timeout_s", d.command_timeout, lo=0.001, hi=1.0, unit="s")
+    settle = lp.number("settle_time_s", d.settle_time, lo=0.0, hi=10.0, unit="s")
+    gripper_timeout = lp.number("gripper_timeout_s", d.gripper_timeout, lo=0.1, hi=60.0, unit="s")
+    lp.finish()
+    if rate_hz is not None:
+        if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 1000.0):
+            raise ConfigError("--rate", "rate_hz", rate_hz, "must be a number in [1, 1000] Hz")
+        rate = rate_hz
+    if 1.0 / rate >= timeout:
+        raise ConfigError(
+            file,
+            "loop.command_timeout_s",
+            timeout,
+            f"must be longer than the control period 1/rate_hz = {1.0 / rate:.3f} s, or the "
+            "backend halts between ticks",
+        )
+    c = top.table("controller", required=False)
+    kp_r = c.number("kp_rotation", d.kp_rotation, lo=0.0, hi=100.0, unit="1/s")
+    kp_t = c.number("kp_translation", d.kp_translation, lo=0.0, hi=100.0, unit="1/s")
+    for name, k in (("kp_rotation", kp_r), ("kp_translation", kp_t)):
+        if k / rate >= 1.0:
+            raise c.fail(name, k, f"must be below rate_hz = {rate} (k·dt ≥ 1 overshoots every tick)")
+    lam = c.number("damping_max", d.damping_max, lo=0.0, hi=1.0, unit="")
+    sigma = c.number("damping_sigma", d.damping_sigma, lo=0.0, hi=1.0, unit="")
+    null_gain = c.number("null_gain", d.null_gain, lo=0.0, hi=50.0, unit="1/s")
+    scaling = c.string("time_scaling", d.time_scaling, choices=("cubic", "quintic"))
+    discretization = c.string("discretization", d.discretization, choices=("midpoint", "euler"))
+    c.finish()
+    li = top.table("limits", required=False)
+    margin = math.radians(li.number("joint_margin_deg", 1.0, lo=0.0, hi=20.0, unit="deg"))
+    share = li.number("velocity_share", d.velocity_share, lo=0.0, hi=1.0, lo_open=True)
+    ddq = li.number("ddq_max", d.ddq_max, lo=0.0, hi=1000.0, lo_open=True, unit="rad/s²")
+    cond_slow = li.number("cond_slow", d.cond_slow, lo=1.0, hi=1e9, unit="")
+    cond_stop = li.number("cond_stop", d.cond_stop, lo=1.0, hi=1e9, unit="")
+    if cond_stop <= cond_slow:
+        raise li.fail("cond_stop", cond_stop, f"must be above cond_slow = {cond_slow}")
+    li.finish()
+    ws = top.table("workspace", required=False)
+    wmin = ws.vector("min", 3, list(d.workspace_min))
+    wmax = ws.vector("max", 3, list(d.workspace_max))
+    bad = np.nonzero(wmin >= wmax)[0]
+    if bad.size:
+        i = int(bad[0])
+        raise ws.fail(f"max[{i}]", float(wmax[i]), f"must be above min[{i}] = {wmin[i]}")
+    clearance = ws.number("clearance", d.clearance, lo=0.0, hi=0.1, unit="m")
+    ws.finish()
+    pl = top.table("plan", required=False)
+    pmargin = math.radians(pl.number("min_joint_margin_deg", 2.0, lo=0.0, hi=45.0, unit="deg"))
+    pe = pl.number("max_position_error", d.plan_max_position_error, lo=0.0, hi=1.0, lo_open=True, unit="m")
+    re = pl.number("max_rotation_error", d.plan_max_rotation_error, lo=0.0, hi=3.0, lo_open=True, unit="rad")
+    via = pl.number("max_via_points", d.plan_max_via_points, lo=1, hi=1024)
+    if via != int(via):
+        raise pl.fail("max_via_points", via, "must be a whole number in [1, 1024]")
+    pl.finish()
+    top.finish()
+    return SupervisorConfig(
+        source=file,
+        rate_hz=rate,
+        command_timeout=timeout,
+        settle_time=settle,
+        gripper_timeout=gripper_timeout,
+        kp_rotation=kp_r,
+        kp_translation=kp_t,
+        damping_max=lam,
+        damping_sigma=sigma,
+        null_gain=null_gain,
+        time_scaling=scaling,
+        discretization=discretization,
+        joint_margin=margin,
+        velocity_share=share,
+        ddq_max=ddq,
+        cond_slow=cond_slow,
+        cond_stop=cond_stop,
+        workspace_min=(float(wmin[0]), float(wmin[1]), float(wmin[2])),
+        workspace_max=(float(wmax[0]), float(wmax[1]), float(wmax[2])),
+        clearance=clearance,
+        plan_min_joint_margin=pmargin,
+        plan_max_position_error=pe,
+        plan_max_rotation_error=re,
+        plan_max_via_points=int(via),
+    )

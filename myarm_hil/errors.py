@@ -1,0 +1,107 @@
+"""The error tree of myarm-hil. Nothing in the package returns -1 or None for failure.
+
+::
+
+    ArmError
+     ├── ConfigError                 a configuration file or value is wrong (names file, key, value, allowed)
+     ├── KinematicsError             a maths request that has no answer (bad shape, non-finite input)
+     ├── PlanError                   the task cannot be planned (names the waypoint / segment and why)
+     │    └── UnreachableError       a waypoint has no IK solution inside the joint limits
+     ├── BackendError                a backend failed
+     │    ├── BackendNotFound        no backend for that URL scheme (also NotImplementedError)
+     │    ├── ConnectionFailed       could not connect / the link went away
+     │    ├── NotConnected           used before connect() or after close()
+     │    └── LinkTimeout            no answer in time (also TimeoutError)
+     ├── SafetyViolation             the safety layer held the arm; carries the last tick records
+     ├── GraspError                  the grasp point was not at the cube when the gripper closed
+     └── InvalidTransition           an FSM event that the current state does not accept
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+
+class ArmError(Exception):
+    """Root of every error raised by myarm-hil."""
+
+
+class ConfigError(ArmError):
+    """A configuration file or value is invalid.
+
+    The message names the file, the key, the offending value and what is allowed.
+    """
+
+    def __init__(self, file: str, key: str, value: object, allowed: str) -> None:
+        self.file = file
+        self.key = key
+        self.value = value
+        self.allowed = allowed
+        shown = repr(value)
+        if len(shown) > 80:
+            shown = shown[:77] + "..."
+        super().__init__(f"{file}: {key} = {shown}: {allowed}")
+
+
+class KinematicsError(ArmError):
+    """A kinematics call got input it cannot work with (wrong shape, NaN, ...)."""
+
+
+class PlanError(ArmError):
+    """The task cannot be planned; ``where`` names the waypoint or segment, ``reason`` says why."""
+
+    def __init__(self, where: str, reason: str) -> None:
+        self.where = where
+        self.reason = reason
+        super().__init__(f"{where}: {reason}")
+
+
+class UnreachableError(PlanError):
+    """A waypoint has no IK solution inside the joint limits (with the required margin)."""
+
+
+class BackendError(ArmError):
+    """A backend failed."""
+
+
+class BackendNotFound(BackendError, NotImplementedError):
+    """No backend is registered for that URL scheme, or its module cannot be imported."""
+
+
+class ConnectionFailed(BackendError, ConnectionError):
+    """The backend could not connect, or the link went away."""
+
+
+class NotConnected(BackendError):
+    """The backend was used before ``connect()`` or after ``close()``."""
+
+
+class LinkTimeout(BackendError, TimeoutError):
+    """The backend did not answer in time."""
+
+
+class SafetyViolation(ArmError):
+    """The safety layer could not make a command safe: the arm is held and the fault latched.
+
+    ``code`` is a stable machine-readable name; ``log`` holds the last tick records before the
+    fault (libfranka's ControlException carries the same).
+    """
+
+    def __init__(self, code: str, message: str, log: Sequence[Any] = ()) -> None:
+        self.code = code
+        self.log = tuple(log)
+        super().__init__(f"{code}: {message}")
+
+
+class GraspError(ArmError):
+    """The gripper closed but the grasp point was not at the cube."""
+
+
+class InvalidTransition(ArmError):
+    """The FSM got an event that its current state does not accept."""
+
+    def __init__(self, state: str, event: str) -> None:
+        self.state = state
+        self.event = event
+        super().__init__(f"event {event!r} is not accepted in state {state!r}")

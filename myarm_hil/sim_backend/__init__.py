@@ -1,0 +1,1 @@
+"""Backends without hardware: the in-process kinematic simulator (and, later, the emulator)."""

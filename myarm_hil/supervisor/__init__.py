@@ -1,0 +1,1 @@
+"""The supervisor: scene, planner, trajectory, controller, safety layer, FSM and loop."""

@@ -1,0 +1,94 @@
+"""Task-space velocity controller: θ̇ = J⁺_DLS (V_d + K · log(T_d T⁻¹)) + N (θ̇_nom + k (θ_nom − θ)),
+computed as θ̇_nom + J⁺_DLS (V − J θ̇_nom) + N k (θ_nom − θ) (the same law where J⁺ is undamped).
+
+Two departures from the report, both measured (task-spec.md §8):
+- damping only near singularities: λ² = λ_max² (1 − (σ_min/σ₀)²) when σ_min < σ₀, else 0. A fixed
+  λ = 0.05 throws away up to 20 % of the feed-forward where σ_min ≈ 0.1;
+- the null-space term goes through the exact projector N = I − J⁺J of the true pseudo-inverse
+  (from the same SVD), so it cannot leak into the task.
+The 7th joint's null space pulls the arm toward the planned configuration, keeping it away from
+the joint limits and on the same branch as the plan (the report returned home with J3/J5 at 180°).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from myarm_hil.kinematics.lie import Array, inv_T, log6
+from myarm_hil.supervisor.trajectory import Reference
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Controller settings: K = diag(kp_rotation ×3, kp_translation ×3) [1/s], damping, null gain."""
+
+    kp_rotation: float = 2.5
+    kp_translation: float = 4.0
+    damping_max: float = 0.05
+    damping_sigma: float = 0.02
+    null_gain: float = 2.0
+
+
+@dataclass(frozen=True, eq=False)
+class ControlOutput:
+    """One controller evaluation: the joint velocity request and what went into it."""
+
+    dq: Array
+    V_err: Array
+    V_cmd: Array
+    sigma_min: float
+    cond: float
+    damping: float
+
+
+def control(
+    q: Array,
+    T: Array,
+    J: Array,
+    ref: Reference,
+    gains: Gains,
+    *,
+    feedforward: Array | None = None,
+    jacobian: Callable[[Array], Array] | None = None,
+    dt: float = 0.0,
+) -> ControlOutput:
+    """Joint velocity [rad/s] that tracks ``ref`` from the measured q, with T = FK(q), J = J_s(q).
+
+    With ``jacobian`` and ``dt`` the law is discretised at the step's midpoint: the twist
+    ``feedforward`` (V_d at t + dt/2) is mapped through J at q + dq·dt/2 (a predictor pass
+    gives dq). A velocity held for one period then lands O(dt³) off the reference instead of
+    O(dt²): the report's Euler form lags by mm on every curved segment at 20 Hz.
+    """
+    V_err = log6(ref.T_d @ inv_T(T))
+    K = np.array([gains.kp_rotation] * 3 + [gains.kp_translation] * 3)
+    V_cmd = (ref.V_d if feedforward is None else feedforward) + K * V_err
+    out = _solve(q, J, ref, V_cmd, V_err, gains)
+    if jacobian is None or dt <= 0.0:
+        return out
+    J_mid = jacobian(q + out.dq * (0.5 * dt))
+    mid = _solve(q, J_mid, ref, V_cmd, V_err, gains)
+    # cond and σ_min describe the measured pose (the safety layer's singularity check uses them).
+    return ControlOutput(mid.dq, V_err, V_cmd, out.sigma_min, out.cond, mid.damping)
+
+
+def _solve(q: Array, J: Array, ref: Reference, V_cmd: Array, V_err: Array, gains: Gains) -> ControlOutput:
+    U, sig, Vt = np.linalg.svd(J)
+    s_min = float(sig[-1])
+    lam2 = 0.0
+    if s_min < gains.damping_sigma:
+        lam2 = gains.damping_max**2 * (1.0 - (s_min / gains.damping_sigma) ** 2)
+    # θ̇ = θ̇_nom + J⁺_DLS (V − J θ̇_nom) + N k (θ_nom − θ). Undamped this is exactly
+    # J⁺V + N θ̇_nom + N k (θ_nom − θ); damped, only the correction is throttled, so a
+    # reference that follows a joint path out of a singularity (the start at q = 0) is not.
+    residual = V_cmd - J @ ref.dq_nom
+    dq = ref.dq_nom + Vt[: sig.size].T @ ((sig / (sig * sig + lam2)) * (U.T @ residual))
+    # Exact projector onto the null space of J: right singular vectors with σ ≈ 0 or past rank.
+    rank = int(np.count_nonzero(sig > 1e-9 * max(float(sig[0]), 1.0)))
+    null = Vt[rank:]
+    if null.shape[0] and gains.null_gain > 0.0:
+        dq = dq + null.T @ (null @ (gains.null_gain * (ref.q_nom - q)))
+    cond = float(sig[0] / s_min) if s_min > 1e-12 else float("inf")
+    return ControlOutput(dq, V_err, V_cmd, s_min, cond, float(np.sqrt(lam2)))

@@ -1,0 +1,372 @@
+"""The supervisor loop: one fixed-rate tick = read → update → limit → write → sinks.
+
+A fault latches: the loop holds the arm, records why, and stops; nothing but a new run (an
+explicit reset) moves the arm again, and a new run starts from the measured position.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from myarm_hil.backend import Backend, Clock, JointCommand, JointState
+from myarm_hil.config import SceneConfig, SupervisorConfig
+from myarm_hil.errors import ArmError, BackendError
+from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin, space_jacobian
+from myarm_hil.kinematics.lie import Array, inv_T, pose_error
+from myarm_hil.supervisor.controller import ControlOutput, Gains, control
+from myarm_hil.supervisor.fsm import MOTION_STATES, Event, State, TaskFSM, Transition
+from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.safety import SafetyContext, SafetyResult, limit_command
+from myarm_hil.supervisor.trajectory import Hold, Reference
+
+log = logging.getLogger(__name__)
+
+# Gripper openings [0 closed … 1 open] and how close counts as arrived.
+GRIPPER_CLOSED = 0.0
+GRIPPER_OPEN = 1.0
+_GRIPPER_TOL = 0.02
+# A reading older than this many control periods is stale: the link is not keeping up.
+_STALE_PERIODS = 3.0
+
+
+@dataclass(frozen=True, eq=False)
+class TickRecord:
+    """Everything one tick saw and did (what every sink receives)."""
+
+    k: int
+    t: float
+    state: State
+    measured: JointState
+    T: Array
+    reference: Reference
+    control: ControlOutput
+    sent: SafetyResult
+    position_error: float
+    rotation_error: float
+    T_s_cube: Array
+    attached: bool
+
+
+Sink = Callable[[TickRecord], None]
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A latched fault: a stable code and a readable message."""
+
+    code: str
+    message: str
+
+
+@dataclass
+class RunResult:
+    """What a run did; :meth:`summary` gives the CLI's JSON fields."""
+
+    result: str
+    fault: Fault | None
+    backend: str
+    ticks: int
+    rate_hz: float
+    sim_time: float
+    wall_time: float
+    T_s_cube_final: Array
+    T_s_cube_goal: Array
+    peak_position_error: float
+    peak_rotation_error: float
+    min_joint_margin: float
+    max_joint_speed: float
+    transitions: list[Transition]
+    safety_interventions: dict[str, int]
+    segment_stats: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    @property
+    def states(self) -> list[str]:
+        if not self.transitions:
+            return [State.IDLE.value]
+        return [self.transitions[0].source.value, *(t.target.value for t in self.transitions)]
+
+    def summary(self) -> dict[str, object]:
+        ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube_final)
+        return {
+            "result": self.result,
+            "fault": None if self.fault is None else {"code": self.fault.code, "message": self.fault.message},
+            "backend": self.backend,
+            "ticks": self.ticks,
+            "rate_hz": self.rate_hz,
+            "sim_time_s": round(self.sim_time, 6),
+            "wall_time_s": round(self.wall_time, 3),
+            "cube_position_error_m": ep,
+            "cube_orientation_error_rad": er,
+            "cube_final_position_m": [float(x) for x in self.T_s_cube_final[:3, 3]],
+            "cube_goal_position_m": [float(x) for x in self.T_s_cube_goal[:3, 3]],
+            "peak_position_error_m": self.peak_position_error,
+            "peak_orientation_error_rad": self.peak_rotation_error,
+            "min_joint_margin_rad": self.min_joint_margin,
+            "max_joint_speed_rad_s": self.max_joint_speed,
+            "states": self.states,
+            "safety_interventions": dict(self.safety_interventions),
+        }
+
+
+class Supervisor:
+    """Runs one plan on one backend at ``cfg.rate_hz``.
+
+    ``clock`` is shared with a simulated backend (SimClock: as fast as it computes) or is the
+    wall clock (real time). Every tick goes to each sink; ``on_transition`` hears FSM changes
+    as they happen (the CLI prints them).
+    """
+
+    def __init__(
+        self,
+        backend: Backend,
+        model: ArmModel,
+        scene: SceneConfig,
+        cfg: SupervisorConfig,
+        plan: Plan,
+        *,
+        clock: Clock,
+        sinks: Sequence[Sink] = (),
+        on_transition: Callable[[Transition], None] | None = None,
+        max_time: float | None = None,
+    ) -> None:
+        self.backend = backend
+        self.model = model
+        self.scene = scene
+        self.cfg = cfg
+        self.plan = plan
+        self.clock = clock
+        self.sinks = list(sinks)
+        self.on_transition = on_transition
+        self.gains = Gains(
+            cfg.kp_rotation, cfg.kp_translation, cfg.damping_max, cfg.damping_sigma, cfg.null_gain
+        )
+        self.safety = SafetyContext.build(model, scene, cfg)
+        self.fsm = TaskFSM()
+        self.fault: Fault | None = None
+        self.T_s_cube = scene.T_s_cube.copy()
+        self.T_ee_cube: Array | None = None
+        # Generous cap: every phase plus gripper waits, twice over.
+        self.max_time = max_time if max_time is not None else 2.0 * plan.duration + 30.0
+        self._phase_t0 = 0.0
+        self._phase_ticks = 0
+        self._gripper_cmd_t: float | None = None
+        self._dq_prev = np.zeros(model.n)
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> RunResult:
+        wall0 = time.perf_counter()
+        dt = self.cfg.dt
+        t0 = self.clock.now()
+        peak_p = peak_r = 0.0
+        min_margin = math.inf
+        max_speed = 0.0
+        interventions: dict[str, int] = {}
+        seg: dict[str, dict[str, float]] = {}
+        k = 0
+        self._fire(Event.START, t0)
+        self._phase_t0 = t0
+        while self.fsm.state not in (State.DONE, State.FAULT, State.STOPPED):
+            t = t0 + k * dt
+            self.clock.sleep_until(t)
+            try:
+                rec = self._tick(k, t)
+            except ArmError as exc:
+                self._latch(t, "backend" if isinstance(exc, BackendError) else "error", str(exc))
+                break
+            k += 1
+            peak_p = max(peak_p, rec.position_error)
+            peak_r = max(peak_r, rec.rotation_error)
+            min_margin = min(min_margin, float(np.min(joint_margin(self.model, rec.measured.q))))
+            max_speed = max(max_speed, float(np.max(np.abs(rec.measured.dq))))
+            for reason in rec.sent.reasons:
+                interventions[reason.value] = interventions.get(reason.value, 0) + 1
+            st = seg.setdefault(
+                rec.reference.segment,
+                {
+                    "position_error": 0.0,
+                    "rotation_error": 0.0,
+                    "min_margin": math.inf,
+                    "speed_share": 0.0,
+                    "interventions": 0.0,
+                },
+            )
+            st["position_error"] = max(st["position_error"], rec.position_error)
+            st["rotation_error"] = max(st["rotation_error"], rec.rotation_error)
+            st["min_margin"] = min(
+                st["min_margin"], float(np.min(joint_margin(self.model, rec.sent.q_target)))
+            )
+            st["speed_share"] = max(
+                st["speed_share"], float(np.max(np.abs(rec.control.dq) / self.model.dq_max))
+            )
+            st["interventions"] += float(bool(rec.sent.reasons))
+            for sink in self.sinks:
+                sink(rec)
+            if t - t0 > self.max_time and self.fsm.state not in (State.DONE, State.FAULT):
+                self._latch(
+                    t,
+                    "timeout",
+                    f"task not done after {self.max_time:.1f} s in state {self.fsm.state.value}",
+                )
+        return RunResult(
+            result="done" if self.fsm.state is State.DONE else "fault",
+            fault=self.fault,
+            backend=self.backend.url,
+            ticks=k,
+            rate_hz=self.cfg.rate_hz,
+            sim_time=k * dt,
+            wall_time=time.perf_counter() - wall0,
+            T_s_cube_final=self.T_s_cube.copy(),
+            T_s_cube_goal=self.plan.poses.T_s_cube_goal,
+            peak_position_error=peak_p,
+            peak_rotation_error=peak_r,
+            min_joint_margin=min_margin,
+            max_joint_speed=max_speed,
+            transitions=list(self.fsm.log),
+            safety_interventions=interventions,
+            segment_stats=seg,
+        )
+
+    # ------------------------------------------------------------------ one tick
+    def _tick(self, k: int, t: float) -> TickRecord:
+        dt = self.cfg.dt
+        state = self.backend.read()
+        if state.faults:
+            raise BackendError("backend reports: " + ", ".join(state.faults))
+        if self.clock.now() - state.t > _STALE_PERIODS * dt:
+            raise BackendError(f"stale joint state: {self.clock.now() - state.t:.3f} s old")
+        T, J = fk_jacobian(self.model, state.q)
+        if self.T_ee_cube is not None:
+            self.T_s_cube = T @ self.T_ee_cube
+        fsm_state = self.fsm.state
+        ref, finished = self._reference(t)
+        if self.cfg.discretization == "midpoint":
+            ctrl = control(
+                state.q,
+                T,
+                J,
+                ref,
+                self.gains,
+                feedforward=self._reference(t + 0.5 * dt, peek=True)[0].V_d,
+                jacobian=self._jacobian,
+                dt=dt,
+            )
+        else:
+            ctrl = control(state.q, T, J, ref, self.gains)
+        sent = limit_command(
+            self.safety,
+            state.q,
+            ctrl.dq,
+            self._dq_prev,
+            dt,
+            cond_now=ctrl.cond,
+            T_ee_cube=self.T_ee_cube,
+            allow_channel=fsm_state in (State.INSERT, State.RELEASE, State.RETREAT),
+        )
+        ep, er = pose_error(ref.T_d, T)
+        rec = TickRecord(
+            k,
+            t,
+            fsm_state,
+            state,
+            T,
+            ref,
+            ctrl,
+            sent,
+            ep,
+            er,
+            self.T_s_cube.copy(),
+            self.T_ee_cube is not None,
+        )
+        if sent.violation is not None:
+            self.backend.hold()
+            self._dq_prev = np.zeros(self.model.n)
+            self._latch(t, sent.violation.code, sent.violation.message)
+            return rec
+        self.backend.write(JointCommand(sent.q_target, sent.dq, self.cfg.command_timeout, t))
+        self._dq_prev = sent.dq
+        self._advance(t, state, T, finished)
+        return rec
+
+    def _jacobian(self, q: Array) -> Array:
+        return space_jacobian(self.model, q)
+
+    def _reference(self, t: float, *, peek: bool = False) -> tuple[Reference, bool]:
+        s = self.fsm.state
+        local = t - self._phase_t0
+        if s in MOTION_STATES:
+            traj = self.plan.phases[s]
+            return traj.sample(local), local >= traj.duration - 1e-9
+        if s is State.GRASP:
+            end = self.plan.phases[State.APPROACH].segments[-1]
+            return Hold("grasping", end.end, end.end_q, 0.0).sample(0.0), False
+        if s is State.RELEASE:
+            end = self.plan.phases[State.INSERT].segments[-1]
+            return Hold("releasing", end.end, end.end_q, 0.0).sample(0.0), False
+        raise AssertionError(f"no reference in state {s}")
+
+    def _advance(self, t: float, state: JointState, T: Array, finished: bool) -> None:
+        s = self.fsm.state
+        local = t - self._phase_t0
+        if s in MOTION_STATES and finished:
+            self._fire(Event.MOTION_DONE, t)
+        elif s is State.GRASP:
+            if self._gripper_cmd_t is None:
+                self.backend.set_gripper(GRIPPER_CLOSED)
+                self._gripper_cmd_t = t
+            elif abs(state.gripper - GRIPPER_CLOSED) <= _GRIPPER_TOL:
+                T_pred = T @ self.plan.poses.T_ee_cube
+                d = float(np.linalg.norm(T_pred[:3, 3] - self.T_s_cube[:3, 3]))
+                if d > self.scene.grasp_tolerance:
+                    self._latch(
+                        t,
+                        "grasp_missed",
+                        f"gripper closed with the grasp point {d * 1000:.1f} mm from the cube centre "
+                        f"(tolerance {self.scene.grasp_tolerance * 1000:.1f} mm)",
+                    )
+                    return
+                self.T_ee_cube = inv_T(T) @ self.T_s_cube
+                self._fire(Event.GRASPED, t, f"grasp point {d * 1000:.2f} mm from the cube centre")
+            elif t - self._gripper_cmd_t > self.cfg.gripper_timeout:
+                self._latch(t, "gripper_timeout", f"gripper not closed after {self.cfg.gripper_timeout} s")
+        elif s is State.RELEASE:
+            if self._gripper_cmd_t is None:
+                if local >= self.cfg.settle_time - 1e-9:
+                    self.backend.set_gripper(GRIPPER_OPEN)
+                    self._gripper_cmd_t = t
+            elif abs(state.gripper - GRIPPER_OPEN) <= _GRIPPER_TOL:
+                self.T_ee_cube = None
+                ep, er = pose_error(self.plan.poses.T_s_cube_goal, self.T_s_cube)
+                self._fire(
+                    Event.RELEASED,
+                    t,
+                    f"cube {ep * 1000:.3f} mm / {er * 1000:.3f} mrad from its goal",
+                )
+            elif t - self._gripper_cmd_t > self.cfg.gripper_timeout:
+                self._latch(t, "gripper_timeout", f"gripper not open after {self.cfg.gripper_timeout} s")
+
+    # ------------------------------------------------------------------ helpers
+    def _fire(self, event: Event, t: float, detail: str = "") -> None:
+        tr = self.fsm.fire(event, t, detail)
+        # The next state starts on the next tick, with its own clock.
+        self._phase_t0 = t + self.cfg.dt if event is not Event.START else t
+        self._gripper_cmd_t = None
+        log.info("%.2f s: %s --%s--> %s %s", t, tr.source.value, event.value, tr.target.value, detail)
+        if self.on_transition is not None:
+            self.on_transition(tr)
+
+    def _latch(self, t: float, code: str, message: str) -> None:
+        if self.fault is not None:
+            return
+        self.fault = Fault(code, message)
+        try:
+            self.backend.hold()
+        except ArmError as exc:
+            log.error("hold failed while latching %s: %s", code, exc)
+        if self.fsm.accepts(Event.FAULT):
+            self._fire(Event.FAULT, t, f"{code}: {message}")

@@ -1,0 +1,49 @@
+"""The plan a supervisor executes: one trajectory per motion state, plus what it was made from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from myarm_hil.kinematics.lie import Array
+from myarm_hil.supervisor.fsm import State
+from myarm_hil.supervisor.scene import TaskPoses
+from myarm_hil.supervisor.trajectory import Trajectory
+
+
+@dataclass(frozen=True, eq=False)
+class Waypoint:
+    """A named tool pose with its IK solution: q [rad], worst joint margin [rad], cond(J)."""
+
+    name: str
+    T: Array
+    q: Array
+    margin: float
+    cond: float
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """Validated task plan.
+
+    phases: the trajectory of each motion state (approach, transport, insert, retreat, return);
+    waypoints: the derived waypoints with their IK solutions; poses: the chosen yaws and depth
+    and the cube's planned goal; notes: what the planner decided and why (for the summary).
+    """
+
+    phases: dict[State, Trajectory]
+    waypoints: tuple[Waypoint, ...]
+    poses: TaskPoses
+    q_start: Array
+    rate_hz: float
+    notes: tuple[str, ...] = ()
+
+    def waypoint(self, name: str) -> Waypoint:
+        for w in self.waypoints:
+            if w.name == name:
+                return w
+        raise KeyError(name)
+
+    @property
+    def duration(self) -> float:
+        """Total motion time [s] (holds for the gripper not included)."""
+        return sum(t.duration for t in self.phases.values())

@@ -1,0 +1,142 @@
+"""Task frames (cube, box, hole, table) and the waypoints derived from them.
+
+Nothing here is typed in: every waypoint follows from the scene file. The cube is attached
+rigidly at the grasp, ``T_ee_cube = T_s_ee(grasp)⁻¹ · T_s_cube``, so the tool pose that puts the
+cube on a goal pose is ``T_s_cube_goal · T_ee_cube⁻¹``.
+
+Depth convention: ``depth`` is how far the cube's leading face is past the hole's entry face
+along the insertion axis [m]: 0 at the entrance, the cube size when centred in a hole as long
+as the cube (the report's goal), negative in front of the hole.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from myarm_hil.config import SceneConfig
+from myarm_hil.kinematics.lie import Array, exp3, inv_T, make_T, rot_z
+
+Mask = NDArray[np.bool_]
+
+WAYPOINTS = (
+    "hover",
+    "pregrasp",
+    "grasp",
+    "lift",
+    "depart",
+    "semi_final",
+    "place",
+    "retreat",
+)
+
+
+def insertion_axis(scene: SceneConfig) -> Array:
+    """Unit insertion direction in the world frame."""
+    return np.asarray(scene.T_s_hole[:3, :3] @ scene.hole_axis, dtype=np.float64)
+
+
+def hole_half_length(scene: SceneConfig) -> float:
+    """Half the box's thickness along the insertion axis through the hole centre [m]."""
+    a_box = scene.T_s_box[:3, :3].T @ insertion_axis(scene)
+    return float(np.sum(np.abs(a_box) * scene.box_size * 0.5))
+
+
+def centred_depth(scene: SceneConfig) -> float:
+    """The depth that puts the cube centre on the hole centre (the report's goal)."""
+    return hole_half_length(scene) + 0.5 * scene.cube_size
+
+
+def grasp_pose(scene: SceneConfig, yaw: float) -> Array:
+    """Tool pose at the grasp, rotated by ``yaw`` [rad] about the tool axis."""
+    T_cube_tool = make_T(scene.R_cube_tool @ rot_z(yaw), scene.grasp_offset)
+    return np.asarray(scene.T_s_cube @ T_cube_tool)
+
+
+def cube_in_hole(scene: SceneConfig, depth: float, place_yaw: float) -> Array:
+    """Cube pose with its leading face ``depth`` [m] past the entry face, turned by ``place_yaw``
+    [rad] about the insertion axis (one of the cube's 90° symmetries in a square hole)."""
+    a = insertion_axis(scene)
+    centre = scene.T_s_hole[:3, 3] + a * (depth - hole_half_length(scene) - 0.5 * scene.cube_size)
+    R = exp3(a * place_yaw) @ scene.T_s_hole[:3, :3] @ scene.R_hole_cube
+    return make_T(R, centre)
+
+
+@dataclass(frozen=True, eq=False)
+class TaskPoses:
+    """Every waypoint of the task for one choice of yaws and depth (tool poses in {s})."""
+
+    grasp_yaw: float
+    place_yaw: float
+    depth: float
+    T_ee_cube: Array
+    T_s_cube_goal: Array
+    T_s_cube_semi: Array
+    tool: dict[str, Array]
+
+
+def task_poses(scene: SceneConfig, grasp_yaw: float, place_yaw: float, depth: float) -> TaskPoses:
+    """Derive the waypoints (hover … retreat) from the scene for the given choices."""
+    T_grasp = grasp_pose(scene, grasp_yaw)
+    T_ee_cube = inv_T(T_grasp) @ scene.T_s_cube
+    T_cube_ee = inv_T(T_ee_cube)
+    a = insertion_axis(scene)
+    up = np.array([0.0, 0.0, 1.0])
+
+    def shifted(T: Array, d: Array) -> Array:
+        out = T.copy()
+        out[:3, 3] += d
+        return out
+
+    T_cube_goal = cube_in_hole(scene, depth, place_yaw)
+    T_cube_semi = cube_in_hole(scene, -scene.semi_final_standoff, place_yaw)
+    T_semi = T_cube_semi @ T_cube_ee
+    T_place = T_cube_goal @ T_cube_ee
+    tool = {
+        "hover": shifted(T_grasp, up * scene.hover_height),
+        "pregrasp": shifted(T_grasp, up * scene.pregrasp_height),
+        "grasp": T_grasp,
+        "lift": shifted(T_grasp, up * scene.lift),
+        "depart": shifted(T_semi, -a * scene.depart_distance),
+        "semi_final": T_semi,
+        "place": T_place,
+        "retreat": shifted(T_place, -a * scene.retreat),
+    }
+    return TaskPoses(grasp_yaw, place_yaw, depth, T_ee_cube, T_cube_goal, T_cube_semi, tool)
+
+
+# ------------------------------------------------------------------------- keep-out geometry
+
+
+def cube_points(size: float, per_edge: int = 3) -> Array:
+    """Points on the surface of a cube of edge ``size`` centred at the origin (its frame)."""
+    g = np.linspace(-0.5, 0.5, per_edge) * size
+    pts = [p for p in itertools.product(g, g, g) if np.max(np.abs(p)) >= 0.5 * size - 1e-12]
+    return np.array(pts)
+
+
+def box_distance(T_s_box: Array, size: Array, pts: Array) -> Array:
+    """Distance [m] from each point (k, 3) to the box (0 inside)."""
+    local = (pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]
+    outside = np.maximum(np.abs(local) - 0.5 * size, 0.0)
+    return np.asarray(np.linalg.norm(outside, axis=1))
+
+
+def in_box(T_s_box: Array, size: Array, pts: Array, inflate: Array | float) -> Mask:
+    """Mask of points (k, 3) closer than ``inflate`` [m] (one value, or one per point) to the
+    box, or inside it: balls of that radius that touch the box."""
+    d = box_distance(T_s_box, size, pts)
+    inside = np.all(np.abs((pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]) < 0.5 * size, axis=1)
+    return np.asarray(inside | (d < np.asarray(inflate, dtype=np.float64)))
+
+
+def in_channel(scene: SceneConfig, pts: Array, radius: Array | float, tol: float = 1e-3) -> Mask:
+    """Mask of points whose ball of ``radius`` fits in the hole's square channel (± tol)."""
+    local = (pts - scene.T_s_hole[:3, 3]) @ scene.T_s_hole[:3, :3]
+    across = local - np.outer(local @ scene.hole_axis, scene.hole_axis)
+    # The channel is a square prism along the axis: |x| and |z| (hole frame) within half the size.
+    lim = 0.5 * scene.hole_size + tol - np.asarray(radius)
+    return np.asarray(np.all(np.abs(across) <= np.expand_dims(lim, -1) + 1e-12, axis=1))
