@@ -171,6 +171,8 @@ class KinematicSim:
                 t_next = min(t_next, self._active.t_expires)
             while self._queue and self._queue[0].t_effective <= self._t + 1e-12:
                 self._active = self._queue.popleft()
+            if self.lag > 0.0:  # the lag is integrated in sub-steps of at most 1 ms
+                t_next = min(t_next, self._t + 1e-3)
             self._step(t_next - self._t)
             self._t = t_next
         while self._queue and self._queue[0].t_effective <= self._t + 1e-12:

@@ -157,6 +157,12 @@ class Supervisor:
         self._phase_ticks = 0
         self._gripper_cmd_t: float | None = None
         self._dq_prev = np.zeros(model.n)
+        self._stop_requested = False
+
+    def request_stop(self) -> None:
+        """Ask the loop to hold the arm and end in ``stopped`` at the next tick (thread-safe:
+        a flag read once per tick)."""
+        self._stop_requested = True
 
     # ------------------------------------------------------------------ run
     def run(self) -> RunResult:
@@ -173,11 +179,17 @@ class Supervisor:
         self._phase_t0 = t0
         while self.fsm.state not in (State.DONE, State.FAULT, State.STOPPED):
             t = t0 + k * dt
-            self.clock.sleep_until(t)
             try:
+                self.clock.sleep_until(t)
+                if self._stop_requested:
+                    self._stop(t, "stop requested")
+                    break
                 rec = self._tick(k, t)
             except ArmError as exc:
                 self._latch(t, "backend" if isinstance(exc, BackendError) else "error", str(exc))
+                break
+            except KeyboardInterrupt:
+                self._stop(t, "interrupted")
                 break
             k += 1
             peak_p = max(peak_p, rec.position_error)
@@ -214,7 +226,7 @@ class Supervisor:
                     f"task not done after {self.max_time:.1f} s in state {self.fsm.state.value}",
                 )
         return RunResult(
-            result="done" if self.fsm.state is State.DONE else "fault",
+            result={State.DONE: "done", State.STOPPED: "stopped"}.get(self.fsm.state, "fault"),
             fault=self.fault,
             backend=self.backend.url,
             ticks=k,
@@ -359,6 +371,13 @@ class Supervisor:
         log.info("%.2f s: %s --%s--> %s %s", t, tr.source.value, event.value, tr.target.value, detail)
         if self.on_transition is not None:
             self.on_transition(tr)
+
+    def _stop(self, t: float, why: str) -> None:
+        try:
+            self.backend.hold()
+        finally:
+            if self.fsm.accepts(Event.STOP):
+                self._fire(Event.STOP, t, why)
 
     def _latch(self, t: float, code: str, message: str) -> None:
         if self.fault is not None:
