@@ -110,6 +110,16 @@ class RunResult:
             "min_joint_margin_rad": self.min_joint_margin,
             "max_joint_speed_rad_s": self.max_joint_speed,
             "states": self.states,
+            "events": [
+                {
+                    "t": round(tr.t, 6),
+                    "from": tr.source.value,
+                    "event": tr.event.value,
+                    "to": tr.target.value,
+                    "detail": tr.detail,
+                }
+                for tr in self.transitions
+            ],
             "safety_interventions": dict(self.safety_interventions),
         }
 

@@ -221,7 +221,8 @@ def choose_poses(
     score, gy, py, qs = best
     notes.append(
         f"tool yaw {math.degrees(gy):.0f}° at the grasp and cube turn {math.degrees(py):.0f}° at the place: "
-        f"worst waypoint margin {math.degrees(score):.1f}°"
+        f"the largest worst-waypoint joint margin of the cube's 90° symmetries "
+        f"({math.degrees(score):.1f}° at insertion depth {depth0 * 1000:.1f} mm)"
     )
     depth = depth0
     if scene.insertion_depth is None:
