@@ -121,7 +121,7 @@ def parse_url(url: str) -> tuple[str, str, dict[str, str]]:
     parts = urlsplit(url)
     if not parts.scheme:
         raise ConfigError("--backend", "url", url, "must look like scheme://..., e.g. sim://")
-    return parts.scheme, parts.netloc + parts.path, dict(parse_qsl(parts.query))
+    return parts.scheme, parts.netloc + parts.path, dict(parse_qsl(parts.query, keep_blank_values=True))
 
 
 def open_backend(url: str, **kwargs: Any) -> Backend:

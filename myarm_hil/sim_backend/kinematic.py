@@ -116,6 +116,10 @@ class KinematicSim:
         self._connected = True
 
     def close(self) -> None:
+        # A reconnect must start from rest, never from the command written before the close.
+        self._queue.clear()
+        self._active = None
+        self._dq = np.zeros(self.n_joints)
         self._connected = False
 
     def __enter__(self) -> Self:
@@ -163,20 +167,21 @@ class KinematicSim:
 
     # -- integration
     def _advance(self, t: float) -> None:
-        while self._t < t - 1e-12:
+        while True:
+            # Commands that have become effective first: their expiry bounds this step.
+            while self._queue and self._queue[0].t_effective <= self._t + 1e-12:
+                self._active = self._queue.popleft()
+            if self._t >= t - 1e-12:
+                return
             t_next = t
-            if self._queue and self._queue[0].t_effective > self._t:
+            if self._queue:
                 t_next = min(t_next, self._queue[0].t_effective)
             if self._active is not None and self._active.t_expires > self._t:
                 t_next = min(t_next, self._active.t_expires)
-            while self._queue and self._queue[0].t_effective <= self._t + 1e-12:
-                self._active = self._queue.popleft()
             if self.lag > 0.0:  # the lag is integrated in sub-steps of at most 1 ms
                 t_next = min(t_next, self._t + 1e-3)
             self._step(t_next - self._t)
             self._t = t_next
-        while self._queue and self._queue[0].t_effective <= self._t + 1e-12:
-            self._active = self._queue.popleft()
 
     def _step(self, h: float) -> None:
         target = np.zeros(self.n_joints)

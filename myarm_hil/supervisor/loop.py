@@ -124,6 +124,42 @@ class RunResult:
         }
 
 
+@dataclass
+class _Stats:
+    """Run-wide and per-segment figures, accumulated tick by tick."""
+
+    model: ArmModel
+    peak_position: float = 0.0
+    peak_rotation: float = 0.0
+    min_margin: float = math.inf
+    max_speed: float = 0.0
+    interventions: dict[str, int] = field(default_factory=dict)
+    segments: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    def add(self, rec: TickRecord) -> None:
+        self.peak_position = max(self.peak_position, rec.position_error)
+        self.peak_rotation = max(self.peak_rotation, rec.rotation_error)
+        self.min_margin = min(self.min_margin, float(np.min(joint_margin(self.model, rec.measured.q))))
+        self.max_speed = max(self.max_speed, float(np.max(np.abs(rec.measured.dq))))
+        for reason in rec.sent.reasons:
+            self.interventions[reason.value] = self.interventions.get(reason.value, 0) + 1
+        st = self.segments.setdefault(
+            rec.reference.segment,
+            {
+                "position_error": 0.0,
+                "rotation_error": 0.0,
+                "min_margin": math.inf,
+                "speed_share": 0.0,
+                "interventions": 0.0,
+            },
+        )
+        st["position_error"] = max(st["position_error"], rec.position_error)
+        st["rotation_error"] = max(st["rotation_error"], rec.rotation_error)
+        st["min_margin"] = min(st["min_margin"], float(np.min(joint_margin(self.model, rec.sent.q_target))))
+        st["speed_share"] = max(st["speed_share"], float(np.max(np.abs(rec.control.dq) / self.model.dq_max)))
+        st["interventions"] += float(bool(rec.sent.reasons))
+
+
 class Supervisor:
     """Runs one plan on one backend at ``cfg.rate_hz``.
 
@@ -179,11 +215,7 @@ class Supervisor:
         wall0 = time.perf_counter()
         dt = self.cfg.dt
         t0 = self.clock.now()
-        peak_p = peak_r = 0.0
-        min_margin = math.inf
-        max_speed = 0.0
-        interventions: dict[str, int] = {}
-        seg: dict[str, dict[str, float]] = {}
+        stats = _Stats(self.model)
         k = 0
         self._fire(Event.START, t0)
         self._phase_t0 = t0
@@ -195,40 +227,20 @@ class Supervisor:
                     self._stop(t, "stop requested")
                     break
                 rec = self._tick(k, t)
+                k += 1
+                stats.add(rec)
+                for sink in self.sinks:
+                    sink(rec)
             except ArmError as exc:
                 self._latch(t, "backend" if isinstance(exc, BackendError) else "error", str(exc))
                 break
             except KeyboardInterrupt:
                 self._stop(t, "interrupted")
                 break
-            k += 1
-            peak_p = max(peak_p, rec.position_error)
-            peak_r = max(peak_r, rec.rotation_error)
-            min_margin = min(min_margin, float(np.min(joint_margin(self.model, rec.measured.q))))
-            max_speed = max(max_speed, float(np.max(np.abs(rec.measured.dq))))
-            for reason in rec.sent.reasons:
-                interventions[reason.value] = interventions.get(reason.value, 0) + 1
-            st = seg.setdefault(
-                rec.reference.segment,
-                {
-                    "position_error": 0.0,
-                    "rotation_error": 0.0,
-                    "min_margin": math.inf,
-                    "speed_share": 0.0,
-                    "interventions": 0.0,
-                },
-            )
-            st["position_error"] = max(st["position_error"], rec.position_error)
-            st["rotation_error"] = max(st["rotation_error"], rec.rotation_error)
-            st["min_margin"] = min(
-                st["min_margin"], float(np.min(joint_margin(self.model, rec.sent.q_target)))
-            )
-            st["speed_share"] = max(
-                st["speed_share"], float(np.max(np.abs(rec.control.dq) / self.model.dq_max))
-            )
-            st["interventions"] += float(bool(rec.sent.reasons))
-            for sink in self.sinks:
-                sink(rec)
+            except BaseException:
+                # A failing sink (or anything else) must not leave the arm on its last command.
+                self.backend.hold()
+                raise
             if t - t0 > self.max_time and self.fsm.state not in (State.DONE, State.FAULT):
                 self._latch(
                     t,
@@ -245,13 +257,13 @@ class Supervisor:
             wall_time=time.perf_counter() - wall0,
             T_s_cube_final=self.T_s_cube.copy(),
             T_s_cube_goal=self.plan.poses.T_s_cube_goal,
-            peak_position_error=peak_p,
-            peak_rotation_error=peak_r,
-            min_joint_margin=min_margin,
-            max_joint_speed=max_speed,
+            peak_position_error=stats.peak_position,
+            peak_rotation_error=stats.peak_rotation,
+            min_joint_margin=stats.min_margin,
+            max_joint_speed=stats.max_speed,
             transitions=list(self.fsm.log),
-            safety_interventions=interventions,
-            segment_stats=seg,
+            safety_interventions=stats.interventions,
+            segment_stats=stats.segments,
         )
 
     # ------------------------------------------------------------------ one tick

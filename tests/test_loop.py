@@ -1,0 +1,557 @@
+"""Tests for the supervisor loop (myarm_hil.supervisor.loop) running plans from the planner
+(myarm_hil.supervisor.planner) on the kinematic simulator, with a shared SimClock.
+
+The plan is made once per module (planning takes seconds) and reused by every run: a run of
+the whole task on the simulator takes well under a second. Faults are provoked with real
+changes (a moved cube, a backend subclass that goes stale, tighter singularity limits), never
+with mocks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+
+from myarm_hil.backend import JointCommand, JointState, SimClock
+from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
+from myarm_hil.errors import BackendError
+from myarm_hil.kinematics import ArmModel, fk
+from myarm_hil.kinematics.lie import make_T, pose_error
+from myarm_hil.sim_backend.kinematic import KinematicSim
+from myarm_hil.supervisor.fsm import Event, State, Transition
+from myarm_hil.supervisor.loop import RunResult, Supervisor, TickRecord
+from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.planner import make_plan
+
+TASK_STATES = [
+    "idle",
+    "approach",
+    "grasp",
+    "transport",
+    "insert",
+    "release",
+    "retreat",
+    "return",
+    "done",
+]
+
+
+@pytest.fixture(scope="module")
+def model() -> ArmModel:
+    return load_robot()
+
+
+@pytest.fixture(scope="module")
+def scene() -> SceneConfig:
+    return load_scene()
+
+
+@pytest.fixture(scope="module")
+def cfg() -> SupervisorConfig:
+    return load_supervisor()
+
+
+@pytest.fixture(scope="module")
+def plan(model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> Plan:
+    return make_plan(model, scene, cfg)
+
+
+class RecordingSim(KinematicSim):
+    """The simulator, also remembering when it was told to hold."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.holds: list[float] = []
+        self.writes: list[JointCommand] = []
+
+    def hold(self) -> None:
+        super().hold()
+        self.holds.append(self.clock.now())
+
+    def write(self, command: JointCommand) -> None:
+        super().write(command)
+        self.writes.append(command)
+
+
+class StaleSim(RecordingSim):
+    """After ``fresh_reads`` reads, reports measurements one second old (a link that stopped
+    delivering new samples but keeps answering)."""
+
+    def __init__(self, *args: Any, fresh_reads: int, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.fresh_reads = fresh_reads
+        self.reads = 0
+
+    def read(self) -> JointState:
+        s = super().read()
+        self.reads += 1
+        if self.reads > self.fresh_reads:
+            return JointState(s.q, s.dq, s.gripper, s.t - 1.0)
+        return s
+
+
+class FaultySim(RecordingSim):
+    """After ``fresh_reads`` reads, reports an active backend fault."""
+
+    def __init__(self, *args: Any, fresh_reads: int, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.fresh_reads = fresh_reads
+        self.reads = 0
+
+    def read(self) -> JointState:
+        s = super().read()
+        self.reads += 1
+        if self.reads > self.fresh_reads:
+            return JointState(s.q, s.dq, s.gripper, s.t, ("joint4 overcurrent",))
+        return s
+
+
+@dataclass
+class Run:
+    result: RunResult
+    sim: RecordingSim
+    clock: SimClock
+    records: list[TickRecord]
+    final: JointState
+    transitions: list[Transition] = field(default_factory=list)
+
+
+def _run(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    plan: Plan,
+    *,
+    sim_factory: Callable[..., RecordingSim] = RecordingSim,
+    before: Callable[[Supervisor], None] | None = None,
+    extra_sinks: tuple[Callable[[TickRecord], None], ...] = (),
+    **kwargs: Any,
+) -> Run:
+    clock = SimClock()
+    sim = sim_factory(model, clock=clock, q0=plan.q_start)
+    records: list[TickRecord] = []
+    transitions: list[Transition] = []
+    with sim:
+        sup = Supervisor(
+            sim,
+            model,
+            scene,
+            cfg,
+            plan,
+            clock=clock,
+            sinks=[records.append, *extra_sinks],
+            on_transition=transitions.append,
+            **kwargs,
+        )
+        if before is not None:
+            before(sup)
+        result = sup.run()
+        run = Run(result, sim, clock, records, sim.read(), transitions)
+        _assert_held_after(run)
+    return run
+
+
+def _assert_held_after(run: Run) -> None:
+    """Unless done, the arm is held at the end of the run: zero speed now, no motion later."""
+    if run.result.result == "done":
+        return
+    sim, clock = run.sim, run.clock
+    now = sim.read()
+    np.testing.assert_array_equal(now.dq, np.zeros(sim.n_joints))
+    clock.sleep_until(clock.now() + 1.0)
+    later = sim.read()
+    np.testing.assert_array_equal(later.q, now.q)
+    np.testing.assert_array_equal(later.dq, np.zeros(sim.n_joints))
+    assert sim.holds, "the loop never called hold()"
+
+
+@pytest.fixture(scope="module")
+def nominal(model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan) -> Run:
+    return _run(model, scene, cfg, plan)
+
+
+# ------------------------------------------------------------------ the nominal task
+
+
+@pytest.mark.timeout(120)
+def test_task_is_done_through_every_state_in_order(nominal: Run) -> None:
+    r = nominal.result
+    assert r.result == "done", r.fault
+    assert r.fault is None
+    assert r.states == TASK_STATES
+    assert [tr.target.value for tr in nominal.transitions] == TASK_STATES[1:]
+    assert [tr.event for tr in r.transitions] == [
+        Event.START,
+        Event.MOTION_DONE,
+        Event.GRASPED,
+        Event.MOTION_DONE,
+        Event.MOTION_DONE,
+        Event.RELEASED,
+        Event.MOTION_DONE,
+        Event.MOTION_DONE,
+    ]
+    times = [tr.t for tr in r.transitions]
+    assert times == sorted(times)
+    assert r.backend == "sim://"
+    assert r.rate_hz == 20.0
+    assert r.safety_interventions == {}
+
+
+@pytest.mark.timeout(120)
+def test_every_tick_reaches_the_sinks_in_order(nominal: Run, cfg: SupervisorConfig) -> None:
+    r, recs = nominal.result, nominal.records
+    assert r.ticks > 0
+    assert len(recs) == r.ticks
+    assert [rec.k for rec in recs] == list(range(r.ticks))
+    ts = np.array([rec.t for rec in recs])
+    np.testing.assert_allclose(np.diff(ts), cfg.dt, rtol=0, atol=1e-9)
+    assert r.sim_time == pytest.approx(r.ticks * cfg.dt)
+    # The measurement is read at the tick's own time (a fresh state, same clock).
+    for rec in recs:
+        assert rec.measured.t == pytest.approx(rec.t, abs=1e-9)
+        assert rec.measured.healthy
+    # The states seen by the ticks follow the FSM, each a contiguous run.
+    seen = [recs[0].state]
+    for rec in recs[1:]:
+        if rec.state is not seen[-1]:
+            seen.append(rec.state)
+    assert [s.value for s in seen] == TASK_STATES[1:-1]
+
+
+@pytest.mark.timeout(120)
+def test_every_command_written_is_the_one_recorded(nominal: Run, cfg: SupervisorConfig) -> None:
+    writes, recs = nominal.sim.writes, nominal.records
+    assert len(writes) == len(recs) == nominal.sim.commands_received
+    for rec, cmd in zip(recs, writes, strict=True):
+        np.testing.assert_array_equal(cmd.dq, rec.sent.dq)
+        np.testing.assert_array_equal(cmd.q, rec.sent.q_target)
+        np.testing.assert_allclose(rec.sent.q_target, rec.measured.q + rec.sent.dq * cfg.dt, atol=1e-12)
+        assert cmd.valid_for == cfg.command_timeout > cfg.dt
+        assert cmd.t == rec.t
+
+
+@pytest.mark.timeout(120)
+def test_tracking_error_is_measured_against_the_same_ticks_reference(nominal: Run, model: ArmModel) -> None:
+    for rec in nominal.records:
+        T = fk(model, rec.measured.q)
+        ep, er = pose_error(rec.reference.T_d, T)
+        assert rec.position_error == pytest.approx(ep, abs=1e-12)
+        assert rec.rotation_error == pytest.approx(er, abs=1e-12)
+        np.testing.assert_allclose(rec.T, T, atol=1e-12)
+    r = nominal.result
+    assert r.peak_position_error == max(rec.position_error for rec in nominal.records)
+    assert r.peak_rotation_error == max(rec.rotation_error for rec in nominal.records)
+
+
+@pytest.mark.timeout(120)
+def test_peak_tracking_error_is_within_bounds(nominal: Run) -> None:
+    r = nominal.result
+    assert r.peak_position_error <= 1e-3
+    assert r.peak_rotation_error <= 10e-3
+    assert r.peak_position_error > 0.0  # a real measurement, not a copy of the reference
+
+
+@pytest.mark.timeout(120)
+def test_cube_ends_on_its_goal(nominal: Run, plan: Plan, scene: SceneConfig) -> None:
+    r = nominal.result
+    ep, er = pose_error(plan.poses.T_s_cube_goal, r.T_s_cube_final)
+    assert ep <= 1e-4
+    assert er <= 1e-3
+    np.testing.assert_array_equal(r.T_s_cube_goal, plan.poses.T_s_cube_goal)
+    # The goal is in front of the hole's centre along +y_s, and the cube did move there.
+    assert r.T_s_cube_final[1, 3] >= 0.085
+    assert float(np.linalg.norm(r.T_s_cube_final[:3, 3] - scene.T_s_cube[:3, 3])) > 0.05
+    s = r.summary()
+    assert s["cube_position_error_m"] == pytest.approx(ep)
+    assert s["cube_orientation_error_rad"] == pytest.approx(er)
+
+
+@pytest.mark.timeout(120)
+def test_cube_is_carried_only_between_grasp_and_release(nominal: Run, scene: SceneConfig) -> None:
+    recs = nominal.records
+    for rec in recs:
+        if rec.state in (State.APPROACH, State.GRASP):
+            assert not rec.attached
+            np.testing.assert_array_equal(rec.T_s_cube, scene.T_s_cube)
+        elif rec.state in (State.TRANSPORT, State.INSERT):
+            assert rec.attached
+        elif rec.state in (State.RETREAT, State.RETURN):
+            assert not rec.attached
+            np.testing.assert_array_equal(rec.T_s_cube, nominal.result.T_s_cube_final)
+    # While held, the cube moves rigidly with the tool: T_ee_cube stays constant.
+    held = [rec for rec in recs if rec.attached]
+    assert len(held) > 100
+    T_ee_cube = np.linalg.inv(held[0].T) @ held[0].T_s_cube
+    for rec in held:
+        np.testing.assert_allclose(np.linalg.inv(rec.T) @ rec.T_s_cube, T_ee_cube, atol=1e-9)
+
+
+@pytest.mark.timeout(120)
+def test_joints_stay_inside_their_limits(nominal: Run, model: ArmModel, cfg: SupervisorConfig) -> None:
+    worst = math.inf
+    for rec in nominal.records:
+        q = rec.measured.q
+        assert np.all(q > model.q_min) and np.all(q < model.q_max), rec.k
+        assert np.all(rec.sent.q_target >= model.q_min + cfg.joint_margin - 1e-9), rec.k
+        assert np.all(rec.sent.q_target <= model.q_max - cfg.joint_margin + 1e-9), rec.k
+        worst = min(worst, float(np.min(np.minimum(q - model.q_min, model.q_max - q))))
+    assert nominal.result.min_joint_margin == pytest.approx(worst)
+    assert nominal.result.min_joint_margin > 0.0
+
+
+@pytest.mark.timeout(120)
+def test_commands_respect_speed_and_acceleration_limits(
+    nominal: Run, model: ArmModel, cfg: SupervisorConfig
+) -> None:
+    prev = np.zeros(model.n)
+    for rec in nominal.records:
+        dq = rec.sent.dq
+        assert np.all(np.isfinite(dq))
+        assert np.all(np.abs(dq) <= model.dq_max + 1e-12), rec.k
+        assert np.all(np.abs(dq - prev) <= cfg.ddq_max * cfg.dt + 1e-9), rec.k
+        assert rec.sent.violation is None
+        prev = dq
+    speeds = [float(np.max(np.abs(rec.measured.dq))) for rec in nominal.records]
+    assert nominal.result.max_joint_speed == pytest.approx(max(speeds))
+    assert 0.0 < nominal.result.max_joint_speed <= float(np.max(model.dq_max))
+
+
+@pytest.mark.timeout(120)
+def test_the_arm_comes_back_home_with_the_gripper_open(nominal: Run, model: ArmModel) -> None:
+    last = nominal.records[-1]
+    assert last.state is State.RETURN
+    np.testing.assert_allclose(last.measured.q, model.home_q, atol=2e-3)
+    assert last.measured.gripper == pytest.approx(1.0, abs=0.02)
+    grasp_ticks = [rec for rec in nominal.records if rec.state is State.TRANSPORT]
+    assert all(rec.measured.gripper <= 0.02 for rec in grasp_ticks)
+
+
+@pytest.mark.timeout(120)
+def test_summary_is_json_and_agrees_with_the_result(nominal: Run) -> None:
+    r = nominal.result
+    s = json.loads(json.dumps(r.summary()))
+    assert s["result"] == "done"
+    assert s["fault"] is None
+    assert s["ticks"] == r.ticks
+    assert s["states"] == TASK_STATES
+    assert s["peak_position_error_m"] == r.peak_position_error
+    assert len(s["cube_final_position_m"]) == 3
+    for key in ("sim_time_s", "wall_time_s", "min_joint_margin_rad", "max_joint_speed_rad_s"):
+        assert isinstance(s[key], float) and s[key] >= 0.0, key
+
+
+@pytest.mark.timeout(120)
+def test_runs_are_deterministic(
+    nominal: Run, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    again = _run(model, scene, cfg, plan)
+    assert again.result.ticks == nominal.result.ticks
+    assert again.result.states == nominal.result.states
+    for a, b in zip(again.records, nominal.records, strict=True):
+        np.testing.assert_array_equal(a.measured.q, b.measured.q)
+        np.testing.assert_array_equal(a.sent.dq, b.sent.dq)
+
+
+@pytest.mark.timeout(120)
+def test_every_sink_gets_every_record(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    second: list[int] = []
+    run = _run(model, scene, cfg, plan, extra_sinks=(lambda rec: second.append(rec.k),))
+    assert run.result.result == "done"
+    assert second == [rec.k for rec in run.records] == list(range(run.result.ticks))
+
+
+# ------------------------------------------------------------------ faults and stops
+
+
+@pytest.mark.timeout(120)
+def test_grasp_miss_latches_a_fault_and_holds(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    moved = make_T(scene.T_s_cube[:3, :3], scene.T_s_cube[:3, 3] + np.array([0.01, 0.0, 0.0]))
+    run = _run(model, dataclasses.replace(scene, T_s_cube=moved), cfg, plan)
+    r = run.result
+    assert r.result == "fault"
+    assert r.fault is not None
+    assert r.fault.code == "grasp_missed"
+    assert "mm" in r.fault.message
+    assert "10.0 mm" in r.fault.message
+    assert r.states == ["idle", "approach", "grasp", "fault"]
+    # The cube was never attached: it stays where it was.
+    np.testing.assert_array_equal(r.T_s_cube_final, moved)
+    assert not any(rec.attached for rec in run.records)
+    assert len(run.records) == r.ticks
+    # Held at the moment of the fault (the clock has not moved since).
+    assert run.sim.holds[0] == pytest.approx(run.records[-1].t)
+    assert r.summary()["fault"] == {"code": "grasp_missed", "message": r.fault.message}
+
+
+@pytest.mark.timeout(120)
+def test_stop_requested_before_run(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    run = _run(model, scene, cfg, plan, before=lambda sup: sup.request_stop())
+    r = run.result
+    assert r.result == "stopped"
+    assert r.fault is None
+    assert r.ticks == 0 and run.records == []
+    assert r.states[-1] == "stopped"
+    assert run.sim.commands_received == 0
+    np.testing.assert_array_equal(run.final.q, plan.q_start)
+
+
+@pytest.mark.timeout(120)
+def test_stop_requested_mid_run_holds_the_arm(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    box: list[Supervisor] = []
+
+    def stop_at_60(rec: TickRecord) -> None:
+        if rec.k == 60:
+            box[0].request_stop()
+
+    run = _run(model, scene, cfg, plan, before=box.append, extra_sinks=(stop_at_60,))
+    r = run.result
+    assert r.result == "stopped"
+    assert r.fault is None
+    assert r.ticks == 61
+    assert r.states == ["idle", "approach", "stopped"]
+    # The arm was moving at tick 60 and is held now.
+    assert float(np.max(np.abs(run.records[-1].sent.dq))) > 0.0
+
+
+@pytest.mark.timeout(120)
+def test_interrupt_in_a_sink_stops_and_holds(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    def interrupt_at_30(rec: TickRecord) -> None:
+        if rec.k == 30:
+            raise KeyboardInterrupt
+
+    try:
+        run = _run(model, scene, cfg, plan, extra_sinks=(interrupt_at_30,))
+    except KeyboardInterrupt:
+        pytest.fail("KeyboardInterrupt escaped Supervisor.run()")
+    assert run.result.result == "stopped"
+    assert run.result.ticks == 31
+
+
+@pytest.mark.timeout(120)
+def test_a_failing_sink_leaves_the_arm_held(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    def broken_at_30(rec: TickRecord) -> None:
+        if rec.k == 30:
+            raise RuntimeError("sink broke")
+
+    clock = SimClock()
+    sim = RecordingSim(model, clock=clock, q0=plan.q_start)
+    with sim:
+        sup = Supervisor(sim, model, scene, cfg, plan, clock=clock, sinks=[broken_at_30])
+        # Whether run() re-raises or latches a fault is its choice; the arm must be held.
+        try:
+            sup.run()
+        except RuntimeError as exc:
+            assert "sink broke" in str(exc)
+        assert sim.holds, "the arm was not held"
+
+
+@pytest.mark.timeout(120)
+def test_stale_backend_state_is_a_backend_fault(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    run = _run(
+        model,
+        scene,
+        cfg,
+        plan,
+        sim_factory=lambda *a, **kw: StaleSim(*a, fresh_reads=40, **kw),
+    )
+    r = run.result
+    assert r.result == "fault"
+    assert r.fault is not None
+    assert r.fault.code == "backend"
+    assert "stale" in r.fault.message
+    assert r.ticks == 40 == len(run.records)
+    assert r.states == ["idle", "approach", "fault"]
+    # No command was sent on the stale reading.
+    assert run.sim.commands_received == 40
+
+
+@pytest.mark.timeout(120)
+def test_backend_reporting_a_fault_is_a_backend_fault(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    run = _run(
+        model,
+        scene,
+        cfg,
+        plan,
+        sim_factory=lambda *a, **kw: FaultySim(*a, fresh_reads=25, **kw),
+    )
+    r = run.result
+    assert r.result == "fault"
+    assert r.fault is not None
+    assert r.fault.code == "backend"
+    assert "joint4 overcurrent" in r.fault.message
+    assert r.ticks == 25
+    assert run.sim.commands_received == 25
+
+
+@pytest.mark.timeout(120)
+def test_backend_error_on_write_is_a_backend_fault(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    class BrokenLink(RecordingSim):
+        def write(self, command: JointCommand) -> None:
+            if len(self.writes) >= 10:
+                raise BackendError("link went away")
+            super().write(command)
+
+    run = _run(model, scene, cfg, plan, sim_factory=BrokenLink)
+    r = run.result
+    assert r.result == "fault"
+    assert r.fault is not None
+    assert r.fault.code == "backend"
+    assert "link went away" in r.fault.message
+
+
+@pytest.mark.timeout(120)
+def test_singularity_limits_hold_the_arm(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    tight = dataclasses.replace(cfg, cond_slow=5.0, cond_stop=10.0)
+    run = _run(model, scene, tight, plan)
+    r = run.result
+    assert r.result == "fault"
+    assert r.fault is not None
+    assert r.fault.code == "singularity"
+    assert "cond" in r.fault.message
+    assert r.states[-1] == "fault"
+    # The violating tick is recorded; it sent nothing but a hold.
+    last = run.records[-1]
+    assert len(run.records) == r.ticks
+    assert last.sent.violation is not None and last.sent.violation.code == "singularity"
+    np.testing.assert_array_equal(last.sent.dq, np.zeros(model.n))
+    assert run.sim.commands_received == r.ticks - 1
+
+
+@pytest.mark.timeout(120)
+def test_task_timeout_is_a_fault(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    run = _run(model, scene, cfg, plan, max_time=2.0)
+    r = run.result
+    assert r.result == "fault"
+    assert r.fault is not None
+    assert r.fault.code == "timeout"
+    assert "approach" in r.fault.message
+    assert r.sim_time == pytest.approx(2.0 + 2 * cfg.dt, abs=cfg.dt)
