@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from collections.abc import Callable
@@ -33,6 +34,7 @@ from myarm_hil.kinematics.arm import (
     condition_number,
     fk,
     ik,
+    joint_margin,
     joint_transforms,
     space_jacobian,
 )
@@ -297,6 +299,12 @@ def _joint_path_segment(
     return Segment(name, tuple(fk(model, q) for q in qs), qs, duration, scaling)
 
 
+def _waypoint(model: ArmModel, name: str, T: Array, q: Array) -> Waypoint:
+    return Waypoint(
+        name, T, q, float(np.min(joint_margin(model, q))), condition_number(space_jacobian(model, q))
+    )
+
+
 def _nominal_duration(
     model: ArmModel, cfg: SupervisorConfig, q_a: Array, q_b: Array, nominal: float
 ) -> float:
@@ -327,45 +335,26 @@ def make_plan(
         problem = check_geometry(ctx, joint_transforms(model, q), held, name in ("place", "retreat"))
         if problem is not None:
             raise PlanError(name, problem[1])
-        m = float(np.min(np.minimum(q - model.q_min, model.q_max - q)))
-        waypoints.append(Waypoint(name, poses.tool[name], q, m, condition_number(space_jacobian(model, q))))
-    home = Waypoint(
-        "home",
-        fk(model, model.home_q),
-        model.home_q.copy(),
-        float(np.min(np.minimum(model.home_q - model.q_min, model.q_max - model.home_q))),
-        condition_number(space_jacobian(model, model.home_q)),
-    )
+        waypoints.append(_waypoint(model, name, poses.tool[name], q))
+    home = _waypoint(model, "home", fk(model, model.home_q), model.home_q.copy())
     say("waypoints solved: " + ", ".join(f"{w.name} {math.degrees(w.margin):.1f}°" for w in waypoints))
 
-    order = ["home", *WAYPOINTS, "return"]
+    # Each segment is named after the waypoint it ends at and starts where the one before ends.
+    order = ["start", "home", *WAYPOINTS, "return"]
     q_of = {"start": q_start, "home": model.home_q, **qs, "return": model.home_q}
-    prev = {
-        "home": "start",
-        "hover": "home",
-        "pregrasp": "hover",
-        "grasp": "pregrasp",
-        "lift": "grasp",
-        "depart": "lift",
-        "semi_final": "depart",
-        "place": "semi_final",
-        "retreat": "place",
-        "return": "retreat",
-    }
     T_of = {"start": fk(model, q_start), "home": home.T, **poses.tool, "return": home.T}
     segments: dict[str, Segment] = {}
-    for name in order:
-        a = prev[name]
-        T = cfg.time_scaling
+    for a, name in itertools.pairwise(order):
+        scaling = cfg.time_scaling
         dur = _nominal_duration(model, cfg, q_of[a], q_of[name], scene.durations[name])
         if name in ("home", "return"):
             # Joint-space paths: the start may be singular (q = 0), and home must come back on
             # the same branch (the report's return ended with J3/J5 near 180°).
             if name == "home" and float(np.max(np.abs(q_start - model.home_q))) < 1e-3:
                 continue
-            segments[name] = _joint_path_segment(model, name, q_of[a], q_of[name], 8, dur, T)
+            segments[name] = _joint_path_segment(model, name, q_of[a], q_of[name], 8, dur, scaling)
         else:
-            segments[name] = Segment(name, (T_of[a], T_of[name]), (q_of[a], q_of[name]), dur, T)
+            segments[name] = Segment(name, (T_of[a], T_of[name]), (q_of[a], q_of[name]), dur, scaling)
 
     def build() -> Plan:
         phases = {

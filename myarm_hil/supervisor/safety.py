@@ -60,7 +60,11 @@ class Violation:
 
 @dataclass(frozen=True, eq=False)
 class SafetyResult:
-    """The command actually sent: dq [rad/s], q_target = q + dq·dt [rad], why it changed."""
+    """The command actually sent: dq [rad/s], q_target = q + dq·dt [rad], why it changed.
+
+    ``scale`` is the product of the direction-keeping speed factors (singularity, velocity);
+    0 when the arm is held.
+    """
 
     dq: Array
     q_target: Array
@@ -198,6 +202,8 @@ def check_geometry(
                 Limit.TABLE,
                 f"held cube {np.min(cp[:, 2]) - scene.table_z:.4f} m below the table",
             )
+        if np.any(cp < wmin - 1e-3) or np.any(cp > wmax + 1e-3):  # resting on the table is inside
+            return Limit.WORKSPACE, f"held cube outside the workspace {wmin.tolist()}…{wmax.tolist()}"
         inside_c = in_box(scene.T_s_box, scene.box_size, cp, cfg.clearance)
         if allow_channel and np.any(inside_c):
             inside_c &= ~in_channel(scene, cp, 0.0)

@@ -25,7 +25,9 @@ def time_scaling(kind: str, t: float, T: float) -> tuple[float, float, float]:
     cubic: s = 3τ² − 2τ³ (the report's); quintic: s = 10τ³ − 15τ⁴ + 6τ⁵, zero acceleration at
     both ends. Outside [0, T] the scaling holds its end value with zero rates.
     """
-    if T <= 0.0:
+    if kind not in SCALINGS:
+        raise PlanError("time scaling", f"unknown kind {kind!r}; allowed: {', '.join(SCALINGS)}")
+    if not T > 0.0:
         raise PlanError("time scaling", f"duration must be positive, got {T}")
     if t <= 0.0:
         return 0.0, 0.0, 0.0
@@ -38,18 +40,19 @@ def time_scaling(kind: str, t: float, T: float) -> tuple[float, float, float]:
             (6 * tau - 6 * tau**2) / T,
             (6 - 12 * tau) / T**2,
         )
-    if kind == "quintic":
-        return (
-            10 * tau**3 - 15 * tau**4 + 6 * tau**5,
-            (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T,
-            (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2,
-        )
-    raise PlanError("time scaling", f"unknown kind {kind!r}; allowed: {', '.join(SCALINGS)}")
+    return (
+        10 * tau**3 - 15 * tau**4 + 6 * tau**5,
+        (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T,
+        (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2,
+    )
 
 
 def peak_rate(kind: str) -> float:
     """max ṡ · T of a scaling (1.5 cubic, 1.875 quintic): peak speed = distance · this / T."""
-    return {"cubic": 1.5, "quintic": 1.875}[kind]
+    rates = {"cubic": 1.5, "quintic": 1.875}
+    if kind not in rates:
+        raise PlanError("time scaling", f"unknown kind {kind!r}; allowed: {', '.join(SCALINGS)}")
+    return rates[kind]
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +95,10 @@ class Segment:
             raise PlanError(self.name, "a segment needs ≥ 2 poses and one q per pose")
         if not self.duration > 0.0:
             raise PlanError(self.name, f"duration must be positive, got {self.duration}")
+        if self.scaling not in SCALINGS:
+            raise PlanError(
+                self.name, f"unknown time scaling {self.scaling!r}; allowed: {', '.join(SCALINGS)}"
+            )
         screws = tuple(log6(inv_T(a) @ b) for a, b in zip(self.poses[:-1], self.poses[1:], strict=True))
         object.__setattr__(self, "_screws", screws)
 
@@ -138,6 +145,10 @@ class Hold:
     pose: Array
     q: Array
     duration: float
+
+    def __post_init__(self) -> None:
+        if not self.duration >= 0.0:
+            raise PlanError(self.name, f"hold duration must be ≥ 0, got {self.duration}")
 
     def sample(self, t: float) -> Reference:
         return Reference(self.pose, np.zeros(6), self.q, np.zeros_like(self.q), self.name)
