@@ -286,7 +286,7 @@ class Supervisor:
                 J,
                 ref,
                 self.gains,
-                feedforward=self._reference(t + 0.5 * dt, peek=True)[0].V_d,
+                feedforward=self._reference(t + 0.5 * dt)[0].V_d,
                 jacobian=self._jacobian,
                 dt=dt,
             )
@@ -330,7 +330,7 @@ class Supervisor:
     def _jacobian(self, q: Array) -> Array:
         return space_jacobian(self.model, q)
 
-    def _reference(self, t: float, *, peek: bool = False) -> tuple[Reference, bool]:
+    def _reference(self, t: float) -> tuple[Reference, bool]:
         s = self.fsm.state
         local = t - self._phase_t0
         if s in MOTION_STATES:
