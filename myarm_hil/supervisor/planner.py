@@ -206,7 +206,10 @@ def choose_poses(
                     thorough=thorough,
                 )
                 if not p.ok:
-                    where = f"tool at {_fmt_pose(poses.tool[p.failed])}: {p.reason}"
+                    where = (
+                        f"tool at {_fmt_pose(poses.tool[p.failed])} (insertion depth "
+                        f"{depth0 * 1000:.1f} mm): {p.reason}"
+                    )
                     failure = max(failure, (4 + _PLACE_SIDE.index(p.failed), p.failed, where))
                     continue
                 score = min(g.margin, p.margin)
