@@ -11,7 +11,8 @@
      │    ├── BackendNotFound        no backend for that URL scheme (also NotImplementedError)
      │    ├── ConnectionFailed       could not connect / the link went away
      │    ├── NotConnected           used before connect() or after close()
-     │    └── LinkTimeout            no answer in time (also TimeoutError)
+     │    ├── LinkTimeout            no answer in time (also TimeoutError)
+     │    └── ProtocolError          a frame or value the wire protocol cannot carry, or a bad reply
      ├── SafetyViolation             the safety layer held the arm; carries the last tick records
      ├── GraspError                  the grasp point was not at the cube when the gripper closed
      └── InvalidTransition           an FSM event that the current state does not accept
@@ -79,6 +80,10 @@ class NotConnected(BackendError):
 
 class LinkTimeout(BackendError, TimeoutError):
     """The backend did not answer in time."""
+
+
+class ProtocolError(BackendError):
+    """A frame or value the wire protocol cannot carry, or a reply that does not decode."""
 
 
 class SafetyViolation(ArmError):

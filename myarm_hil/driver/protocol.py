@@ -1,0 +1,393 @@
+"""The myArm 300 Pi base-controller protocol as a pure codec: no I/O, no clocks.
+
+Frames are ``FE FE LEN CMD payload… FA`` with LEN = len(payload) + 2 and no checksum. Angles go
+on the wire as big-endian int16 hundredths of a degree, truncated toward zero exactly as
+pymycobot's ``int(deg * 100)`` does (so our bytes equal the vendor library's); joint limits in
+tenths of a degree; speeds, flags and gripper values as one raw byte.
+
+Encoders come in two layers: ``*_deg`` functions take the vendor library's units and are
+byte-identical to it; the SI functions (radians) convert and call them. :class:`FrameParser`
+finds frames in any byte stream and :func:`decode_reply` turns a reply frame into SI values.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from myarm_hil.errors import ProtocolError
+
+HEADER = 0xFE
+FOOTER = 0xFA
+MAX_LEN = 30  # the longest LEN pymycobot accepts (payload ≤ 28 bytes)
+N_JOINTS = 7
+
+
+class Command(enum.IntEnum):
+    """Command codes of the myArm 300 Pi (pymycobot 4.0.7's ProtocolCode, MyArm subset)."""
+
+    GET_ROBOT_VERSION = 0x01
+    GET_SYSTEM_VERSION = 0x02
+    GET_ROBOT_ID = 0x03
+    GET_ERROR_INFORMATION = 0x07
+    CLEAR_ERROR_INFORMATION = 0x08
+    GET_ATOM_VERSION = 0x09
+    POWER_ON = 0x10
+    POWER_OFF = 0x11
+    IS_POWER_ON = 0x12
+    RELEASE_ALL_SERVOS = 0x13
+    IS_CONTROLLER_CONNECTED = 0x14
+    READ_NEXT_ERROR = 0x15
+    SET_FRESH_MODE = 0x16
+    GET_FRESH_MODE = 0x17
+    GET_ANGLES = 0x20
+    SEND_ANGLE = 0x21
+    SEND_ANGLES = 0x22
+    GET_COORDS = 0x23
+    SEND_COORD = 0x24
+    SEND_COORDS = 0x25
+    PAUSE = 0x26
+    IS_PAUSED = 0x27
+    RESUME = 0x28
+    STOP = 0x29
+    IS_IN_POSITION = 0x2A
+    IS_MOVING = 0x2B
+    JOG_ANGLE = 0x30
+    JOG_ABSOLUTE = 0x31
+    JOG_COORD = 0x32
+    JOG_INCREMENT = 0x33
+    GET_ENCODER = 0x3B
+    GET_ENCODERS = 0x3D
+    GET_JOINT_MIN_ANGLE = 0x4A
+    GET_JOINT_MAX_ANGLE = 0x4B
+    SET_JOINT_MIN = 0x4C
+    SET_JOINT_MAX = 0x4D
+    IS_SERVO_ENABLE = 0x50
+    IS_ALL_SERVO_ENABLE = 0x51
+    RELEASE_SERVO = 0x56
+    FOCUS_SERVO = 0x57
+    GET_GRIPPER_VALUE = 0x65
+    SET_GRIPPER_STATE = 0x66
+    SET_GRIPPER_VALUE = 0x67
+    SET_COLOR = 0x70
+    GET_BASIC_VERSION = 0xC1
+    GET_ANGLES_COORDS = 0xD5
+    GET_SERVO_SPEEDS = 0xE1
+    GET_SERVO_VOLTAGES = 0xE3
+    GET_SERVO_STATUS = 0xE4
+    GET_SERVO_TEMPS = 0xE5
+
+
+# Commands whose sender expects a reply (the rest are fire-and-forget; motion ACKs are optional).
+QUERIES = frozenset(
+    {
+        Command.GET_ROBOT_VERSION,
+        Command.GET_SYSTEM_VERSION,
+        Command.GET_ROBOT_ID,
+        Command.GET_ERROR_INFORMATION,
+        Command.CLEAR_ERROR_INFORMATION,
+        Command.GET_ATOM_VERSION,
+        Command.IS_POWER_ON,
+        Command.IS_CONTROLLER_CONNECTED,
+        Command.READ_NEXT_ERROR,
+        Command.GET_FRESH_MODE,
+        Command.GET_ANGLES,
+        Command.GET_COORDS,
+        Command.IS_PAUSED,
+        Command.IS_IN_POSITION,
+        Command.IS_MOVING,
+        Command.GET_ENCODER,
+        Command.GET_ENCODERS,
+        Command.GET_JOINT_MIN_ANGLE,
+        Command.GET_JOINT_MAX_ANGLE,
+        Command.IS_SERVO_ENABLE,
+        Command.IS_ALL_SERVO_ENABLE,
+        Command.GET_GRIPPER_VALUE,
+        Command.GET_BASIC_VERSION,
+        Command.GET_ANGLES_COORDS,
+        Command.GET_SERVO_SPEEDS,
+        Command.GET_SERVO_VOLTAGES,
+        Command.GET_SERVO_STATUS,
+        Command.GET_SERVO_TEMPS,
+    }
+)
+# Motion commands pymycobot 4.0.7 waits on; the firmware may or may not acknowledge them.
+OPTIONAL_ACK = frozenset(
+    {
+        Command.SEND_ANGLE,
+        Command.SEND_ANGLES,
+        Command.SEND_COORD,
+        Command.SEND_COORDS,
+        Command.SET_GRIPPER_VALUE,
+    }
+)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame: a command code and its payload bytes."""
+
+    cmd: int
+    payload: bytes = b""
+
+    def encode(self) -> bytes:
+        return frame(self.cmd, self.payload)
+
+
+# ----------------------------------------------------------------------------------- encoding
+
+
+def frame(cmd: int, payload: bytes = b"") -> bytes:
+    """``FE FE LEN CMD payload FA`` with LEN = len(payload) + 2."""
+    if not 0 <= cmd <= 0xFF:
+        raise ProtocolError(f"command code {cmd} is not a byte")
+    if len(payload) + 2 > MAX_LEN:
+        raise ProtocolError(f"payload of {len(payload)} bytes is longer than the protocol carries (28)")
+    return bytes((HEADER, HEADER, len(payload) + 2, cmd)) + payload + bytes((FOOTER,))
+
+
+def _u8(value: int, what: str, lo: int = 0, hi: int = 255) -> bytes:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ProtocolError(f"{what} must be a whole number in [{lo}, {hi}], got {value!r}")
+    return bytes((value,))
+
+
+def _i16(value: int, what: str) -> bytes:
+    if not -32768 <= value <= 32767:
+        raise ProtocolError(f"{what} = {value} does not fit the wire's int16")
+    return struct.pack(">h", value)
+
+
+def _centideg(deg: float, what: str) -> bytes:
+    if not math.isfinite(deg):
+        raise ProtocolError(f"{what} is not finite: {deg}")
+    return _i16(int(deg * 100), what)  # int() truncates toward zero, as pymycobot does
+
+
+def _speed(speed: int) -> bytes:
+    return _u8(speed, "speed [%]", 1, 100)
+
+
+def _joint_id(joint: int) -> bytes:
+    return _u8(joint, "joint id", 1, N_JOINTS)
+
+
+def encode_query(cmd: Command) -> bytes:
+    """A request without payload (every query but the per-joint ones)."""
+    return frame(cmd)
+
+
+def encode_send_angles_deg(angles_deg: Sequence[float], speed: int) -> bytes:
+    """SEND_ANGLES: 7 × int16 (deg × 100, truncated) + speed byte."""
+    if len(angles_deg) != N_JOINTS:
+        raise ProtocolError(f"send_angles needs {N_JOINTS} angles, got {len(angles_deg)}")
+    body = b"".join(_centideg(a, f"angle J{i + 1}") for i, a in enumerate(angles_deg))
+    return frame(Command.SEND_ANGLES, body + _speed(speed))
+
+
+def encode_send_angles(q: Sequence[float], speed: int) -> bytes:
+    """SEND_ANGLES from joint positions [rad]."""
+    return encode_send_angles_deg([math.degrees(x) for x in q], speed)
+
+
+def encode_send_angle_deg(joint: int, angle_deg: float, speed: int) -> bytes:
+    """SEND_ANGLE: joint id, int16 deg × 100, speed."""
+    return frame(
+        Command.SEND_ANGLE, _joint_id(joint) + _centideg(angle_deg, f"angle J{joint}") + _speed(speed)
+    )
+
+
+def encode_send_angle(joint: int, q: float, speed: int) -> bytes:
+    """SEND_ANGLE from a joint position [rad]."""
+    return encode_send_angle_deg(joint, math.degrees(q), speed)
+
+
+def encode_is_in_position_deg(angles_deg: Sequence[float]) -> bytes:
+    """IS_IN_POSITION for joint angles: the flag (0 = angles) comes FIRST, as in MyArm 4.0.7."""
+    if len(angles_deg) != N_JOINTS:
+        raise ProtocolError(f"is_in_position needs {N_JOINTS} angles, got {len(angles_deg)}")
+    body = b"".join(_centideg(a, f"angle J{i + 1}") for i, a in enumerate(angles_deg))
+    return frame(Command.IS_IN_POSITION, b"\x00" + body)
+
+
+def encode_set_fresh_mode(mode: int) -> bytes:
+    """SET_FRESH_MODE: 1 = newest target wins, 0 = queue."""
+    return frame(Command.SET_FRESH_MODE, _u8(mode, "fresh mode", 0, 1))
+
+
+def encode_joint_query(cmd: Command, joint: int) -> bytes:
+    """Per-joint queries: GET_JOINT_MIN/MAX_ANGLE, IS_SERVO_ENABLE, GET_ENCODER."""
+    return frame(cmd, _joint_id(joint))
+
+
+def encode_set_joint_limit_deg(cmd: Command, joint: int, angle_deg: float) -> bytes:
+    """SET_JOINT_MIN / SET_JOINT_MAX: joint id, int16 deg × 10 (0.1° units)."""
+    if cmd not in (Command.SET_JOINT_MIN, Command.SET_JOINT_MAX):
+        raise ProtocolError(f"{cmd!r} is not a joint-limit command")
+    if not math.isfinite(angle_deg):
+        raise ProtocolError(f"joint limit is not finite: {angle_deg}")
+    return frame(cmd, _joint_id(joint) + _i16(int(angle_deg * 10), f"limit J{joint}"))
+
+
+def encode_release_servo(joint: int) -> bytes:
+    return frame(Command.RELEASE_SERVO, _joint_id(joint))
+
+
+def encode_focus_servo(joint: int) -> bytes:
+    """FOCUS_SERVO; joint 0 = every servo (pymycobot's focus_all_servos)."""
+    return frame(Command.FOCUS_SERVO, _u8(joint, "joint id", 0, N_JOINTS))
+
+
+def encode_release_all_servos(no_damping: bool | None = None) -> bytes:
+    return frame(Command.RELEASE_ALL_SERVOS, b"" if no_damping is None else bytes((int(no_damping),)))
+
+
+def encode_gripper_state(flag: int, speed: int) -> bytes:
+    """SET_GRIPPER_STATE: 0 open, 1 close, 254 release."""
+    if flag not in (0, 1, 254):
+        raise ProtocolError(f"gripper flag must be 0 (open), 1 (close) or 254 (release), got {flag!r}")
+    return frame(Command.SET_GRIPPER_STATE, bytes((flag,)) + _speed(speed))
+
+
+def encode_gripper_value(value: int, speed: int) -> bytes:
+    """SET_GRIPPER_VALUE: opening 0–100, speed."""
+    return frame(Command.SET_GRIPPER_VALUE, _u8(value, "gripper value", 0, 100) + _speed(speed))
+
+
+def encode_color(r: int, g: int, b: int) -> bytes:
+    return frame(Command.SET_COLOR, _u8(r, "red") + _u8(g, "green") + _u8(b, "blue"))
+
+
+# ----------------------------------------------------------------------------------- parsing
+
+
+class FrameParser:
+    """Streaming frame finder: ``feed(bytes)`` returns the complete frames seen so far.
+
+    Survives garbage before a frame, FE and FA inside a payload, a tripled header (FE FE FE),
+    truncated frames and LEN out of range: a candidate whose footer is not FA is dropped and the
+    search restarts one byte after its first header byte, so a real frame that began inside the
+    rejected bytes is still found. Counts what it dropped (``dropped_bytes``, ``bad_frames``).
+    """
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.dropped_bytes = 0
+        self.bad_frames = 0
+
+    def reset(self) -> None:
+        """Forget any partial frame (the link does this before each new request)."""
+        self.dropped_bytes += len(self._buf)
+        self._buf.clear()
+
+    @property
+    def pending(self) -> int:
+        """Bytes held back waiting for the rest of a frame."""
+        return len(self._buf)
+
+    def feed(self, data: bytes) -> list[Frame]:
+        self._buf.extend(data)
+        out: list[Frame] = []
+        buf = self._buf
+        i = 0
+        while True:
+            j = buf.find(HEADER, i)
+            if j < 0:
+                self.dropped_bytes += len(buf) - i
+                i = len(buf)
+                break
+            self.dropped_bytes += j - i
+            i = j
+            if len(buf) - i < 3:
+                break  # need more bytes
+            if buf[i + 1] != HEADER:
+                self.dropped_bytes += 1
+                i += 1
+                continue
+            length = buf[i + 2]
+            if length == HEADER:
+                # FE FE FE …: the frame may start at the second FE.
+                self.dropped_bytes += 1
+                i += 1
+                continue
+            if not 2 <= length <= MAX_LEN:
+                self.bad_frames += 1
+                self.dropped_bytes += 1
+                i += 1
+                continue
+            end = i + 3 + length  # index just past the footer
+            if len(buf) < end:
+                break
+            if buf[end - 1] != FOOTER:
+                self.bad_frames += 1
+                self.dropped_bytes += 1
+                i += 1
+                continue
+            out.append(Frame(buf[i + 3], bytes(buf[i + 4 : end - 1])))
+            i = end
+        del buf[:i]
+        return out
+
+
+# ----------------------------------------------------------------------------------- decoding
+
+
+def _int16s(payload: bytes, n: int, what: str) -> tuple[int, ...]:
+    if len(payload) != 2 * n:
+        raise ProtocolError(f"{what}: expected {2 * n} payload bytes, got {len(payload)}")
+    return struct.unpack(f">{n}h", payload)
+
+
+def decode_angles_deg(payload: bytes) -> list[float]:
+    """GET_ANGLES reply: 7 × int16 / 100 [deg], rounded to 3 decimals as pymycobot does."""
+    return [round(v / 100.0, 3) for v in _int16s(payload, N_JOINTS, "GET_ANGLES reply")]
+
+
+def decode_angles(payload: bytes) -> list[float]:
+    """GET_ANGLES reply in radians (from the exact hundredths, not the rounded degrees)."""
+    return [math.radians(v / 100.0) for v in _int16s(payload, N_JOINTS, "GET_ANGLES reply")]
+
+
+def decode_u8(payload: bytes, what: str) -> int:
+    """A one-byte reply (flags, modes, versions ×10)."""
+    if len(payload) != 1:
+        raise ProtocolError(f"{what}: expected 1 payload byte, got {len(payload)}")
+    return payload[0]
+
+
+def decode_joint_limit_deg(payload: bytes, joint: int) -> float:
+    """GET_JOINT_MIN/MAX_ANGLE reply ``[id, int16 deg × 10]`` [deg]."""
+    if len(payload) != 3:
+        raise ProtocolError(f"joint limit reply: expected 3 payload bytes, got {len(payload)}")
+    if payload[0] != joint:
+        raise ProtocolError(f"joint limit reply is for J{payload[0]}, asked for J{joint}")
+    return float(struct.unpack(">h", payload[1:])[0]) / 10.0
+
+
+def decode_joint_flag(payload: bytes, joint: int) -> int:
+    """IS_SERVO_ENABLE reply ``[id, state]``."""
+    if len(payload) != 2 or payload[0] != joint:
+        raise ProtocolError(f"servo reply for J{joint} malformed: {payload.hex(' ')}")
+    return payload[1]
+
+
+def decode_bytes7(payload: bytes, what: str) -> tuple[int, ...]:
+    """Seven raw bytes, one per servo (voltages ×10, status bits, temperatures)."""
+    if len(payload) != N_JOINTS:
+        raise ProtocolError(f"{what}: expected {N_JOINTS} payload bytes, got {len(payload)}")
+    return tuple(payload)
+
+
+def decode_int16s(payload: bytes, n: int, what: str) -> tuple[int, ...]:
+    """n big-endian int16 values (encoders, servo speeds, angles+coords)."""
+    return _int16s(payload, n, what)
+
+
+def encode_angles_reply_deg(angles_deg: Sequence[float]) -> bytes:
+    """The firmware's GET_ANGLES reply (for the emulator): 7 × int16 deg × 100."""
+    if len(angles_deg) != N_JOINTS:
+        raise ProtocolError(f"angles reply needs {N_JOINTS} angles")
+    return frame(Command.GET_ANGLES, b"".join(_centideg(a, "angle") for a in angles_deg))
