@@ -113,6 +113,9 @@ class WallClock:
 
 BACKENDS: dict[str, tuple[str, str]] = {
     "sim": ("myarm_hil.sim_backend.kinematic", "KinematicSim"),
+    "serial": ("myarm_hil.driver.backend", "MyArmBackend"),
+    "emulator": ("myarm_hil.sim_backend.emulated", "EmulatedArmBackend"),
+    "pymycobot": ("myarm_hil.driver.vendor", "PymycobotBackend"),
 }
 
 

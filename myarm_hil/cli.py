@@ -11,7 +11,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -70,11 +70,26 @@ def _parser() -> argparse.ArgumentParser:
         metavar="Q",
         help="start configuration: home, zero or degrees d1,...,d7",
     )
+
+    check = sub.add_parser("check", help="bring-up report of an arm behind our driver")
+    check.add_argument("--backend", required=True, metavar="URL", help="serial:///dev/ttyAMA0 or emulator://")
+    check.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
+    check.add_argument("--move", action="store_true", help="also wiggle the wrist joint ±2° at low speed")
+    check.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
+    sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["emulate"]:
+        from myarm_hil.sim_backend.emulator import main as emulate_main
+
+        return int(emulate_main(argv[1:]))
     args = _parser().parse_args(argv)
+    if args.command == "check":
+        return _guarded(args, lambda: _check(args))
     try:
         model = load_robot(args.robot)
         scene = load_scene(args.scene)
@@ -95,6 +110,50 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("myarm-hil: interrupted", file=sys.stderr)
         return 130
+
+
+def _guarded(args: argparse.Namespace, body: Callable[[], int]) -> int:
+    try:
+        return body()
+    except ArmError as exc:
+        print(f"myarm-hil: error: {exc}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"result": "error", "error": str(exc)}))
+        return 2
+
+
+def _check(args: argparse.Namespace) -> int:
+    from myarm_hil.driver.backend import MyArmBackend
+    from myarm_hil.driver.bringup import bring_up_report
+
+    model = load_robot(args.robot)
+    backend = open_backend(args.backend, model=model, clock=WallClock())
+    if not isinstance(backend, MyArmBackend):
+        raise ArmError(
+            f"check talks to an arm through our driver (serial:// or emulator://), not {args.backend}"
+        )
+    with backend:
+        report = bring_up_report(backend, move=args.move)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"backend       {report['backend']}")
+    print(
+        f"firmware      {report['system_version']}, powered {report['powered']}, "
+        f"fresh mode {report['fresh_mode']}"
+    )
+    rt = report["round_trip_ms"]
+    print(
+        f"read rate     {report['read_rate_hz']:.1f} Hz "
+        f"(round trip median {rt['median']:.1f} ms, max {rt['max']:.1f} ms)"
+    )
+    print("joint limits  firmware / config / used (deg)")
+    for row in report["joint_limits_deg"]:
+        print(f"  J{row['joint']}  {row['firmware']}  {row['config']}  {row['used']}")
+    print(f"servos        {report['servos']}")
+    if "wiggle" in report:
+        print(f"wiggle        {report['wiggle']}")
+    return 0
 
 
 def _start_q(spec: str, model: ArmModel) -> np.ndarray:

@@ -241,13 +241,19 @@ def encode_focus_servo(joint: int) -> bytes:
     return frame(Command.FOCUS_SERVO, _u8(joint, "joint id", 0, N_JOINTS))
 
 
-def encode_release_all_servos(no_damping: bool | None = None) -> bytes:
-    return frame(Command.RELEASE_ALL_SERVOS, b"" if no_damping is None else bytes((int(no_damping),)))
+def encode_release_all_servos(no_damping: int | None = None) -> bytes:
+    """RELEASE_ALL_SERVOS; with 1 the servos go limp without damping."""
+    return frame(
+        Command.RELEASE_ALL_SERVOS,
+        b""
+        if no_damping is None
+        else _u8(int(no_damping) if isinstance(no_damping, bool) else no_damping, "release mode", 0, 1),
+    )
 
 
 def encode_gripper_state(flag: int, speed: int) -> bytes:
     """SET_GRIPPER_STATE: 0 open, 1 close, 254 release."""
-    if flag not in (0, 1, 254):
+    if isinstance(flag, bool) or not isinstance(flag, int) or flag not in (0, 1, 254):
         raise ProtocolError(f"gripper flag must be 0 (open), 1 (close) or 254 (release), got {flag!r}")
     return frame(Command.SET_GRIPPER_STATE, bytes((flag,)) + _speed(speed))
 

@@ -1,0 +1,220 @@
+"""MyArmBackend: the Backend protocol over the myArm 300 Pi's serial protocol (``serial://``).
+
+Start-up probe: versions, power (switched on if off), fresh mode 1 set and read back, the
+firmware's joint limits intersected with the configured ones (the narrower wins). Each
+``write`` becomes one streamed position target — where the commanded velocity leads in one
+period, clipped to the limits — at a speed percentage derived from that velocity; nothing
+outside the limits ever reaches the wire. A position target cannot run away: if the
+supervisor stops talking, the arm stops at most one period's motion further on, which is this
+backend's watchdog. ``read`` queries the angles every time (a missing reply is a
+``LinkTimeout``, never the last value) and estimates velocity from successive readings.
+
+URL: ``serial:///dev/ttyAMA0?baud=115200&timeout=0.1&full_speed_deg_s=180&lead=0.05`` (any pyserial URL
+after ``serial://``, e.g. ``serial://socket://127.0.0.1:5000``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+
+from myarm_hil.backend import Clock, JointCommand, JointState, WallClock
+from myarm_hil.driver.link import BAUD, SerialLink
+from myarm_hil.driver.myarm import MyArm
+from myarm_hil.errors import BackendError, ConfigError, NotConnected
+from myarm_hil.kinematics.arm import ArmModel
+from myarm_hil.kinematics.lie import Array
+
+log = logging.getLogger(__name__)
+
+# Full-scale joint speed at 100 % [rad/s]: unpublished for the myArm 300 (the M&C FAQ says
+# 180°/s); a configuration value until measured on hardware (`myarm-hil check --move`).
+DEFAULT_FULL_SPEED = math.radians(180.0)
+# Speed percentage headroom over the fastest requested joint speed.
+_SPEED_HEADROOM = 1.0
+# How much further than the supervisor's one-period target to aim [s]: a servo that plans
+# a rest-to-rest move to each target slows down before it, so a target only one period ahead
+# makes it stop and start every tick (measured on the emulator: 10° of lag on a 0.8 rad/s
+# joint with no extra lead, 1.3° with one more period). Bounded: if the stream stops, the
+# arm stops at most this much motion further on.
+DEFAULT_LEAD = 0.05
+
+
+def speed_percent(dq: Array, full_speed: float) -> int:
+    """The speed byte (1–100 %) that lets the fastest joint move at |dq| [rad/s]."""
+    peak = float(np.max(np.abs(dq))) if dq.size else 0.0
+    return int(min(100, max(1, math.ceil(100.0 * _SPEED_HEADROOM * peak / full_speed))))
+
+
+def _split_serial_url(url: str) -> tuple[str, dict[str, str]]:
+    if not url.startswith("serial://"):
+        raise ConfigError("--backend", "url", url, "must start with serial://")
+    rest = url[len("serial://") :]
+    target, _, query = rest.partition("?")
+    if not target:
+        raise ConfigError("--backend", "url", url, "needs a device, e.g. serial:///dev/ttyAMA0")
+    options = dict(kv.partition("=")[::2] for kv in query.split("&") if kv)
+    return target, options
+
+
+class MyArmBackend:
+    """The real arm (or anything speaking its protocol) behind the Backend seam."""
+
+    def __init__(
+        self,
+        link: SerialLink,
+        model: ArmModel,
+        *,
+        clock: Clock | None = None,
+        full_speed: float = DEFAULT_FULL_SPEED,
+        lead: float = DEFAULT_LEAD,
+        url: str = "",
+    ) -> None:
+        self.url = url or f"serial://{link.url}"
+        self.lead = lead
+        self.link = link
+        self.arm = MyArm(link)
+        self.model = model
+        self.n_joints = model.n
+        self.clock: Clock = clock if clock is not None else WallClock()
+        self.full_speed = full_speed
+        self.q_min = model.q_min.copy()
+        self.q_max = model.q_max.copy()
+        self.firmware: dict[str, object] = {}
+        self._last: tuple[float, Array] | None = None
+        # The gripper is not read back (pymycobot 4.0.7 dropped the query for MyArm): its
+        # opening is estimated from the last command and the stroke time.
+        self.gripper_time = 0.5
+        self._gripper_from = 1.0
+        self._gripper_to = 1.0
+        self._gripper_t = -math.inf
+        self._connected = False
+
+    @classmethod
+    def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> MyArmBackend:
+        target, options = _split_serial_url(url)
+        allowed = {"baud", "timeout", "full_speed_deg_s", "retries", "lead"}
+        for key in options:
+            if key not in allowed:
+                raise ConfigError(
+                    "--backend", key, options[key], f"unknown serial:// option; allowed: {sorted(allowed)}"
+                )
+
+        def number(key: str, default: float, lo: float, hi: float) -> float:
+            try:
+                x = float(options.get(key, default))
+            except ValueError:
+                raise ConfigError("--backend", key, options[key], "must be a number") from None
+            if not (math.isfinite(x) and lo <= x <= hi):
+                raise ConfigError("--backend", key, x, f"must be in [{lo}, {hi}]")
+            return x
+
+        link = SerialLink(
+            target,
+            baudrate=int(number("baud", BAUD, 1200, 4_000_000)),
+            timeout=number("timeout", 0.1, 0.005, 5.0),
+            retries=int(number("retries", 2, 0, 10)),
+        )
+        full = math.radians(number("full_speed_deg_s", math.degrees(DEFAULT_FULL_SPEED), 1.0, 2000.0))
+        lead = number("lead", DEFAULT_LEAD, 0.0, 1.0)
+        return cls(link, model, clock=clock, full_speed=full, lead=lead, url=url)
+
+    # -- lifecycle
+    def connect(self) -> None:
+        self.link.open()
+        try:
+            self._probe()
+        except BaseException:
+            self.link.close()
+            raise
+        self._connected = True
+
+    def _probe(self) -> None:
+        arm = self.arm
+        self.firmware["system_version"] = arm.system_version()
+        if not arm.is_powered():
+            log.info("%s: controller reports power off; powering on", self.url)
+            arm.power_on()
+            if not arm.is_powered():
+                raise BackendError(f"{self.url}: the controller stays powered off after power_on")
+        arm.set_fresh_mode(1)
+        mode = arm.fresh_mode()
+        if mode != 1:
+            raise BackendError(
+                f"{self.url}: fresh mode reads back {mode} after setting 1 (streaming needs 1)"
+            )
+        fw_min, fw_max = arm.joint_limits(self.n_joints)
+        self.firmware["q_min"], self.firmware["q_max"] = fw_min, fw_max
+        self.q_min = np.maximum(self.model.q_min, fw_min)
+        self.q_max = np.minimum(self.model.q_max, fw_max)
+        if np.any(self.q_min >= self.q_max):
+            raise BackendError(f"{self.url}: firmware and configured joint limits do not overlap")
+        narrower = np.nonzero((fw_min > self.model.q_min) | (fw_max < self.model.q_max))[0]
+        if narrower.size:
+            log.warning("%s: firmware limits narrower on joints %s", self.url, [int(i) + 1 for i in narrower])
+
+    def close(self) -> None:
+        if self._connected and self.link.is_open:
+            try:
+                self.arm.stop()
+            except BackendError as exc:
+                log.warning("%s: stop on close failed: %s", self.url, exc)
+        self._connected = False
+        self._last = None
+        self.link.close()
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _need(self) -> None:
+        if not self._connected:
+            raise NotConnected(f"{self.url}: not connected (call connect() first)")
+
+    # -- the Backend protocol
+    def read(self) -> JointState:
+        self._need()
+        q = self.arm.angles()
+        t = self.clock.now()
+        dq = np.zeros(self.n_joints)
+        if self._last is not None and t > self._last[0]:
+            dq = (q - self._last[1]) / (t - self._last[0])
+        self._last = (t, q)
+        return JointState(q, dq, self._gripper_estimate(t), t)
+
+    def _gripper_estimate(self, t: float) -> float:
+        a = min(1.0, max(0.0, (t - self._gripper_t) / self.gripper_time))
+        return self._gripper_from + (self._gripper_to - self._gripper_from) * a
+
+    def write(self, command: JointCommand) -> None:
+        self._need()
+        q = np.asarray(command.q, dtype=np.float64)
+        dq = np.asarray(command.dq, dtype=np.float64)
+        if q.shape != (self.n_joints,) or not np.all(np.isfinite(q)) or not np.all(np.isfinite(dq)):
+            raise BackendError(f"{self.url}: command must be {self.n_joints} finite targets")
+        # The last line of defence: the wire never carries a target outside the limits.
+        target = np.clip(q + dq * self.lead, self.q_min, self.q_max)
+        self.arm.send_angles(target, speed_percent(dq, self.full_speed))
+
+    def hold(self) -> None:
+        self._need()
+        self.arm.stop()
+
+    def set_gripper(self, opening: float) -> None:
+        self._need()
+        if not (math.isfinite(opening) and 0.0 <= opening <= 1.0):
+            raise BackendError(f"{self.url}: gripper opening must be in [0, 1], got {opening}")
+        self.arm.set_gripper_value(round(opening * 100))
+        t = self.clock.now()
+        self._gripper_from = self._gripper_estimate(t)
+        self._gripper_to = opening
+        self._gripper_t = t

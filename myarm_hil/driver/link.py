@@ -1,0 +1,210 @@
+"""The serial transport: one owner of the port, requests matched to replies, typed errors.
+
+Built on ``serial.serial_for_url``, so a device path, ``socket://host:port``, ``loop://`` and
+``spy://`` all work. What pymycobot 4.0.7 gets wrong and this does not:
+- stale input is discarded before every request, and after a timeout the line is drained
+  until it is quiet, so a reply that arrives late cannot be taken for the next one (the
+  vendor library then returns every later reply one request late);
+- a reply counts only if its command byte is the request's; anything else is dropped and
+  counted;
+- timeouts raise :class:`~myarm_hil.errors.LinkTimeout` (a ``TimeoutError``), queries are
+  retried a bounded number of times, and motion frames are written without waiting.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any, Self
+
+import serial
+
+from myarm_hil.driver.protocol import Frame, FrameParser
+from myarm_hil.errors import ConnectionFailed, LinkTimeout, NotConnected
+
+log = logging.getLogger(__name__)
+
+BAUD = 115200  # the myArm 300 Pi's base controller (not the 1 000 000 of other Elephant arms)
+
+
+@dataclass
+class LinkStats:
+    """Counters for the bring-up report and the tests."""
+
+    requests: int = 0
+    sends: int = 0
+    timeouts: int = 0
+    retries: int = 0
+    foreign_frames: int = 0  # frames that matched no pending request (late replies, ACKs)
+    stale_bytes: int = 0  # bytes found waiting before a request and discarded
+    round_trip_s: list[float] = field(default_factory=list)
+
+
+class SerialLink:
+    """A framed request/reply link to the arm's base controller.
+
+    ``timeout`` [s] is the default wait for a reply (per command via ``timeouts``); ``retries``
+    is how often a query is repeated after a timeout; ``quiet`` [s] is how long the line must
+    stay silent before a retry or after a timeout (late replies are drained).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        baudrate: int = BAUD,
+        timeout: float = 0.1,
+        timeouts: dict[int, float] | None = None,
+        retries: int = 2,
+        quiet: float = 0.03,
+        opener: Callable[..., Any] = serial.serial_for_url,
+    ) -> None:
+        self.url = url
+        self.baudrate = baudrate
+        self.timeout = timeout
+        self.timeouts = dict(timeouts or {})
+        self.retries = retries
+        self.quiet = quiet
+        self._opener = opener
+        self._port: Any = None
+        self._parser = FrameParser()
+        self._lock = threading.Lock()
+        self.stats = LinkStats()
+
+    # -- lifecycle
+    def open(self) -> None:
+        if self._port is not None:
+            return
+        try:
+            port = self._opener(self.url, baudrate=self.baudrate, timeout=0.005, do_not_open=True)
+            if not self.url.startswith(("socket://", "loop://", "spy://", "rfc2217://")):
+                port.exclusive = True  # one owner: a second opener fails instead of interleaving
+            port.rts = False  # as the vendor library: RTS high resets some controller boards
+            port.open()
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise ConnectionFailed(f"cannot open {self.url}: {exc}") from exc
+        self._port = port
+        self._parser = FrameParser()
+
+    def close(self) -> None:
+        port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.close()
+            except (serial.SerialException, OSError) as exc:
+                log.warning("closing %s: %s", self.url, exc)
+
+    def reconnect(self) -> None:
+        """Close and open again (after the link went away)."""
+        self.close()
+        self.open()
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # -- I/O
+    def send(self, data: bytes) -> None:
+        """Write a frame without waiting for anything (motion; a later request drains any ACK)."""
+        with self._lock:
+            self._write(data)
+            self.stats.sends += 1
+
+    def request(
+        self, data: bytes, cmd: int, *, timeout: float | None = None, retries: int | None = None
+    ) -> Frame:
+        """Write a query and return the reply frame whose command byte is ``cmd``."""
+        wait = self.timeouts.get(cmd, self.timeout) if timeout is None else timeout
+        tries = 1 + (self.retries if retries is None else retries)
+        with self._lock:
+            for attempt in range(tries):
+                if attempt:
+                    self.stats.retries += 1
+                self._discard_input()
+                t0 = time.monotonic()
+                self._write(data)
+                self.stats.requests += 1
+                reply = self._await(cmd, t0 + wait, data)
+                if reply is not None:
+                    self.stats.round_trip_s.append(time.monotonic() - t0)
+                    if len(self.stats.round_trip_s) > 1000:
+                        del self.stats.round_trip_s[:500]
+                    return reply
+                self.stats.timeouts += 1
+                self._drain_until_quiet(wait)
+        raise LinkTimeout(
+            f"{self.url}: no reply to command 0x{cmd:02X} within {wait * 1000:.0f} ms ({tries} tries)"
+        )
+
+    # -- internals (called with the lock held)
+    def _need(self) -> Any:
+        if self._port is None:
+            raise NotConnected(f"{self.url}: link not open")
+        return self._port
+
+    def _write(self, data: bytes) -> None:
+        port = self._need()
+        try:
+            port.write(data)
+            port.flush()
+        except (serial.SerialException, OSError) as exc:
+            raise ConnectionFailed(f"{self.url}: write failed: {exc}") from exc
+
+    def _read_some(self) -> bytes:
+        port = self._need()
+        try:
+            n = port.in_waiting
+            data: bytes = port.read(n if n > 0 else 1)
+        except (serial.SerialException, OSError) as exc:
+            raise ConnectionFailed(f"{self.url}: read failed: {exc}") from exc
+        return data
+
+    def _discard_input(self) -> None:
+        port = self._need()
+        try:
+            waiting = port.in_waiting
+            if waiting:
+                self.stats.stale_bytes += waiting
+                port.reset_input_buffer()
+        except (serial.SerialException, OSError) as exc:
+            raise ConnectionFailed(f"{self.url}: {exc}") from exc
+        self.stats.stale_bytes += self._parser.pending
+        self._parser.reset()
+
+    def _await(self, cmd: int, deadline: float, request: bytes) -> Frame | None:
+        echo_seen = False
+        while time.monotonic() < deadline:
+            for f in self._parser.feed(self._read_some()):
+                if not echo_seen and f.encode() == request:
+                    echo_seen = True  # our own request echoed back (a loopback or a relay)
+                    continue
+                if f.cmd == cmd:
+                    return f
+                self.stats.foreign_frames += 1
+        return None
+
+    def _drain_until_quiet(self, limit: float) -> None:
+        # A reply that missed its window may still be on its way: wait for the line to stay
+        # silent for ``quiet`` seconds (at most ``limit``), and throw away what came.
+        end = time.monotonic() + limit
+        last = time.monotonic()
+        while time.monotonic() < end and time.monotonic() - last < self.quiet:
+            data = self._read_some()
+            if data:
+                last = time.monotonic()
+                self.stats.stale_bytes += len(data)
+        self.stats.stale_bytes += self._parser.pending
+        self._parser.reset()
