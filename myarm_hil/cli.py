@@ -244,11 +244,15 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
 
         sup = Supervisor(backend, model, scene, cfg, plan, clock=clock, on_transition=on_transition)
         result = sup.run()
+        # Backends that can say what their link saw (serial://, emulator://) add it.
+        report = backend.report() if hasattr(backend, "report") else None
     summary = {
         **result.summary(),
         "insertion_depth_m": plan.poses.depth,
         "plan_notes": list(plan.notes),
     }
+    if report is not None:
+        summary["backend_report"] = report
     if args.json:
         print(json.dumps(summary))
     else:

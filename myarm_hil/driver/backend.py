@@ -180,6 +180,20 @@ class MyArmBackend:
         if not self._connected:
             raise NotConnected(f"{self.url}: not connected (call connect() first)")
 
+    def report(self) -> dict[str, object]:
+        """What the link saw (for the run summary and the bring-up report)."""
+        st = self.link.stats
+        rtt = sorted(st.round_trip_s)
+        return {
+            "requests": st.requests,
+            "sends": st.sends,
+            "timeouts": st.timeouts,
+            "retries": st.retries,
+            "foreign_frames": st.foreign_frames,
+            "stale_bytes": st.stale_bytes,
+            "round_trip_median_ms": 1000 * rtt[len(rtt) // 2] if rtt else None,
+        }
+
     # -- the Backend protocol
     def read(self) -> JointState:
         self._need()

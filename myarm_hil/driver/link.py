@@ -2,9 +2,10 @@
 
 Built on ``serial.serial_for_url``, so a device path, ``socket://host:port``, ``loop://`` and
 ``spy://`` all work. What pymycobot 4.0.7 gets wrong and this does not:
-- stale input is discarded before every request, and after a timeout the line is drained
-  until it is quiet, so a reply that arrives late cannot be taken for the next one (the
-  vendor library then returns every later reply one request late);
+- stale input is discarded before every request, and after a timeout nothing is sent until
+  the late reply has come (or the controller's 500 ms bound has passed) and the line is
+  quiet, so a late reply cannot be taken for the next one (the vendor library then returns
+  every later reply one request late);
 - a reply counts only if its command byte is the request's; anything else is dropped and
   counted;
 - timeouts raise :class:`~myarm_hil.errors.LinkTimeout` (a ``TimeoutError``), queries are
@@ -48,8 +49,9 @@ class SerialLink:
     """A framed request/reply link to the arm's base controller.
 
     ``timeout`` [s] is the default wait for a reply (per command via ``timeouts``); ``retries``
-    is how often a query is repeated after a timeout; ``quiet`` [s] is how long the line must
-    stay silent before a retry or after a timeout (late replies are drained).
+    is how often a query is repeated after a timeout; after a timeout the link waits up to
+    ``resync`` [s] for the late reply and then until the line has been silent for ``quiet`` [s],
+    throwing away what came, before it sends anything else.
     """
 
     def __init__(
@@ -61,6 +63,7 @@ class SerialLink:
         timeouts: dict[int, float] | None = None,
         retries: int = 2,
         quiet: float = 0.03,
+        resync: float = 0.5,
         opener: Callable[..., Any] = serial.serial_for_url,
     ) -> None:
         self.url = url
@@ -69,6 +72,7 @@ class SerialLink:
         self.timeouts = dict(timeouts or {})
         self.retries = retries
         self.quiet = quiet
+        self.resync = resync
         self._opener = opener
         self._port: Any = None
         self._parser = FrameParser()
@@ -144,7 +148,12 @@ class SerialLink:
                         del self.stats.round_trip_s[:500]
                     return reply
                 self.stats.timeouts += 1
-                self._drain_until_quiet(wait)
+                # The reply may still be coming. Until it does (or ``resync`` passes — the
+                # controller's documented bound is 500 ms), nothing else is sent, so it
+                # cannot be taken for the answer to a later request.
+                if self._await(cmd, time.monotonic() + self.resync, data) is not None:
+                    self.stats.foreign_frames += 1
+                self._drain_until_quiet(self.quiet)
         raise LinkTimeout(
             f"{self.url}: no reply to command 0x{cmd:02X} within {wait * 1000:.0f} ms ({tries} tries)"
         )
@@ -197,9 +206,9 @@ class SerialLink:
         return None
 
     def _drain_until_quiet(self, limit: float) -> None:
-        # A reply that missed its window may still be on its way: wait for the line to stay
-        # silent for ``quiet`` seconds (at most ``limit``), and throw away what came.
-        end = time.monotonic() + limit
+        # Throw away whatever still comes until the line has been silent for ``quiet`` seconds
+        # (at most ``limit`` + ``quiet``).
+        end = time.monotonic() + limit + self.quiet
         last = time.monotonic()
         while time.monotonic() < end and time.monotonic() - last < self.quiet:
             data = self._read_some()
