@@ -75,24 +75,27 @@ def _wiggle(backend: MyArmBackend) -> dict[str, Any]:
     q0 = arm.angles()
     j = backend.n_joints - 1
     out: dict[str, Any] = {"joint": j + 1, "amplitude_deg": 2.0, "speed_percent": WIGGLE_SPEED}
-    peak_speed = 0.0
+    speeds = []
     for offset in (WIGGLE, -WIGGLE, 0.0):
+        start = arm.angles()
         target = q0.copy()
         target[j] = float(np.clip(q0[j] + offset, backend.q_min[j], backend.q_max[j]))
+        t0 = time.monotonic()
         arm.send_angles(target, WIGGLE_SPEED)
-        t_prev, q_prev = time.monotonic(), arm.angles()
-        deadline = t_prev + 5.0
+        deadline = t0 + 5.0
         while time.monotonic() < deadline:
             q = arm.angles()
-            t = time.monotonic()
-            peak_speed = max(peak_speed, abs(q[j] - q_prev[j]) / max(t - t_prev, 1e-6))
-            t_prev, q_prev = t, q
-            if abs(q[j] - target[j]) < math.radians(0.1):
+            if abs(q[j] - target[j]) < math.radians(0.05):
+                # Mean speed over the move (reads are ~20 ms apart on the real controller:
+                # differencing single readings is too noisy to measure a speed).
+                speeds.append(abs(target[j] - start[j]) / (time.monotonic() - t0))
                 break
         else:
             out["error"] = f"J{j + 1} did not reach {math.degrees(target[j]):.2f}° within 5 s"
             break
-    out["peak_speed_deg_s"] = math.degrees(peak_speed)
-    # Speed at 100 % implied by this one (the configured full speed should match it).
-    out["implied_full_speed_deg_s"] = math.degrees(peak_speed) * 100.0 / WIGGLE_SPEED
+    if speeds:
+        mean = math.degrees(max(speeds))
+        out["mean_speed_deg_s"] = mean
+        # The speed at 100 % this implies (the configured full speed should match it).
+        out["implied_full_speed_deg_s"] = mean * 100.0 / WIGGLE_SPEED
     return out

@@ -1,0 +1,325 @@
+"""The serial driver against the firmware emulator on a real pseudo-terminal: the link's
+matching, timeouts and late replies, the typed client, the serial backend's probe and limits,
+the vendor-library backend, and the task end to end over emulator://."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from myarm_hil.backend import Backend, JointCommand, WallClock, open_backend
+from myarm_hil.config import load_robot
+from myarm_hil.driver import protocol as p
+from myarm_hil.driver.backend import MyArmBackend, speed_percent
+from myarm_hil.driver.bringup import bring_up_report
+from myarm_hil.driver.link import SerialLink
+from myarm_hil.driver.myarm import MyArm
+from myarm_hil.driver.protocol import Command
+from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout, NotConnected
+from myarm_hil.sim_backend.emulated import EmulatedArmBackend
+from myarm_hil.sim_backend.emulator import FirmwareEmulator
+
+ROOT = Path(__file__).resolve().parent.parent
+MODEL = load_robot()
+TOL = math.radians(0.02)
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def emulator() -> Iterator[FirmwareEmulator]:
+    em = FirmwareEmulator(MODEL, query_delay=0.005)
+    try:
+        yield em
+    finally:
+        em.close()
+
+
+@pytest.fixture
+def link(emulator: FirmwareEmulator) -> Iterator[SerialLink]:
+    lk = SerialLink(emulator.serve_pty(), timeout=0.1)
+    lk.open()
+    try:
+        yield lk
+    finally:
+        lk.close()
+
+
+def move_to(arm: MyArm, emulator: FirmwareEmulator, q: np.ndarray) -> None:
+    arm.send_angles(q, 100)
+    deadline = time.monotonic() + 5.0
+    # The wire carries hundredths of a degree (truncated): arrive within that.
+    while float(np.max(np.abs(emulator.q - q))) > math.radians(0.011) or emulator.moving:
+        assert time.monotonic() < deadline, "the emulated arm did not reach its target"
+        time.sleep(0.01)
+
+
+# ------------------------------------------------------------------------------------ link
+
+
+def test_request_returns_the_matching_reply(link: SerialLink, emulator: FirmwareEmulator) -> None:
+    reply = link.request(p.encode_query(Command.GET_ANGLES), Command.GET_ANGLES)
+    assert reply.cmd == Command.GET_ANGLES
+    np.testing.assert_allclose(p.decode_angles(reply.payload), emulator.q, atol=TOL)
+    assert link.stats.requests == 1 and link.stats.timeouts == 0
+
+
+def test_a_late_reply_does_not_shift_later_replies(link: SerialLink, emulator: FirmwareEmulator) -> None:
+    arm = MyArm(link)
+    home = MODEL.home_q
+    poses = [home + np.radians([5 * k, -3 * k, 2 * k, 4 * k, -2 * k, 3 * k, -6 * k]) for k in range(1, 6)]
+    move_to(arm, emulator, poses[0])
+    # The next reply arrives 0.3 s late: past the 0.1 s timeout, inside the 0.5 s resync window.
+    emulator.inject("delay", seconds=0.3)
+    np.testing.assert_allclose(arm.angles(), poses[0], atol=TOL)
+    assert link.stats.timeouts == 1 and link.stats.retries == 1
+    for q in poses[1:]:
+        move_to(arm, emulator, q)
+        # Every later reading is the arm's position now, never the previous one.
+        np.testing.assert_allclose(arm.angles(), q, atol=TOL)
+
+
+@pytest.mark.parametrize(
+    ("kind", "params"),
+    [("drop", {}), ("wrong_cmd", {}), ("corrupt", {}), ("garbage", {})],
+)
+def test_transient_faults_are_retried(
+    link: SerialLink, emulator: FirmwareEmulator, kind: str, params: dict[str, object]
+) -> None:
+    emulator.inject(kind, **params)
+    q = MyArm(link).angles()
+    np.testing.assert_allclose(q, emulator.q, atol=TOL)
+    if kind == "garbage":
+        assert link.stats.timeouts == 0  # stray bytes before the reply cost nothing
+    else:
+        assert link.stats.retries >= 1
+
+
+def test_no_reply_is_a_link_timeout(link: SerialLink, emulator: FirmwareEmulator) -> None:
+    link.resync = 0.05
+    emulator.inject("drop", count=10)
+    t0 = time.monotonic()
+    with pytest.raises(LinkTimeout) as exc:
+        MyArm(link).angles()
+    assert isinstance(exc.value, TimeoutError)
+    assert "0x20" in str(exc.value) and "3 tries" in str(exc.value)
+    assert time.monotonic() - t0 < 2.0
+
+
+def test_closed_link_fails_loudly(link: SerialLink, emulator: FirmwareEmulator) -> None:
+    link.resync = 0.05
+    link.retries = 0
+    emulator.inject("close")
+    with pytest.raises(BackendError):
+        MyArm(link).angles()
+        MyArm(link).angles()
+
+
+def test_link_errors_are_typed(tmp_path: Path) -> None:
+    with pytest.raises(ConnectionFailed):
+        SerialLink(str(tmp_path / "no-such-port")).open()
+    with pytest.raises(NotConnected):
+        SerialLink("loop://").send(b"\x00")
+
+
+def test_own_echo_is_not_a_reply() -> None:
+    # loop:// echoes every write: the echo of a request must not be taken for its reply.
+    lk = SerialLink("loop://", timeout=0.05, retries=0, resync=0.01)
+    with lk, pytest.raises(LinkTimeout):
+        lk.request(p.encode_query(Command.GET_ANGLES), Command.GET_ANGLES)
+
+
+def test_only_one_owner_of_a_device(emulator: FirmwareEmulator) -> None:
+    path = emulator.serve_pty()
+    first = SerialLink(path)
+    first.open()
+    try:
+        with pytest.raises(ConnectionFailed):
+            SerialLink(path).open()
+    finally:
+        first.close()
+
+
+# ----------------------------------------------------------------------------------- client
+
+
+def test_client_reads_and_commands_in_si_units(link: SerialLink, emulator: FirmwareEmulator) -> None:
+    arm = MyArm(link)
+    assert arm.system_version() == pytest.approx(1.2)
+    assert arm.is_powered()
+    arm.set_fresh_mode(0)
+    assert arm.fresh_mode() == 0
+    arm.set_fresh_mode(1)
+    assert arm.fresh_mode() == 1
+    lo, hi = arm.joint_limits()
+    np.testing.assert_allclose(lo, MODEL.q_min, atol=math.radians(0.1))
+    np.testing.assert_allclose(hi, MODEL.q_max, atol=math.radians(0.1))
+    health = arm.servo_health()
+    assert health.healthy and len(health.voltages) == 7
+    arm.set_gripper_value(30)
+    time.sleep(0.6)
+    assert arm.gripper_value() == 30
+    arm.power_off()
+    assert not arm.is_powered()
+    arm.power_on()
+    assert arm.is_powered()
+
+
+# ---------------------------------------------------------------------------------- backend
+
+
+def test_speed_percent() -> None:
+    full = math.radians(180)
+    assert speed_percent(np.zeros(7), full) == 1
+    assert speed_percent(np.full(7, full), full) == 100
+    assert speed_percent(np.full(7, 10 * full), full) == 100
+    assert speed_percent(np.array([0, 0, math.radians(18), 0, 0, 0, 0]), full) == 10
+
+
+def test_probe_sets_fresh_mode_and_takes_the_narrower_limits() -> None:
+    em = FirmwareEmulator(MODEL, query_delay=0.002, fresh_mode=0)
+    try:
+        path = em.serve_pty()
+        setup = SerialLink(path)
+        with setup:
+            setup.send(p.encode_set_joint_limit_deg(Command.SET_JOINT_MIN, 4, -100.0))
+            time.sleep(0.05)
+        backend = MyArmBackend(SerialLink(path), MODEL, clock=WallClock())
+        assert isinstance(backend, Backend)
+        with backend:
+            assert em.fresh_mode == 1
+            assert backend.q_min[3] == pytest.approx(math.radians(-100.0))
+            assert backend.q_min[0] == pytest.approx(MODEL.q_min[0])
+            # A command past the narrower limit reaches the wire clipped to it.
+            q = backend.read().q
+            target = q.copy()
+            target[3] = math.radians(-110)
+            backend.write(JointCommand(target, np.zeros(7), 0.1, 0.0))
+            time.sleep(0.05)
+        sent = em.targets[-1].q
+        assert sent[3] >= math.radians(-100.0) - math.radians(0.01)
+        time.sleep(0.1)
+        assert em.commands[Command.STOP] >= 1  # close stops the arm
+    finally:
+        em.close()
+
+
+def test_backend_never_sends_a_target_outside_the_limits() -> None:
+    backend = open_backend("emulator://?query_delay=0.002", model=MODEL, clock=WallClock())
+    assert isinstance(backend, EmulatedArmBackend)
+    em = backend.emulator
+    with backend:
+        q = backend.read().q
+        for bad in (MODEL.q_max + 0.5, MODEL.q_min - 0.5):
+            backend.write(JointCommand(bad, np.full(7, 10.0), 0.1, 0.0))
+        with pytest.raises(BackendError):
+            backend.write(JointCommand(np.full(7, np.nan), np.zeros(7), 0.1, 0.0))
+        backend.write(JointCommand(q, np.zeros(7), 0.1, 0.0))
+        time.sleep(0.05)
+        n_targets = len(em.targets)
+    assert n_targets == 3
+    assert em.out_of_limit_targets == []
+
+
+def test_backend_estimates_velocity_and_reports_faults() -> None:
+    backend = open_backend("emulator://?query_delay=0.002", model=MODEL, clock=WallClock())
+    with backend:
+        q0 = backend.read().q
+        target = q0.copy()
+        target[6] += 0.3
+        dq = np.zeros(7)
+        dq[6] = 0.5
+        backend.write(JointCommand(target, dq, 0.1, 0.0))
+        time.sleep(0.1)
+        backend.read()
+        time.sleep(0.05)
+        st = backend.read()
+        assert st.dq[6] > 0.1
+        backend.link.resync = 0.05
+        assert isinstance(backend, EmulatedArmBackend)
+        backend.emulator.inject("drop", count=10)
+        with pytest.raises(LinkTimeout):
+            backend.read()  # a missing reading is an error, never the last value
+
+
+def test_bad_backend_urls() -> None:
+    with pytest.raises(ConfigError):
+        open_backend("serial://", model=MODEL)
+    with pytest.raises(ConfigError):
+        open_backend("serial:///dev/ttyAMA0?bogus=1", model=MODEL)
+    with pytest.raises(ConfigError):
+        open_backend("emulator://?query_delay=abc", model=MODEL)
+    with pytest.raises(NotConnected):
+        open_backend("serial:///dev/ttyAMA0", model=MODEL).read()
+
+
+def test_bring_up_report_with_wiggle() -> None:
+    backend = open_backend("emulator://?query_delay=0.005", model=MODEL, clock=WallClock())
+    assert isinstance(backend, MyArmBackend)
+    with backend:
+        report = bring_up_report(backend, move=True, samples=10)
+    assert report["powered"] is True and report["fresh_mode"] == 1
+    assert report["read_rate_hz"] > 10
+    assert len(report["joint_limits_deg"]) == 7
+    wiggle = report["wiggle"]
+    assert "error" not in wiggle
+    # The emulator's full speed is 180°/s: the wiggle measures it back within 15 %.
+    assert wiggle["implied_full_speed_deg_s"] == pytest.approx(180.0, rel=0.15)
+    assert wiggle["mean_speed_deg_s"] == pytest.approx(18.0, rel=0.15)
+
+
+# ---------------------------------------------------------------------------- vendor library
+
+
+def test_pymycobot_backend_on_the_emulator(emulator: FirmwareEmulator) -> None:
+    pytest.importorskip("pymycobot")
+    path = emulator.serve_pty()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        backend = open_backend(f"pymycobot://{path}", model=MODEL, clock=WallClock())
+        with backend:
+            st = backend.read()
+            np.testing.assert_allclose(st.q, emulator.q, atol=math.radians(0.02))
+            target = st.q.copy()
+            target[6] += 0.1
+            backend.write(JointCommand(target, np.full(7, 0.5), 0.1, 0.0))
+            time.sleep(0.5)
+            assert emulator.q[6] == pytest.approx(target[6], abs=math.radians(0.05))
+            emulator.inject("drop", count=3)
+            with pytest.raises(LinkTimeout):
+                backend.read()  # pymycobot's -1 becomes a typed error
+
+
+# ------------------------------------------------------------------------------ end to end
+
+
+@pytest.mark.timeout(240)
+def test_task_runs_over_the_emulator() -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "myarm_hil.cli", "run", "--backend", "emulator://", "--json"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=220,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["result"] == "done"
+    assert summary["cube_position_error_m"] <= 1e-3
+    assert summary["min_joint_margin_rad"] > 0
+    report = summary["backend_report"]
+    assert report["emulator_out_of_limit_targets"] == 0
+    assert report["emulator_targets"] > 100
