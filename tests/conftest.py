@@ -1,0 +1,27 @@
+"""Suite-wide options: hardware tests run only against a real arm named on the command line.
+
+``pytest --hardware-url serial:///dev/ttyAMA0`` runs the tests marked ``hardware`` against it
+(add ``--hardware-move`` to allow the ±2° wrist wiggle); without the option they are skipped.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--hardware-url", default=None, help="backend URL of a real arm, e.g. serial:///dev/ttyAMA0"
+    )
+    parser.addoption(
+        "--hardware-move", action="store_true", help="let hardware tests move the arm (±2° wiggle)"
+    )
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--hardware-url"):
+        return
+    skip = pytest.mark.skip(reason="needs a real arm: pytest --hardware-url serial:///dev/ttyAMA0")
+    for item in items:
+        if "hardware" in item.keywords:
+            item.add_marker(skip)
