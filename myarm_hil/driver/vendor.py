@@ -17,7 +17,7 @@ from typing import Any, Self
 import numpy as np
 
 from myarm_hil.backend import Clock, JointCommand, JointState, WallClock
-from myarm_hil.driver.backend import DEFAULT_FULL_SPEED, speed_percent
+from myarm_hil.driver.backend import DEFAULT_FULL_SPEED, DEFAULT_LEAD, speed_percent
 from myarm_hil.errors import (
     BackendError,
     BackendNotFound,
@@ -129,7 +129,8 @@ class PymycobotBackend:
         q = np.asarray(command.q, dtype=np.float64)
         if q.shape != (self.n_joints,) or not np.all(np.isfinite(q)):
             raise BackendError(f"{self.url}: command must be {self.n_joints} finite targets")
-        target = np.clip(q, self.q_min, self.q_max)
+        # The same target as our driver streams (one more period of lead), clipped to the limits.
+        target = np.clip(q + np.asarray(command.dq) * DEFAULT_LEAD, self.q_min, self.q_max)
         arm.send_radians(
             [float(x) for x in target], speed_percent(np.asarray(command.dq), DEFAULT_FULL_SPEED)
         )
