@@ -18,6 +18,8 @@ from types import TracebackType
 from typing import Any, Protocol, Self, runtime_checkable
 from urllib.parse import parse_qsl, urlsplit
 
+import numpy as np
+
 from myarm_hil.errors import BackendNotFound, ConfigError
 from myarm_hil.kinematics.lie import Array
 
@@ -74,6 +76,43 @@ class Backend(Protocol):
     def __exit__(
         self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
     ) -> None: ...
+
+
+class BackendBase:
+    """Shared plumbing for backends: ``with backend:`` connects and closes (a backend need not
+    inherit it; anything with the Backend protocol's methods is a backend)."""
+
+    def connect(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+@dataclass
+class VelocityEstimate:
+    """Joint velocity [rad/s] by differencing successive position readings."""
+
+    _last: tuple[float, Array] | None = None
+
+    def update(self, t: float, q: Array) -> Array:
+        dq = np.zeros_like(q)
+        if self._last is not None and t > self._last[0]:
+            dq = (q - self._last[1]) / (t - self._last[0])
+        self._last = (t, q)
+        return dq
+
+    def reset(self) -> None:
+        self._last = None
 
 
 class Clock(Protocol):

@@ -20,7 +20,7 @@ import pytest
 from myarm_hil.backend import Backend, JointCommand, WallClock, open_backend
 from myarm_hil.config import load_robot
 from myarm_hil.driver import protocol as p
-from myarm_hil.driver.backend import MyArmBackend, speed_percent
+from myarm_hil.driver.backend import DEFAULT_LEAD, MyArmBackend, speed_percent
 from myarm_hil.driver.bringup import bring_up_report
 from myarm_hil.driver.link import SerialLink
 from myarm_hil.driver.myarm import MyArm
@@ -294,7 +294,8 @@ def test_pymycobot_backend_on_the_emulator(emulator: FirmwareEmulator) -> None:
             target[6] += 0.1
             backend.write(JointCommand(target, np.full(7, 0.5), 0.1, 0.0))
             time.sleep(0.5)
-            assert emulator.q[6] == pytest.approx(target[6], abs=math.radians(0.05))
+            # It streams the same led target as our driver: one more period of 0.5 rad/s.
+            assert emulator.q[6] == pytest.approx(target[6] + 0.5 * DEFAULT_LEAD, abs=math.radians(0.05))
             emulator.inject("drop", count=3)
             with pytest.raises(LinkTimeout):
                 backend.read()  # pymycobot's -1 becomes a typed error

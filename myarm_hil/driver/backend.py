@@ -17,12 +17,10 @@ from __future__ import annotations
 
 import logging
 import math
-from types import TracebackType
-from typing import Self
 
 import numpy as np
 
-from myarm_hil.backend import Clock, JointCommand, JointState, WallClock
+from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, VelocityEstimate, WallClock
 from myarm_hil.driver.link import BAUD, SerialLink
 from myarm_hil.driver.myarm import MyArm
 from myarm_hil.errors import BackendError, ConfigError, NotConnected
@@ -61,7 +59,7 @@ def _split_serial_url(url: str) -> tuple[str, dict[str, str]]:
     return target, options
 
 
-class MyArmBackend:
+class MyArmBackend(BackendBase):
     """The real arm (or anything speaking its protocol) behind the Backend seam."""
 
     def __init__(
@@ -85,7 +83,7 @@ class MyArmBackend:
         self.q_min = model.q_min.copy()
         self.q_max = model.q_max.copy()
         self.firmware: dict[str, object] = {}
-        self._last: tuple[float, Array] | None = None
+        self._velocity = VelocityEstimate()
         # The gripper is not read back (pymycobot 4.0.7 dropped the query for MyArm): its
         # opening is estimated from the last command and the stroke time.
         self.gripper_time = 0.5
@@ -164,17 +162,8 @@ class MyArmBackend:
             except BackendError as exc:
                 log.warning("%s: stop on close failed: %s", self.url, exc)
         self._connected = False
-        self._last = None
+        self._velocity.reset()
         self.link.close()
-
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
-
-    def __exit__(
-        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
     def _need(self) -> None:
         if not self._connected:
@@ -199,11 +188,7 @@ class MyArmBackend:
         self._need()
         q = self.arm.angles()
         t = self.clock.now()
-        dq = np.zeros(self.n_joints)
-        if self._last is not None and t > self._last[0]:
-            dq = (q - self._last[1]) / (t - self._last[0])
-        self._last = (t, q)
-        return JointState(q, dq, self._gripper_estimate(t), t)
+        return JointState(q, self._velocity.update(t, q), self._gripper_estimate(t), t)
 
     def _gripper_estimate(self, t: float) -> float:
         a = min(1.0, max(0.0, (t - self._gripper_t) / self.gripper_time))

@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import importlib
 import math
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 
-from myarm_hil.backend import Clock, JointCommand, JointState, WallClock
+from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, VelocityEstimate, WallClock
 from myarm_hil.driver.backend import DEFAULT_FULL_SPEED, DEFAULT_LEAD, speed_percent
 from myarm_hil.errors import (
     BackendError,
@@ -27,7 +26,6 @@ from myarm_hil.errors import (
     NotConnected,
 )
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import Array
 
 
 def _value(result: Any, what: str) -> Any:
@@ -41,7 +39,7 @@ def _value(result: Any, what: str) -> Any:
     return result
 
 
-class PymycobotBackend:
+class PymycobotBackend(BackendBase):
     """The vendor library as a Backend."""
 
     def __init__(self, device: str, model: ArmModel, *, clock: Clock | None = None, url: str = "") -> None:
@@ -52,7 +50,7 @@ class PymycobotBackend:
         self.clock: Clock = clock if clock is not None else WallClock()
         self.q_min, self.q_max = model.q_min.copy(), model.q_max.copy()
         self._arm: Any = None
-        self._last: tuple[float, Array] | None = None
+        self._velocity = VelocityEstimate()
         self._gripper = 1.0
 
     @classmethod
@@ -98,15 +96,6 @@ class PymycobotBackend:
             finally:
                 arm._serial_port.close()
 
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
-
-    def __exit__(
-        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
     def _need(self) -> Any:
         if self._arm is None:
             raise NotConnected(f"{self.url}: not connected (call connect() first)")
@@ -118,11 +107,7 @@ class PymycobotBackend:
             raise BackendError(f"{self.url}: get_angles returned {angles!r}, not {self.n_joints} angles")
         q = np.radians(np.asarray(angles, dtype=np.float64))
         t = self.clock.now()
-        dq = np.zeros(self.n_joints)
-        if self._last is not None and t > self._last[0]:
-            dq = (q - self._last[1]) / (t - self._last[0])
-        self._last = (t, q)
-        return JointState(q, dq, self._gripper, t)
+        return JointState(q, self._velocity.update(t, q), self._gripper, t)
 
     def write(self, command: JointCommand) -> None:
         arm = self._need()

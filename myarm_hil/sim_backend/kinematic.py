@@ -13,12 +13,10 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Self
 
 import numpy as np
 
-from myarm_hil.backend import Clock, JointCommand, JointState, SimClock, parse_url
+from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, SimClock, parse_url
 from myarm_hil.errors import BackendError, ConfigError, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array
@@ -31,7 +29,7 @@ class _Pending:
     t_expires: float
 
 
-class KinematicSim:
+class KinematicSim(BackendBase):
     """In-process kinematic arm. ``model`` gives the joint count and limits."""
 
     def __init__(
@@ -121,15 +119,6 @@ class KinematicSim:
         self._active = None
         self._dq = np.zeros(self.n_joints)
         self._connected = False
-
-    def __enter__(self) -> Self:
-        self.connect()
-        return self
-
-    def __exit__(
-        self, et: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
     def _need(self) -> None:
         if not self._connected:
