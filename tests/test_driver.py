@@ -324,3 +324,17 @@ def test_task_runs_over_the_emulator() -> None:
     report = summary["backend_report"]
     assert report["emulator_out_of_limit_targets"] == 0
     assert report["emulator_targets"] > 100
+
+
+def test_reconnect_after_the_link_went_away(emulator: FirmwareEmulator) -> None:
+    host, port = emulator.serve_tcp()
+    lk = SerialLink(f"socket://{host}:{port}", timeout=0.1, retries=0, resync=0.05)
+    with lk:
+        arm = MyArm(lk)
+        np.testing.assert_allclose(arm.angles(), emulator.q, atol=TOL)
+        emulator.inject("close")
+        with pytest.raises(BackendError):
+            arm.angles()
+            arm.angles()
+        lk.reconnect()
+        np.testing.assert_allclose(arm.angles(), emulator.q, atol=TOL)
