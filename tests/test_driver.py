@@ -338,3 +338,24 @@ def test_reconnect_after_the_link_went_away(emulator: FirmwareEmulator) -> None:
             arm.angles()
         lk.reconnect()
         np.testing.assert_allclose(arm.angles(), emulator.q, atol=TOL)
+
+
+def test_a_reply_later_than_the_controller_bound_is_not_taken_for_the_next(
+    link: SerialLink, emulator: FirmwareEmulator
+) -> None:
+    # 0.7 s: past the timeout and past the 0.5 s resync window. J1 moves at 18°/s all along,
+    # so an old reading is off by degrees; reads are back to back, as in the control loop.
+    arm = MyArm(link)
+    target = emulator.q.copy()
+    target[0] += math.radians(40)
+    arm.send_angles(target, 10)
+    time.sleep(0.2)
+    emulator.inject("delay", seconds=0.7)
+    speed = math.radians(18.0)
+    for _ in range(10):
+        q = arm.angles()
+        # Fresh: no older than one query delay and a little (not 0.7 s, 12.6°).
+        assert abs(emulator.q[0] - q[0]) < speed * 0.05, f"{math.degrees(emulator.q[0] - q[0]):.2f}° behind"
+    assert link.stats.timeouts == 1
+    # Nothing was left over to be read as the next answer: no reply owed, none discarded.
+    assert link.stats.stale_bytes == 0

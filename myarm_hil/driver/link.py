@@ -4,8 +4,9 @@ Built on ``serial.serial_for_url``, so a device path, ``socket://host:port``, ``
 ``spy://`` all work. What pymycobot 4.0.7 gets wrong and this does not:
 - stale input is discarded before every request, and after a timeout nothing is sent until
   the late reply has come (or the controller's 500 ms bound has passed) and the line is
-  quiet, so a late reply cannot be taken for the next one (the vendor library then returns
-  every later reply one request late);
+  quiet; a reply later even than that is recognised as the first of two answers to the next
+  request and dropped, so a late reply is never taken for a later one (the vendor library then
+  returns every later reply one request late);
 - a reply counts only if its command byte is the request's; anything else is dropped and
   counted;
 - timeouts raise :class:`~myarm_hil.errors.LinkTimeout` (a ``TimeoutError``), queries are
@@ -73,6 +74,9 @@ class SerialLink:
         self.retries = retries
         self.quiet = quiet
         self.resync = resync
+        # After a late reply failed to show up within ``resync``: until when it may still come.
+        self.late_ttl = 2.0
+        self._suspect: dict[int, float] = {}
         self._opener = opener
         self._port: Any = None
         self._parser = FrameParser()
@@ -142,6 +146,8 @@ class SerialLink:
                 self._write(data)
                 self.stats.requests += 1
                 reply = self._await(cmd, t0 + wait, data)
+                if reply is not None and self._suspect.get(cmd, 0.0) > time.monotonic():
+                    reply = self._freshest(cmd, reply, data)
                 if reply is not None:
                     self.stats.round_trip_s.append(time.monotonic() - t0)
                     if len(self.stats.round_trip_s) > 1000:
@@ -153,6 +159,12 @@ class SerialLink:
                 # cannot be taken for the answer to a later request.
                 if self._await(cmd, time.monotonic() + self.resync, data) is not None:
                     self.stats.foreign_frames += 1
+                    self._suspect.pop(cmd, None)
+                else:
+                    # Later than the controller's bound: it may yet arrive just before the
+                    # answer to a later request. Until ``late_ttl`` passes, each reply to this
+                    # command is followed by a short look for a second one (see _freshest).
+                    self._suspect[cmd] = time.monotonic() + self.late_ttl
                 self._drain_until_quiet(self.quiet)
         raise LinkTimeout(
             f"{self.url}: no reply to command 0x{cmd:02X} within {wait * 1000:.0f} ms ({tries} tries)"
@@ -204,6 +216,17 @@ class SerialLink:
                     return f
                 self.stats.foreign_frames += 1
         return None
+
+    def _freshest(self, cmd: int, first: Frame, request: bytes) -> Frame:
+        # Two replies to one request mean the first was the straggler: keep the second.
+        rtt = sorted(self.stats.round_trip_s)
+        window = max(self.quiet, 1.5 * rtt[len(rtt) // 2]) if rtt else self.quiet
+        second = self._await(cmd, time.monotonic() + window, request)
+        if second is None:
+            return first
+        self.stats.foreign_frames += 1
+        self._suspect.pop(cmd, None)
+        return second
 
     def _drain_until_quiet(self, limit: float) -> None:
         # Throw away whatever still comes until the line has been silent for ``quiet`` seconds
