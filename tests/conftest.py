@@ -7,6 +7,11 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import settings
+
+# The same examples on every run (CI included): a property test fails for a reason, not by luck.
+settings.register_profile("myarm-hil", derandomize=True, database=None)
+settings.load_profile("myarm-hil")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

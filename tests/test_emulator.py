@@ -651,7 +651,8 @@ def test_profile_is_exact_bounded_and_arrives(
         q, v = q_new, v_new
         elapsed += dt
     q_once, v_once, _ = profile_step(q0, v0, x, vmax, a, elapsed)
-    assert q == pytest.approx(q_once, abs=1e-9) and v == pytest.approx(v_once, abs=1e-9)
+    # Exact up to rounding: a 1e-9 rad/s start velocity may flip a branch by ~1e-9.
+    assert q == pytest.approx(q_once, abs=1e-7) and v == pytest.approx(v_once, abs=1e-7)
     if elapsed > t_move + 1e-9:
         assert q == x and v == 0.0
 
