@@ -9,6 +9,9 @@ from __future__ import annotations
 import pytest
 from hypothesis import settings
 
+from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
+from myarm_hil.kinematics.arm import ArmModel
+
 # The same examples on every run (CI included): a property test fails for a reason, not by luck.
 settings.register_profile("myarm-hil", derandomize=True, database=None)
 settings.load_profile("myarm-hil")
@@ -30,3 +33,19 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "hardware" in item.keywords:
             item.add_marker(skip)
+
+
+# The default configuration files, loaded once (all frozen values).
+@pytest.fixture(scope="session")
+def model() -> ArmModel:
+    return load_robot()
+
+
+@pytest.fixture(scope="session")
+def scene() -> SceneConfig:
+    return load_scene()
+
+
+@pytest.fixture(scope="session")
+def cfg() -> SupervisorConfig:
+    return load_supervisor()

@@ -25,18 +25,12 @@ from myarm_hil.backend import (
     open_backend,
     parse_url,
 )
-from myarm_hil.config import load_robot
 from myarm_hil.errors import ArmError, BackendError, BackendNotFound, ConfigError, NotConnected
 from myarm_hil.kinematics import ArmModel
 from myarm_hil.sim_backend.kinematic import KinematicSim
 
 # A velocity that moves every joint, none of them toward a limit from home within a second.
 DQ = np.array([0.3, -0.2, 0.25, 0.1, -0.3, 0.15, 0.4])
-
-
-@pytest.fixture(scope="module")
-def model() -> ArmModel:
-    return load_robot()
 
 
 @pytest.fixture

@@ -13,7 +13,6 @@ import math
 import numpy as np
 import pytest
 
-from myarm_hil.config import load_robot
 from myarm_hil.kinematics import ArmModel, fk, space_jacobian
 from myarm_hil.kinematics.lie import exp3, exp6, make_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
@@ -21,11 +20,6 @@ from myarm_hil.supervisor.trajectory import Reference, Segment, time_scaling
 
 GAINS = Gains()
 K_DIAG = np.array([GAINS.kp_rotation] * 3 + [GAINS.kp_translation] * 3)
-
-
-@pytest.fixture(scope="module")
-def model() -> ArmModel:
-    return load_robot()
 
 
 def _ref(

@@ -29,7 +29,6 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from myarm_hil.config import load_robot
 from myarm_hil.driver.protocol import Command, Frame, FrameParser, decode_angles_deg, frame
 from myarm_hil.errors import BackendError, ConfigError
 from myarm_hil.kinematics import ArmModel
@@ -105,11 +104,6 @@ class Client:
 
 
 Rig = Callable[..., tuple[FirmwareEmulator, Client]]
-
-
-@pytest.fixture(scope="module")
-def model() -> ArmModel:
-    return load_robot()
 
 
 @pytest.fixture

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from myarm_hil.backend import JointCommand, JointState, SimClock
-from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
+from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import BackendError
 from myarm_hil.kinematics import ArmModel, fk
 from myarm_hil.kinematics.lie import make_T, pose_error
@@ -41,21 +41,6 @@ TASK_STATES = [
     "return",
     "done",
 ]
-
-
-@pytest.fixture(scope="module")
-def model() -> ArmModel:
-    return load_robot()
-
-
-@pytest.fixture(scope="module")
-def scene() -> SceneConfig:
-    return load_scene()
-
-
-@pytest.fixture(scope="module")
-def cfg() -> SupervisorConfig:
-    return load_supervisor()
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
+from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics import ArmModel, condition_number, fk, ik, link_points, space_jacobian
 from myarm_hil.kinematics.arm import joint_transforms
 from myarm_hil.kinematics.lie import make_T
@@ -31,21 +31,6 @@ from myarm_hil.supervisor.scene import cube_points, in_channel, task_poses
 
 DT = 0.05
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
-
-
-@pytest.fixture(scope="module")
-def model() -> ArmModel:
-    return load_robot()
-
-
-@pytest.fixture(scope="module")
-def scene() -> SceneConfig:
-    return load_scene()
-
-
-@pytest.fixture(scope="module")
-def cfg() -> SupervisorConfig:
-    return load_supervisor()
 
 
 @pytest.fixture(scope="module")

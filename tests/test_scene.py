@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from myarm_hil.config import SceneConfig, load_scene
+from myarm_hil.config import SceneConfig
 from myarm_hil.kinematics.lie import exp3, inv_T, make_T, rot_x, rot_y, rot_z
 from myarm_hil.supervisor.scene import (
     WAYPOINTS,
@@ -32,11 +32,6 @@ from myarm_hil.supervisor.scene import (
 Y = np.array([0.0, 1.0, 0.0])
 Z = np.array([0.0, 0.0, 1.0])
 ENTRY_Y = 0.10  # the box's front face
-
-
-@pytest.fixture(scope="module")
-def scene() -> SceneConfig:
-    return load_scene()
 
 
 def _world_points(T: np.ndarray, local: np.ndarray) -> np.ndarray:

@@ -13,7 +13,6 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from myarm_hil.config import load_robot
 from myarm_hil.errors import PlanError
 from myarm_hil.kinematics import ArmModel, fk
 from myarm_hil.kinematics.lie import exp6, inv_T, log6, make_T, rot_x, rot_y, rot_z
@@ -28,11 +27,6 @@ from myarm_hil.supervisor.trajectory import (
 )
 
 H = 1e-6  # finite-difference step [s]
-
-
-@pytest.fixture(scope="module")
-def model() -> ArmModel:
-    return load_robot()
 
 
 def _pose_a() -> np.ndarray:
