@@ -1,0 +1,201 @@
+"""Zenoh telemetry: the supervisor's state and events on the network, and its presence.
+
+Key expressions (JSON payloads, encoding ``application/json``):
+
+- ``myarm/<id>/state``: one sample per tick (or at ``state_rate_hz``): ``seq`` (strictly
+  increasing), ``t`` [s], ``mode`` (FSM state), ``q``, ``dq``, ``q_cmd`` [rad, rad/s],
+  ``ee`` {``position`` [m], ``quaternion_xyzw``}, ``gripper``, ``safety`` {``status``,
+  ``cond``}, ``fault`` (null or {code, message}); published with a dropping congestion
+  policy, so a slow network never stalls the control loop;
+- ``myarm/<id>/event``: FSM transitions and faults, each with its own ``seq``;
+- ``myarm/<id>/alive``: a liveliness token while the session lives, plus a heartbeat put every
+  ``heartbeat_s`` from a background thread, so a monitor notices a lost supervisor in well
+  under the Zenoh lease (about 10 s).
+
+``zenoh`` is imported lazily: the rest of the package works without it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from myarm_hil.errors import ConfigError
+from myarm_hil.supervisor.fsm import Transition
+from myarm_hil.supervisor.loop import TickRecord
+
+log = logging.getLogger(__name__)
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def _zenoh() -> Any:
+    try:
+        import zenoh
+    except ImportError:
+        raise ConfigError(
+            "zenoh", "import", "eclipse-zenoh", "install it: pip install eclipse-zenoh"
+        ) from None
+    return zenoh
+
+
+def zenoh_config(
+    *,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] = (),
+    file: str | None = None,
+) -> Any:
+    """A peer-mode Zenoh config: loopback only unless told otherwise, multicast scouting off."""
+    zenoh = _zenoh()
+    try:
+        conf = zenoh.Config.from_file(file) if file else zenoh.Config()
+    except Exception as exc:  # zenoh raises its own error types for bad files
+        raise ConfigError(str(file), "<file>", file, f"is not a valid Zenoh JSON5 config ({exc})") from None
+    if not file:
+        conf.insert_json5("mode", json.dumps("peer"))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5(
+            "listen/endpoints", json.dumps(list(listen if listen is not None else [DEFAULT_LISTEN]))
+        )
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def quaternion_xyzw(R: np.ndarray) -> list[float]:
+    """Unit quaternion [x, y, z, w] of a rotation matrix (w ≥ 0)."""
+    tr = float(np.trace(R))
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+        v = [0.0, 0.0, 0.0]
+        v[i] = 0.25 * s
+        v[j] = (R[j, i] + R[i, j]) / s
+        v[k] = (R[k, i] + R[i, k]) / s
+        q = [*v, (R[k, j] - R[j, k]) / s]
+    if q[3] < 0.0:
+        q = [-x for x in q]
+    return [float(x) for x in q]
+
+
+def state_message(seq: int, rec: TickRecord, fault: dict[str, str] | None) -> dict[str, object]:
+    """The JSON object published on ``myarm/<id>/state`` for one tick."""
+    reasons = [r.value for r in rec.sent.reasons]
+    return {
+        "seq": seq,
+        "t": rec.t,
+        "mode": rec.state.value,
+        "q": [float(x) for x in rec.measured.q],
+        "dq": [float(x) for x in rec.measured.dq],
+        "q_cmd": [float(x) for x in rec.sent.q_target],
+        "ee": {
+            "position": [float(x) for x in rec.T[:3, 3]],
+            "quaternion_xyzw": quaternion_xyzw(rec.T[:3, :3]),
+        },
+        "gripper": rec.measured.gripper,
+        "safety": {
+            "status": reasons[0] if reasons else "ok",
+            "reasons": reasons,
+            "cond": rec.control.cond if math.isfinite(rec.control.cond) else None,
+        },
+        "fault": fault,
+    }
+
+
+class Telemetry:
+    """Publishes state and events of one robot on an open Zenoh session.
+
+    Use ``telemetry.sink`` as a Supervisor sink and ``telemetry.on_transition`` as its
+    transition callback; ``close()`` undeclares everything (the session stays the caller's).
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        robot_id: str,
+        *,
+        state_rate_hz: float | None = None,
+        heartbeat_s: float = 0.1,
+    ) -> None:
+        if not robot_id or any(c in robot_id for c in "/*$?#"):
+            raise ConfigError(
+                "--robot-id", "robot_id", robot_id, "must be a non-empty name without / * $ ? #"
+            )
+        zenoh = _zenoh()
+        self.robot_id = robot_id
+        self.prefix = f"myarm/{robot_id}"
+        self._json = zenoh.Encoding.APPLICATION_JSON
+        self._state = session.declare_publisher(
+            f"{self.prefix}/state", encoding=self._json, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._event = session.declare_publisher(f"{self.prefix}/event", encoding=self._json)
+        self._alive_pub = session.declare_publisher(
+            f"{self.prefix}/alive", encoding=self._json, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._token = session.liveliness().declare_token(f"{self.prefix}/alive")
+        self._min_period = 0.0 if not state_rate_hz else 1.0 / state_rate_hz
+        self._last_state_t = -math.inf
+        self.state_seq = 0
+        self.event_seq = 0
+        self.fault: dict[str, str] | None = None
+        self._stop = threading.Event()
+        self._heartbeat_s = heartbeat_s
+        self._beat = threading.Thread(target=self._heartbeat, name=f"{self.prefix}/alive", daemon=True)
+        self._beat.start()
+
+    def _heartbeat(self) -> None:
+        seq = 0
+        while not self._stop.wait(self._heartbeat_s):
+            seq += 1
+            try:
+                self._alive_pub.put(json.dumps({"seq": seq, "t": time.time()}))
+            except Exception as exc:  # the session may be closing under us
+                log.debug("heartbeat stopped: %s", exc)
+                return
+
+    def sink(self, rec: TickRecord) -> None:
+        """Supervisor sink: one state sample per tick (rate-limited if asked)."""
+        if rec.t - self._last_state_t < self._min_period - 1e-9:
+            return
+        self._last_state_t = rec.t
+        self.state_seq += 1
+        self._state.put(json.dumps(state_message(self.state_seq, rec, self.fault)))
+
+    def event(self, kind: str, **data: object) -> None:
+        """Publish one event {seq, kind, ...}."""
+        self.event_seq += 1
+        self._event.put(json.dumps({"seq": self.event_seq, "kind": kind, **data}))
+
+    def on_transition(self, tr: Transition) -> None:
+        """Supervisor transition callback: every FSM change is an event; a fault is remembered."""
+        if tr.target.value == "fault":
+            code, _, message = tr.detail.partition(": ")
+            self.fault = {"code": code, "message": message}
+        self.event(
+            "transition",
+            t=tr.t,
+            source=tr.source.value,
+            event=tr.event.value,
+            target=tr.target.value,
+            detail=tr.detail,
+        )
+
+    def close(self) -> None:
+        self._stop.set()
+        self._beat.join(timeout=1.0)
+        for entity in (self._token, self._state, self._event, self._alive_pub):
+            try:
+                entity.undeclare()
+            except Exception as exc:  # already gone with the session
+                log.debug("undeclare: %s", exc)
