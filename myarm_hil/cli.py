@@ -76,6 +76,26 @@ def _parser() -> argparse.ArgumentParser:
     check.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
     check.add_argument("--move", action="store_true", help="also wiggle the wrist joint ±2° at low speed")
     check.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    serve = sub.add_parser("serve", help="run as a service: hold the arm, publish on Zenoh, obey commands")
+    common(serve)
+    serve.add_argument("--backend", default="sim://", metavar="URL", help="backend URL (default sim://)")
+    serve.add_argument("--robot-id", default="arm1", metavar="ID", help="the robot's name in key expressions")
+    serve.add_argument(
+        "--zenoh", default=None, metavar="FILE", help="Zenoh JSON5 config (overrides the defaults)"
+    )
+    serve.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="listen endpoint (default tcp/127.0.0.1:7447; repeatable)",
+    )
+    serve.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="peer/router to connect to"
+    )
+    serve.add_argument(
+        "--fast", action="store_true", help="sim:// only: simulated time, as fast as it computes"
+    )
     # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
     sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)
     return p
@@ -96,6 +116,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = load_supervisor(args.config, rate_hz=args.rate)
         if args.command == "plan":
             return _plan(args, model, scene, cfg)
+        if args.command == "serve":
+            return _serve(args, model, scene, cfg)
         return _run(args, model, scene, cfg)
     except PlanError as exc:
         print(f"myarm-hil: plan refused: {exc}", file=sys.stderr)
@@ -153,6 +175,38 @@ def _check(args: argparse.Namespace) -> int:
     print(f"servos        {report['servos']}")
     if "wiggle" in report:
         print(f"wiggle        {report['wiggle']}")
+    return 0
+
+
+def _serve(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> int:
+    import signal
+
+    import zenoh
+
+    from myarm_hil.supervisor.service import Service
+    from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, zenoh_config
+
+    scheme, _, _ = parse_url(args.backend)
+    clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
+    listen = args.listen if args.listen is not None else [DEFAULT_LISTEN]
+    conf = zenoh_config(listen=listen, connect=args.connect, file=args.zenoh)
+    backend = open_backend(args.backend, model=model, clock=clock)
+    with backend, zenoh.open(conf) as session:
+        service = Service(backend, model, scene, cfg, session, args.robot_id, clock=clock)
+
+        def on_signal(signum: int, _frame: object) -> None:
+            service.shutdown()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        print(
+            json.dumps({"serving": f"myarm/{args.robot_id}", "listen": listen, "backend": args.backend}),
+            flush=True,
+        )
+        try:
+            service.run()
+        finally:
+            service.close()
     return 0
 
 

@@ -170,7 +170,11 @@ class Telemetry:
             return
         self._last_state_t = rec.t
         self.state_seq += 1
-        self._state.put(json.dumps(state_message(self.state_seq, rec, self.fault)))
+        self.publish_state(state_message(self.state_seq, rec, self.fault))
+
+    def publish_state(self, message: dict[str, object]) -> None:
+        """Put one state message (its ``seq`` taken from ``state_seq`` by the caller)."""
+        self._state.put(json.dumps(message))
 
     def event(self, kind: str, **data: object) -> None:
         """Publish one event {seq, kind, ...}."""

@@ -1,0 +1,132 @@
+"""``myarm-hil serve`` as a real process, commanded and watched from a separate Zenoh session."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+from myarm_hil.supervisor.telemetry import zenoh_config  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timeout(180)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def served() -> Iterator[tuple[subprocess.Popen[str], str]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "myarm_hil.cli",
+            "serve",
+            "--backend",
+            "sim://",
+            "--robot-id",
+            "r7",
+            "--listen",
+            endpoint,
+            "--fast",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        line = proc.stdout.readline()
+        assert line, f"serve exited: {proc.stderr.read()[-2000:]}"
+        ready = json.loads(line)
+        assert ready["serving"] == "myarm/r7"
+        yield proc, endpoint
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)  # also closes the pipes
+
+
+def ask(session: Any, name: str, payload: str = "{}") -> dict[str, Any]:
+    replies = list(session.get(f"myarm/r7/cmd/{name}", payload=payload, timeout=5.0))
+    assert len(replies) == 1, replies
+    r = replies[0]
+    return dict(json.loads((r.ok if r.ok is not None else r.err).payload.to_string()))
+
+
+def test_serve_runs_the_task_on_command_and_stops_on_sigterm(
+    served: tuple[subprocess.Popen[str], str],
+) -> None:
+    proc, endpoint = served
+    states: list[dict[str, Any]] = []
+    lock = threading.Lock()
+
+    def on_state(sample: Any) -> None:
+        with lock:
+            states.append(json.loads(sample.payload.to_string()))
+
+    with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+        sub = session.declare_subscriber("myarm/r7/state", on_state)
+        deadline = time.monotonic() + 10
+        while not states:
+            assert time.monotonic() < deadline, "no idle state published"
+            time.sleep(0.05)
+        assert states[-1]["mode"] == "idle"
+        # Bad input gets an error reply, never a crash.
+        assert ask(session, "fly")["error"] == "unknown_command"
+        assert ask(session, "start", "[1, 2]")["error"] == "bad_payload"
+        assert ask(session, "start")["ok"] is True
+        assert ask(session, "start")["error"] == "busy"
+        deadline = time.monotonic() + 120
+        while True:
+            with lock:
+                modes = [m["mode"] for m in states]
+            if modes and modes[-1] == "done":
+                break
+            assert time.monotonic() < deadline, f"task not done; last mode {modes[-1] if modes else None}"
+            time.sleep(0.1)
+        status = ask(session, "status")
+        assert status["ok"] and status["last_result"]["result"] == "done"
+        sub.undeclare()
+    with lock:
+        seqs = [m["seq"] for m in states]
+        modes = [m["mode"] for m in states]
+    assert all(b > a for a, b in itertools.pairwise(seqs))
+    seen = [m for i, m in enumerate(modes) if i == 0 or modes[i - 1] != m]
+    for state in ("approach", "grasp", "transport", "insert", "release", "retreat", "return", "done"):
+        assert state in seen, (state, seen)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0, proc.stderr.read() if proc.stderr else ""
+
+
+def test_estop_latches_until_reset(served: tuple[subprocess.Popen[str], str]) -> None:
+    proc, endpoint = served
+    with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+        time.sleep(0.5)
+        assert ask(session, "estop")["ok"] is True
+        refused = ask(session, "start")
+        assert refused["error"] == "faulted" and "reset" in refused["message"]
+        assert ask(session, "status")["fault"]["code"] == "estop"
+        assert ask(session, "reset")["mode"] == "idle"
+        assert ask(session, "status")["fault"] is None
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=20) == 0, proc.stderr.read() if proc.stderr else ""
