@@ -130,3 +130,85 @@ def test_estop_latches_until_reset(served: tuple[subprocess.Popen[str], str]) ->
         assert ask(session, "status")["fault"] is None
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=20) == 0, proc.stderr.read() if proc.stderr else ""
+
+
+@pytest.fixture
+def served_realtime() -> Iterator[tuple[subprocess.Popen[str], str]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "myarm_hil.cli",
+            "serve",
+            "--backend",
+            "sim://",
+            "--robot-id",
+            "r7",
+            "--listen",
+            endpoint,
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        line = proc.stdout.readline()
+        assert line, f"serve exited: {proc.stderr.read()[-2000:]}"
+        yield proc, endpoint
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)
+
+
+def test_a_burst_of_bad_commands_is_answered_and_the_loop_keeps_its_rate(
+    served_realtime: tuple[subprocess.Popen[str], str],
+) -> None:
+    proc, endpoint = served_realtime
+    states: list[tuple[float, dict[str, Any]]] = []
+    lock = threading.Lock()
+
+    def on_state(sample: Any) -> None:
+        with lock:
+            states.append((time.monotonic(), json.loads(sample.payload.to_string())))
+
+    with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+        sub = session.declare_subscriber("myarm/r7/state", on_state)
+        time.sleep(0.5)
+        assert ask(session, "start")["ok"] is True
+        deadline = time.monotonic() + 60
+        while True:  # wait until the task is moving (planning done)
+            with lock:
+                moving = states and states[-1][1]["mode"] == "approach"
+            if moving:
+                break
+            assert time.monotonic() < deadline, "task did not start"
+            time.sleep(0.05)
+        replies: list[Any] = []
+        bad = ["fly", "start", "reset"] + ["nope"] * 7  # unknown, busy, busy (task running)
+        payloads = ["{", "[]", "null", "{}", '{"x": 1}']
+        t0 = time.monotonic()
+        handles = [
+            session.get(
+                f"myarm/r7/cmd/{bad[i % len(bad)]}", payload=payloads[i % len(payloads)], timeout=30.0
+            )
+            for i in range(1000)
+        ]
+        for h in handles:
+            replies.extend(h)
+        t1 = time.monotonic()
+        sub.undeclare()
+        ask(session, "stop")
+    errors = [json.loads(r.err.payload.to_string()) for r in replies if r.err is not None]
+    assert len(replies) == 1000 and len(errors) == 1000
+    assert {e["error"] for e in errors} <= {"unknown_command", "bad_payload", "busy"}
+    with lock:
+        during = [m for (t, m) in states if t0 <= t <= t1]
+    # 20 Hz loop: ticks during the burst, with a generous bound (half the rate, two ticks slack).
+    assert len(during) >= 0.5 * 20 * (t1 - t0) - 2, (len(during), t1 - t0)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0

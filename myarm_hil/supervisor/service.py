@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 
 COMMANDS = ("start", "stop", "estop", "reset", "status")
 _IDLE_PERIOD = 0.1  # state rate while no task runs [s]
+_QUERIES_PER_TICK = 20
 
 
 class Service:
@@ -105,13 +106,15 @@ class Service:
     _plan_error = ""
 
     # -- commands
-    def _answer_queries(self) -> None:
-        while True:
+    def _answer_queries(self, limit: int | None = None) -> None:
+        answered = 0
+        while limit is None or answered < limit:
             try:
                 query = self._queries.get_nowait()
             except queue.Empty:
                 return
             self._answer(query)
+            answered += 1
 
     def _answer(self, query: Any) -> None:
         name = str(query.key_expr).rsplit("/", 1)[-1]
@@ -202,7 +205,8 @@ class Service:
     def _run_task(self, plan: Plan) -> None:
         def between_ticks(rec: TickRecord) -> None:
             self.mode = rec.state.value
-            self._answer_queries()
+            # A burst of commands waits its turn: at most this many per tick keeps the rate.
+            self._answer_queries(_QUERIES_PER_TICK)
 
         def on_transition(tr: Transition) -> None:
             self.mode = tr.target.value
