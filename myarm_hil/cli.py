@@ -96,6 +96,22 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--fast", action="store_true", help="sim:// only: simulated time, as fast as it computes"
     )
+    mon = sub.add_parser("monitor", help="watch robots on a Zenoh network; report lost supervisors")
+    who = mon.add_mutually_exclusive_group()
+    who.add_argument("--robot-id", default=None, metavar="ID", help="one robot (default: all)")
+    who.add_argument("--all", action="store_true", help="every robot (the default)")
+    mon.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="peer/router to connect to"
+    )
+    mon.add_argument("--zenoh", default=None, metavar="FILE", help="Zenoh JSON5 config")
+    mon.add_argument(
+        "--send", default=None, metavar="CMD", help="send one command (needs --robot-id), print the reply"
+    )
+    mon.add_argument("--payload", default="{}", metavar="JSON", help="payload of --send")
+    mon.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    mon.add_argument(
+        "--lost-after", type=float, default=0.3, metavar="S", help="heartbeat silence that means lost"
+    )
     # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
     sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)
     return p
@@ -108,6 +124,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return int(emulate_main(argv[1:]))
     args = _parser().parse_args(argv)
+    if args.command == "monitor":
+        return _guarded_plain(lambda: _monitor(args))
     if args.command == "check":
         return _guarded(args, lambda: _check(args))
     try:
@@ -175,6 +193,57 @@ def _check(args: argparse.Namespace) -> int:
     print(f"servos        {report['servos']}")
     if "wiggle" in report:
         print(f"wiggle        {report['wiggle']}")
+    return 0
+
+
+def _guarded_plain(body: Callable[[], int]) -> int:
+    try:
+        return body()
+    except ArmError as exc:
+        print(f"myarm-hil: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _monitor(args: argparse.Namespace) -> int:
+    import signal
+    import time
+
+    import zenoh
+
+    from myarm_hil.supervisor.monitor import Monitor
+    from myarm_hil.supervisor.telemetry import zenoh_config
+
+    conf = zenoh_config(listen=[], connect=args.connect, file=args.zenoh)
+    stop = False
+
+    def on_signal(signum: int, _frame: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    with zenoh.open(conf) as session:
+        monitor = Monitor(
+            session, args.robot_id, lost_after=args.lost_after, out=lambda line: print(line, flush=True)
+        )
+        try:
+            if args.send:
+                if not args.robot_id:
+                    raise ArmError("--send needs --robot-id")
+                time.sleep(0.3)  # let the session find its peers
+                reply = monitor.send(args.robot_id, args.send, args.payload)
+                print(json.dumps(reply), flush=True)
+                return 0 if reply.get("ok") else 1
+            t0 = time.monotonic()
+            last_status = 0.0
+            while not stop and (args.duration is None or time.monotonic() - t0 < args.duration):
+                now = time.monotonic()
+                monitor.poll(status=now - last_status >= 1.0)
+                if now - last_status >= 1.0:
+                    last_status = now
+                time.sleep(0.02)
+        finally:
+            monitor.close()
     return 0
 
 

@@ -212,3 +212,72 @@ def test_a_burst_of_bad_commands_is_answered_and_the_loop_keeps_its_rate(
     assert len(during) >= 0.5 * 20 * (t1 - t0) - 2, (len(during), t1 - t0)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=20) == 0
+
+
+def test_monitor_reports_a_killed_supervisor_within_half_a_second(
+    served: tuple[subprocess.Popen[str], str],
+) -> None:
+    proc, endpoint = served
+    mon = subprocess.Popen(
+        [sys.executable, "-m", "myarm_hil.cli", "monitor", "--connect", endpoint, "--duration", "30"],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    lines: list[tuple[float, str]] = []
+
+    def read() -> None:
+        assert mon.stdout is not None
+        for line in mon.stdout:
+            lines.append((time.monotonic(), line.strip()))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 20
+        while not any("r7 mode=idle" in line for _, line in lines):
+            assert time.monotonic() < deadline, f"no status line: {lines[-5:]}"
+            time.sleep(0.05)
+        t_kill = time.monotonic()
+        proc.kill()
+        deadline = t_kill + 5
+        while not any("LOST" in line for _, line in lines):
+            assert time.monotonic() < deadline, f"loss not reported: {lines[-5:]}"
+            time.sleep(0.01)
+        t_lost = next(t for t, line in lines if "LOST" in line)
+        assert t_lost - t_kill <= 0.5, f"reported {t_lost - t_kill:.2f} s after the kill"
+    finally:
+        mon.terminate()
+        mon.communicate(timeout=10)
+        reader.join(timeout=5)
+
+
+def test_monitor_sends_a_command(served: tuple[subprocess.Popen[str], str]) -> None:
+    proc, endpoint = served
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "myarm_hil.cli",
+            "monitor",
+            "--connect",
+            endpoint,
+            "--robot-id",
+            "r7",
+            "--send",
+            "status",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr
+    reply = json.loads(out.stdout.strip().splitlines()[-1])
+    assert reply["ok"] is True and reply["mode"] == "idle"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0

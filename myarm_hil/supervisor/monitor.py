@@ -1,0 +1,157 @@
+"""Remote monitor (``myarm-hil monitor``): watch one or every robot on a Zenoh network.
+
+Subscribes to ``myarm/<id>/state``, ``/event`` and ``/alive`` (heartbeat and liveliness) for one
+robot or all (``*``), keeps the latest state per robot, and reports a supervisor as lost when
+its heartbeat stops for ``lost_after`` seconds or its liveliness token disappears — well under
+the 10 s Zenoh lease. Zenoh callbacks only record; :meth:`Monitor.poll` turns that into lines.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from myarm_hil.errors import ArmError
+
+
+@dataclass
+class RobotView:
+    """What the monitor knows of one robot."""
+
+    robot_id: str
+    state: dict[str, Any] = field(default_factory=dict)
+    last_beat: float = -math.inf
+    last_state: float = -math.inf
+    states_seen: int = 0
+    first_state: float = math.nan
+    lost: bool = False
+    alive: bool = True
+
+
+class Monitor:
+    """Watches robots on an open session; ``out`` receives every line it reports."""
+
+    def __init__(
+        self,
+        session: Any,
+        robot_id: str | None = None,
+        *,
+        lost_after: float = 0.3,
+        out: Callable[[str], None] = lambda _line: None,
+    ) -> None:
+        self.session = session
+        self.robot_id = robot_id
+        self.lost_after = lost_after
+        self.out = out
+        self.robots: dict[str, RobotView] = {}
+        self._lock = threading.Lock()
+        self._lines: list[str] = []
+        who = robot_id or "*"
+        self._subs = [
+            session.declare_subscriber(f"myarm/{who}/state", self._on_state),
+            session.declare_subscriber(f"myarm/{who}/event", self._on_event),
+            session.declare_subscriber(f"myarm/{who}/alive", self._on_beat),
+            session.liveliness().declare_subscriber(f"myarm/{who}/alive", self._on_token, history=True),
+        ]
+
+    @staticmethod
+    def _robot_of(key: object) -> str:
+        parts = str(key).split("/")
+        return parts[1] if len(parts) > 2 else str(key)
+
+    def _view(self, rid: str) -> RobotView:
+        view = self.robots.get(rid)
+        if view is None:
+            view = self.robots[rid] = RobotView(rid)
+        return view
+
+    def _on_state(self, sample: Any) -> None:
+        try:
+            msg = json.loads(sample.payload.to_string())
+        except ValueError:
+            return
+        now = time.monotonic()
+        with self._lock:
+            view = self._view(self._robot_of(sample.key_expr))
+            view.state = msg
+            view.last_state = now
+            view.states_seen += 1
+            if math.isnan(view.first_state):
+                view.first_state = now
+
+    def _on_event(self, sample: Any) -> None:
+        rid = self._robot_of(sample.key_expr)
+        with self._lock:
+            self._lines.append(f"{rid} event {sample.payload.to_string()}")
+
+    def _on_beat(self, sample: Any) -> None:
+        now = time.monotonic()
+        with self._lock:
+            view = self._view(self._robot_of(sample.key_expr))
+            view.last_beat = now
+            if view.lost:
+                view.lost = False
+                self._lines.append(f"{view.robot_id} back")
+
+    def _on_token(self, sample: Any) -> None:
+        import zenoh
+
+        rid = self._robot_of(sample.key_expr)
+        with self._lock:
+            view = self._view(rid)
+            view.alive = sample.kind == zenoh.SampleKind.PUT
+            if not view.alive and not view.lost:
+                view.lost = True
+                self._lines.append(f"{rid} LOST (liveliness token gone)")
+
+    def poll(self, *, status: bool = False) -> None:
+        """Report what happened since the last call (and, with ``status``, one line per robot)."""
+        now = time.monotonic()
+        with self._lock:
+            for view in self.robots.values():
+                if not view.lost and view.last_beat > -math.inf and now - view.last_beat > self.lost_after:
+                    view.lost = True
+                    self._lines.append(
+                        f"{view.robot_id} LOST (no heartbeat for {now - view.last_beat:.2f} s)"
+                    )
+            if status:
+                for view in self.robots.values():
+                    self._lines.append(self._status_line(view, now))
+            lines, self._lines = self._lines, []
+        for line in lines:
+            self.out(line)
+
+    @staticmethod
+    def _status_line(view: RobotView, now: float) -> str:
+        st = view.state
+        span = view.last_state - view.first_state
+        rate = (view.states_seen - 1) / span if view.states_seen > 1 and span > 0 else 0.0
+        fault = st.get("fault")
+        flag = "LOST " if view.lost else ""
+        return (
+            f"{view.robot_id} {flag}mode={st.get('mode', '?')} seq={st.get('seq', '-')} "
+            f"rate={rate:.1f}Hz fault={fault['code'] if fault else 'none'}"
+        )
+
+    def send(self, robot_id: str, command: str, payload: str = "{}", timeout: float = 5.0) -> dict[str, Any]:
+        """Send a command; the reply as a dict (error replies included)."""
+        replies = list(self.session.get(f"myarm/{robot_id}/cmd/{command}", payload=payload, timeout=timeout))
+        if not replies:
+            raise ArmError(f"no reply from myarm/{robot_id} to {command!r} within {timeout} s")
+        r = replies[0]
+        body = (r.ok if r.ok is not None else r.err).payload.to_string()
+        try:
+            return dict(json.loads(body))
+        except ValueError:
+            return {"ok": False, "error": "no_reply", "message": body}
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):  # gone with the session already
+                sub.undeclare()
