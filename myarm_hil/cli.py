@@ -213,7 +213,7 @@ def _monitor(args: argparse.Namespace) -> int:
     from myarm_hil.supervisor.monitor import Monitor
     from myarm_hil.supervisor.telemetry import zenoh_config
 
-    conf = zenoh_config(listen=[], connect=args.connect, file=args.zenoh)
+    conf = zenoh_config(listen=None if args.zenoh else [], connect=args.connect, file=args.zenoh)
     stop = False
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -257,7 +257,7 @@ def _serve(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: S
 
     scheme, _, _ = parse_url(args.backend)
     clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
-    listen = args.listen if args.listen is not None else [DEFAULT_LISTEN]
+    listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])
     conf = zenoh_config(listen=listen, connect=args.connect, file=args.zenoh)
     backend = open_backend(args.backend, model=model, clock=clock)
     with backend, zenoh.open(conf) as session:

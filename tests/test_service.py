@@ -281,3 +281,62 @@ def test_monitor_sends_a_command(served: tuple[subprocess.Popen[str], str]) -> N
     assert reply["ok"] is True and reply["mode"] == "idle"
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=20) == 0
+
+
+def test_access_control_with_operator_monitor_and_anonymous_sessions() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "myarm_hil.cli",
+            "serve",
+            "--backend",
+            "sim://",
+            "--robot-id",
+            "r7",
+            "--zenoh",
+            "config/zenoh-acl.json5",
+            "--listen",
+            endpoint,
+            "--fast",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None and proc.stderr is not None
+        assert proc.stdout.readline(), proc.stderr.read()[-2000:]
+        configs = {
+            "operator": zenoh_config(file=str(ROOT / "config/zenoh-operator.json5"), connect=[endpoint]),
+            "monitor": zenoh_config(file=str(ROOT / "config/zenoh-monitor.json5"), connect=[endpoint]),
+            "anonymous": zenoh_config(listen=[], connect=[endpoint]),
+        }
+        seen: dict[str, int] = {}
+        answers: dict[str, list[str]] = {}
+        for who, conf in configs.items():
+            count = [0]
+            with zenoh.open(conf) as session:
+                sub = session.declare_subscriber(
+                    "myarm/r7/state", lambda _s, c=count: c.__setitem__(0, c[0] + 1)
+                )
+                time.sleep(1.0)
+                replies = list(session.get("myarm/r7/cmd/status", payload="{}", timeout=2.0))
+                answers[who] = [r.ok.payload.to_string() for r in replies if r.ok is not None]
+                sub.undeclare()
+            seen[who] = count[0]
+        # The operator's command works; the monitor's and the anonymous one's are refused.
+        assert len(answers["operator"]) == 1 and json.loads(answers["operator"][0])["ok"] is True
+        assert answers["monitor"] == [] and answers["anonymous"] == []
+        # State still reaches the monitor (and the operator), not the anonymous session.
+        assert seen["monitor"] > 3 and seen["operator"] > 3
+        assert seen["anonymous"] == 0
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)

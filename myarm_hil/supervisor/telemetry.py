@@ -52,7 +52,9 @@ def zenoh_config(
     connect: Sequence[str] = (),
     file: str | None = None,
 ) -> Any:
-    """A peer-mode Zenoh config: loopback only unless told otherwise, multicast scouting off."""
+    """A Zenoh config. Without ``file``: peer mode, multicast scouting off, listening on
+    ``listen`` (default loopback only). With ``file``, its settings, and ``listen`` /
+    ``connect`` replace its endpoints when given."""
     zenoh = _zenoh()
     try:
         conf = zenoh.Config.from_file(file) if file else zenoh.Config()
@@ -61,9 +63,10 @@ def zenoh_config(
     if not file:
         conf.insert_json5("mode", json.dumps("peer"))
         conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5(
-            "listen/endpoints", json.dumps(list(listen if listen is not None else [DEFAULT_LISTEN]))
-        )
+        if listen is None:
+            listen = [DEFAULT_LISTEN]
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return conf
