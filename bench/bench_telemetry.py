@@ -84,9 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         results["publishing, no subscriber"] = summary(timed_run(model, scene, cfg, plan, [telemetry.sink]))
         telemetry.close()
     base = results["no publishing"]["median_ms"]
-    print(
-        f"python {sys.version.split()[0]}, zenoh (eclipse-zenoh), {results['no publishing']['ticks']} ticks per run"
-    )
+    n = results["no publishing"]["ticks"]
+    print(f"python {sys.version.split()[0]}, eclipse-zenoh, {n} ticks per run")
     print(f"{'run':<30} {'median ms':>10} {'p99 ms':>8} {'ratio':>7}")
     for name, r in results.items():
         print(f"{name:<30} {r['median_ms']:10.3f} {r['p99_ms']:8.3f} {r['median_ms'] / base:7.2f}")
