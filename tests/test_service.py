@@ -30,8 +30,8 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@pytest.fixture
-def served() -> Iterator[tuple[subprocess.Popen[str], str]]:
+def start_serve(*extra: str) -> tuple[subprocess.Popen[str], str]:
+    """``myarm-hil serve --backend sim:// --robot-id r7`` on a free loopback port, once it is ready."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
         [
@@ -45,7 +45,7 @@ def served() -> Iterator[tuple[subprocess.Popen[str], str]]:
             "r7",
             "--listen",
             endpoint,
-            "--fast",
+            *extra,
         ],
         cwd=ROOT,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
@@ -53,17 +53,37 @@ def served() -> Iterator[tuple[subprocess.Popen[str], str]]:
         stderr=subprocess.PIPE,
         text=True,
     )
+    assert proc.stdout is not None and proc.stderr is not None
+    line = proc.stdout.readline()
+    if not line:
+        proc.communicate(timeout=10)
+        pytest.fail("serve exited before it was ready")
+    assert json.loads(line)["serving"] == "myarm/r7"
+    return proc, endpoint
+
+
+def finish(proc: subprocess.Popen[str]) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.communicate(timeout=10)  # also closes the pipes
+
+
+@pytest.fixture
+def served() -> Iterator[tuple[subprocess.Popen[str], str]]:
+    proc, endpoint = start_serve("--fast")
     try:
-        assert proc.stdout is not None and proc.stderr is not None
-        line = proc.stdout.readline()
-        assert line, f"serve exited: {proc.stderr.read()[-2000:]}"
-        ready = json.loads(line)
-        assert ready["serving"] == "myarm/r7"
         yield proc, endpoint
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate(timeout=10)  # also closes the pipes
+        finish(proc)
+
+
+@pytest.fixture
+def served_realtime() -> Iterator[tuple[subprocess.Popen[str], str]]:
+    proc, endpoint = start_serve()
+    try:
+        yield proc, endpoint
+    finally:
+        finish(proc)
 
 
 def ask(session: Any, name: str, payload: str = "{}") -> dict[str, Any]:
@@ -130,39 +150,6 @@ def test_estop_latches_until_reset(served: tuple[subprocess.Popen[str], str]) ->
         assert ask(session, "status")["fault"] is None
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=20) == 0, proc.stderr.read() if proc.stderr else ""
-
-
-@pytest.fixture
-def served_realtime() -> Iterator[tuple[subprocess.Popen[str], str]]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "myarm_hil.cli",
-            "serve",
-            "--backend",
-            "sim://",
-            "--robot-id",
-            "r7",
-            "--listen",
-            endpoint,
-        ],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert proc.stdout is not None and proc.stderr is not None
-        line = proc.stdout.readline()
-        assert line, f"serve exited: {proc.stderr.read()[-2000:]}"
-        yield proc, endpoint
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate(timeout=10)
 
 
 def test_a_burst_of_bad_commands_is_answered_and_the_loop_keeps_its_rate(
@@ -284,32 +271,8 @@ def test_monitor_sends_a_command(served: tuple[subprocess.Popen[str], str]) -> N
 
 
 def test_access_control_with_operator_monitor_and_anonymous_sessions() -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "myarm_hil.cli",
-            "serve",
-            "--backend",
-            "sim://",
-            "--robot-id",
-            "r7",
-            "--zenoh",
-            "config/zenoh-acl.json5",
-            "--listen",
-            endpoint,
-            "--fast",
-        ],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc, endpoint = start_serve("--zenoh", "config/zenoh-acl.json5", "--fast")
     try:
-        assert proc.stdout is not None and proc.stderr is not None
-        assert proc.stdout.readline(), proc.stderr.read()[-2000:]
         configs = {
             "operator": zenoh_config(file=str(ROOT / "config/zenoh-operator.json5"), connect=[endpoint]),
             "monitor": zenoh_config(file=str(ROOT / "config/zenoh-monitor.json5"), connect=[endpoint]),
@@ -337,6 +300,4 @@ def test_access_control_with_operator_monitor_and_anonymous_sessions() -> None:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
     finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate(timeout=10)
+        finish(proc)
