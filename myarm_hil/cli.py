@@ -125,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(emulate_main(argv[1:]))
     args = _parser().parse_args(argv)
     if args.command == "monitor":
-        return _guarded_plain(lambda: _monitor(args))
+        return _guarded(args, lambda: _monitor(args))
     if args.command == "check":
         return _guarded(args, lambda: _check(args))
     try:
@@ -157,7 +157,7 @@ def _guarded(args: argparse.Namespace, body: Callable[[], int]) -> int:
         return body()
     except ArmError as exc:
         print(f"myarm-hil: error: {exc}", file=sys.stderr)
-        if args.json:
+        if getattr(args, "json", False):
             print(json.dumps({"result": "error", "error": str(exc)}))
         return 2
 
@@ -194,14 +194,6 @@ def _check(args: argparse.Namespace) -> int:
     if "wiggle" in report:
         print(f"wiggle        {report['wiggle']}")
     return 0
-
-
-def _guarded_plain(body: Callable[[], int]) -> int:
-    try:
-        return body()
-    except ArmError as exc:
-        print(f"myarm-hil: error: {exc}", file=sys.stderr)
-        return 2
 
 
 def _monitor(args: argparse.Namespace) -> int:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
 from typing import Any
@@ -22,12 +23,12 @@ import numpy as np
 from myarm_hil.backend import Backend, Clock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError
-from myarm_hil.kinematics.arm import ArmModel, fk
+from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin
 from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.loop import Supervisor, TickRecord
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
-from myarm_hil.supervisor.telemetry import Telemetry, quaternion_xyzw
+from myarm_hil.supervisor.telemetry import Telemetry, state_dict
 
 log = logging.getLogger(__name__)
 
@@ -249,20 +250,19 @@ class Service:
             self._latch("backend", str(exc))
             return
         self.telemetry.state_seq += 1
-        T = fk(self.model, st.q)
-        msg = {
-            "seq": self.telemetry.state_seq,
-            "t": self.clock.now(),
-            "mode": self.mode,
-            "q": [float(x) for x in st.q],
-            "dq": [float(x) for x in st.dq],
-            "q_cmd": [float(x) for x in st.q],
-            "ee": {"position": [float(x) for x in T[:3, 3]], "quaternion_xyzw": quaternion_xyzw(T[:3, :3])},
-            "gripper": st.gripper,
-            "safety": {"status": "held", "reasons": [], "cond": None},
-            "fault": self.fault,
-            "joint_margin_min": float(np.min(np.minimum(st.q - self.model.q_min, self.model.q_max - st.q))),
-        }
+        msg = state_dict(
+            self.telemetry.state_seq,
+            self.clock.now(),
+            self.mode,
+            st,
+            st.q,
+            fk(self.model, st.q),
+            status="held",
+            reasons=[],
+            cond=math.nan,
+            fault=self.fault,
+        )
+        msg["joint_margin_min"] = float(np.min(joint_margin(self.model, st.q)))
         self.telemetry.publish_state(msg)
 
 

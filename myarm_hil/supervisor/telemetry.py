@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from myarm_hil.backend import JointState
 from myarm_hil.errors import ConfigError
 from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.loop import TickRecord
@@ -92,28 +93,52 @@ def quaternion_xyzw(R: np.ndarray) -> list[float]:
     return [float(x) for x in q]
 
 
-def state_message(seq: int, rec: TickRecord, fault: dict[str, str] | None) -> dict[str, object]:
-    """The JSON object published on ``myarm/<id>/state`` for one tick."""
-    reasons = [r.value for r in rec.sent.reasons]
+def state_dict(
+    seq: int,
+    t: float,
+    mode: str,
+    state: JointState,
+    q_cmd: np.ndarray,
+    T_s_ee: np.ndarray,
+    *,
+    status: str,
+    reasons: list[str],
+    cond: float,
+    fault: dict[str, str] | None,
+) -> dict[str, object]:
+    """The JSON object published on ``myarm/<id>/state`` (one schema for ticks and idle holds)."""
     return {
         "seq": seq,
-        "t": rec.t,
-        "mode": rec.state.value,
-        "q": [float(x) for x in rec.measured.q],
-        "dq": [float(x) for x in rec.measured.dq],
-        "q_cmd": [float(x) for x in rec.sent.q_target],
+        "t": t,
+        "mode": mode,
+        "q": [float(x) for x in state.q],
+        "dq": [float(x) for x in state.dq],
+        "q_cmd": [float(x) for x in q_cmd],
         "ee": {
-            "position": [float(x) for x in rec.T[:3, 3]],
-            "quaternion_xyzw": quaternion_xyzw(rec.T[:3, :3]),
+            "position": [float(x) for x in T_s_ee[:3, 3]],
+            "quaternion_xyzw": quaternion_xyzw(T_s_ee[:3, :3]),
         },
-        "gripper": rec.measured.gripper,
-        "safety": {
-            "status": reasons[0] if reasons else "ok",
-            "reasons": reasons,
-            "cond": rec.control.cond if math.isfinite(rec.control.cond) else None,
-        },
+        "gripper": state.gripper,
+        "safety": {"status": status, "reasons": reasons, "cond": cond if math.isfinite(cond) else None},
         "fault": fault,
     }
+
+
+def state_message(seq: int, rec: TickRecord, fault: dict[str, str] | None) -> dict[str, object]:
+    """The state object for one supervisor tick."""
+    reasons = [r.value for r in rec.sent.reasons]
+    return state_dict(
+        seq,
+        rec.t,
+        rec.state.value,
+        rec.measured,
+        rec.sent.q_target,
+        rec.T,
+        status=reasons[0] if reasons else "ok",
+        reasons=reasons,
+        cond=rec.control.cond,
+        fault=fault,
+    )
 
 
 class Telemetry:
