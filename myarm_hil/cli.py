@@ -315,10 +315,10 @@ def _plan_json(plan: Plan, model: ArmModel) -> dict[str, object]:
     return {
         "result": "feasible",
         "robot": model.name,
-        "insertion_depth_m": plan.poses.depth,
-        "grasp_yaw_deg": math.degrees(plan.poses.grasp_yaw),
-        "place_yaw_deg": math.degrees(plan.poses.place_yaw),
-        "cube_goal_position_m": [float(x) for x in plan.poses.T_s_cube_goal[:3, 3]],
+        "insertion_depth_m": plan.task.depth,
+        "grasp_yaw_deg": math.degrees(plan.task.grasp_yaw),
+        "place_yaw_deg": math.degrees(plan.task.place_yaw),
+        "cube_goal_position_m": [float(x) for x in plan.task.T_s_cube_goal[:3, 3]],
         "duration_s": plan.duration,
         "waypoints": [
             {
@@ -363,7 +363,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
         report = backend.report() if hasattr(backend, "report") else None
     summary = {
         **result.summary(),
-        "insertion_depth_m": plan.poses.depth,
+        "insertion_depth_m": plan.task.depth,
         "plan_notes": list(plan.notes),
     }
     if report is not None:
@@ -388,7 +388,7 @@ def _print_summary(result: RunResult, s: dict[str, object], plan: Plan) -> None:
         f"  cube       at ({final[0]:.4f}, {final[1]:.4f}, {final[2]:.4f}) m, "
         f"{float(s['cube_position_error_m']) * 1000:.4f} mm / "  # type: ignore[arg-type]
         f"{float(s['cube_orientation_error_rad']) * 1000:.4f} mrad from its goal "  # type: ignore[arg-type]
-        f"(insertion depth {plan.poses.depth * 1000:.1f} mm)"
+        f"(insertion depth {plan.task.depth * 1000:.1f} mm)"
     )
     print(
         f"  tracking   peak {result.peak_position_error * 1000:.3f} mm, "

@@ -394,6 +394,7 @@ class SupervisorConfig:
     command_timeout: float = 0.1
     settle_time: float = 1.0
     gripper_timeout: float = 3.0
+    pause_ramp: float = 0.3
     kp_rotation: float = 2.5
     kp_translation: float = 4.0
     damping_max: float = 0.05
@@ -432,6 +433,7 @@ def load_supervisor(
     timeout = lp.number("command_timeout_s", d.command_timeout, lo=0.001, hi=1.0, unit="s")
     settle = lp.number("settle_time_s", d.settle_time, lo=0.0, hi=10.0, unit="s")
     gripper_timeout = lp.number("gripper_timeout_s", d.gripper_timeout, lo=0.1, hi=60.0, unit="s")
+    pause_ramp = lp.number("pause_ramp_s", d.pause_ramp, lo=0.0, hi=5.0, unit="s")
     lp.finish()
     if rate_hz is not None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 1000.0):
@@ -490,6 +492,7 @@ def load_supervisor(
         command_timeout=timeout,
         settle_time=settle,
         gripper_timeout=gripper_timeout,
+        pause_ramp=pause_ramp,
         kp_rotation=kp_r,
         kp_translation=kp_t,
         damping_max=lam,

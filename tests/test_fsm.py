@@ -40,6 +40,9 @@ def _fsm_in(state: State) -> TaskFSM:
     if state is State.STOPPED:
         fsm.fire(Event.STOP, 0.0)
         return fsm
+    if state is State.MOVE:
+        fsm.fire(Event.MOVE, 0.0)
+        return fsm
     t = 0.0
     for event, target in HAPPY_PATH:
         if fsm.state is state:
@@ -94,6 +97,20 @@ def test_happy_path_visits_every_state_in_order() -> None:
         assert prev.target is nxt.source
     assert fsm.log[0].source is State.IDLE
     assert fsm.log[-1].target is State.DONE
+
+
+def test_a_single_move_is_idle_move_done_and_not_a_task_step() -> None:
+    fsm = TaskFSM()
+    fsm.fire(Event.MOVE, 0.0, "home")
+    assert fsm.state is State.MOVE
+    # A move is not part of the task: none of the task's events apply to it.
+    for event in (Event.START, Event.GRASPED, Event.RELEASED, Event.MOVE):
+        assert not fsm.accepts(event)
+    fsm.fire(Event.MOTION_DONE, 4.0)
+    assert fsm.visited == [State.IDLE, State.MOVE, State.DONE]
+    # No task state starts a move.
+    for s in ACTIVE_STATES:
+        assert not TaskFSM(state=s).accepts(Event.MOVE)
 
 
 def test_transitions_are_frozen_records() -> None:

@@ -394,7 +394,7 @@ def test_stop_requested_before_run(
 
 
 @pytest.mark.timeout(120)
-def test_stop_requested_mid_run_holds_the_arm(
+def test_stop_mid_run_decelerates_along_the_path_then_holds(
     model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
 ) -> None:
     box: list[Supervisor] = []
@@ -407,10 +407,105 @@ def test_stop_requested_mid_run_holds_the_arm(
     r = run.result
     assert r.result == "stopped"
     assert r.fault is None
-    assert r.ticks == 61
+    ramp_ticks = round(cfg.pause_ramp / cfg.dt)
+    assert r.ticks == 61 + ramp_ticks
     assert r.states == ["idle", "approach", "stopped"]
+    after = run.records[61:]
+    # The reference's speed ramps down linearly to zero ...
+    assert [rec.speed for rec in after] == pytest.approx(
+        [1.0 - (i + 1) / ramp_ticks for i in range(ramp_ticks)], abs=1e-9
+    )
+    # ... so the commanded speed falls, and the arm keeps on its path while it slows.
+    speeds = [float(np.linalg.norm(rec.sent.dq)) for rec in run.records[60:]]
+    assert speeds[0] > 0.05
+    assert speeds[-1] < 0.02 * speeds[0]
+    assert max(rec.position_error for rec in after) < 1e-3
+    assert max(rec.rotation_error for rec in after) < 1e-2
+    # No command asked more acceleration than the limit (the safety layer did not clamp).
+    assert not any(rec.sent.reasons for rec in after)
+
+
+@pytest.mark.timeout(120)
+def test_immediate_stop_holds_at_the_next_tick(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    box: list[Supervisor] = []
+
+    def halt_at_60(rec: TickRecord) -> None:
+        if rec.k == 60:
+            box[0].request_stop(immediate=True)
+
+    run = _run(model, scene, cfg, plan, before=box.append, extra_sinks=(halt_at_60,))
+    r = run.result
+    assert (r.result, r.ticks, r.states) == ("stopped", 61, ["idle", "approach", "stopped"])
+    assert r.transitions[-1].detail == "emergency stop"
     # The arm was moving at tick 60 and is held now.
     assert float(np.max(np.abs(run.records[-1].sent.dq))) > 0.0
+
+
+@pytest.mark.timeout(120)
+def test_pause_freezes_the_reference_and_resume_finishes_the_task(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan, nominal: Run
+) -> None:
+    box: list[Supervisor] = []
+    pause_k, resume_k = 60, 160
+
+    def pause_resume(rec: TickRecord) -> None:
+        if rec.k == pause_k:
+            box[0].pause()
+        elif rec.k == resume_k:
+            box[0].resume()
+
+    run = _run(model, scene, cfg, plan, before=box.append, extra_sinks=(pause_resume,))
+    r = run.result
+    assert r.result == "done", r.fault
+    assert r.states == nominal.result.states
+    ramp = round(cfg.pause_ramp / cfg.dt)
+    # The time from pause to resume adds to the run (the two ramps lose half their length each).
+    assert r.ticks == pytest.approx(nominal.result.ticks + (resume_k - pause_k), abs=2)
+    held = run.records[pause_k + ramp + 1 : resume_k + 1]
+    assert all(rec.speed == 0.0 and rec.paused for rec in held)
+    # Held still: the reference is frozen and the arm with it (the feedback removes the last
+    # of the ramp's lag, then nothing moves).
+    p_held = np.array([rec.T[:3, 3] for rec in held])
+    assert float(np.max(np.ptp(p_held, axis=0))) < 1e-4
+    q_late = np.array([rec.measured.q for rec in held[len(held) // 2 :]])
+    assert float(np.max(np.ptp(q_late, axis=0))) < 1e-5
+    assert len({rec.reference.segment for rec in held}) == 1
+    np.testing.assert_array_equal(held[0].reference.T_d, held[-1].reference.T_d)
+    # Commands kept flowing while paused (the backend's watchdog stays fed).
+    assert run.sim.commands_received == r.ticks
+    # The task ends as well as without the pause.
+    assert r.peak_position_error < 1e-3 and r.peak_rotation_error < 1e-2
+    np.testing.assert_allclose(r.T_s_cube_final, nominal.result.T_s_cube_final, atol=1e-5)
+    assert not r.safety_interventions
+
+
+@pytest.mark.timeout(120)
+def test_pause_during_the_settle_wait_keeps_the_gripper_closed(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    box: list[Supervisor] = []
+    seen: dict[str, int] = {}
+    hold_ticks = 60
+
+    def pause_in_release(rec: TickRecord) -> None:
+        if rec.state is State.RELEASE and "release" not in seen:
+            seen["release"] = rec.k
+            box[0].pause()
+        if "release" in seen and rec.k == seen["release"] + hold_ticks:
+            box[0].resume()
+
+    run = _run(model, scene, cfg, plan, before=box.append, extra_sinks=(pause_in_release,))
+    assert run.result.result == "done", run.result.fault
+    release = [rec for rec in run.records if rec.state is State.RELEASE]
+    # The settle wait runs on the reference clock: the gripper stayed closed through the pause
+    # (longer than the 1 s settle time) and opened only after the resume.
+    assert hold_ticks * cfg.dt > cfg.settle_time
+    before_resume = [rec for rec in release if rec.k <= seen["release"] + hold_ticks]
+    assert all(rec.measured.gripper == pytest.approx(0.0) for rec in before_resume)
+    assert all(rec.attached for rec in before_resume)
+    assert len(release) > hold_ticks + cfg.settle_time / cfg.dt
 
 
 @pytest.mark.timeout(120)
@@ -539,4 +634,25 @@ def test_task_timeout_is_a_fault(
     assert r.fault is not None
     assert r.fault.code == "timeout"
     assert "approach" in r.fault.message
-    assert r.sim_time == pytest.approx(2.0 + 2 * cfg.dt, abs=cfg.dt)
+    # The first tick past 2 s of played reference time.
+    assert r.sim_time == pytest.approx(2.0 + cfg.dt)
+
+
+@pytest.mark.timeout(120)
+def test_paused_time_does_not_count_toward_the_timeout(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    box: list[Supervisor] = []
+
+    def pause_10_to_110(rec: TickRecord) -> None:
+        if rec.k == 10:
+            box[0].pause()
+        elif rec.k == 110:
+            box[0].resume()
+
+    run = _run(model, scene, cfg, plan, max_time=2.0, before=box.append, extra_sinks=(pause_10_to_110,))
+    r = run.result
+    assert r.fault is not None and r.fault.code == "timeout"
+    # 2 s played + 5 s from pause to resume (the ramps lose half their length each way, and
+    # the pause-to-resume span includes the down ramp).
+    assert r.ticks == pytest.approx(41 + 100, abs=2)

@@ -30,7 +30,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_serve(*extra: str) -> tuple[subprocess.Popen[str], str]:
+def start_serve(
+    *extra: str, robot_id: str = "r7", backend: str = "sim://"
+) -> tuple[subprocess.Popen[str], str]:
     """``myarm-hil serve --backend sim:// --robot-id r7`` on a free loopback port, once it is ready."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
@@ -40,9 +42,9 @@ def start_serve(*extra: str) -> tuple[subprocess.Popen[str], str]:
             "myarm_hil.cli",
             "serve",
             "--backend",
-            "sim://",
+            backend,
             "--robot-id",
-            "r7",
+            robot_id,
             "--listen",
             endpoint,
             *extra,
@@ -58,7 +60,7 @@ def start_serve(*extra: str) -> tuple[subprocess.Popen[str], str]:
     if not line:
         proc.communicate(timeout=10)
         pytest.fail("serve exited before it was ready")
-    assert json.loads(line)["serving"] == "myarm/r7"
+    assert json.loads(line)["serving"] == f"myarm/{robot_id}"
     return proc, endpoint
 
 
@@ -301,3 +303,222 @@ def test_access_control_with_operator_monitor_and_anonymous_sessions() -> None:
         assert proc.wait(timeout=20) == 0
     finally:
         finish(proc)
+
+
+class StateLog:
+    """Every state sample of one robot, with its arrival time (thread-safe)."""
+
+    def __init__(self, session: Any, robot_id: str = "r7") -> None:
+        self._lock = threading.Lock()
+        self._items: list[tuple[float, dict[str, Any]]] = []
+        self._sub = session.declare_subscriber(f"myarm/{robot_id}/state", self._on)
+
+    def _on(self, sample: Any) -> None:
+        with self._lock:
+            self._items.append((time.monotonic(), json.loads(sample.payload.to_string())))
+
+    @property
+    def items(self) -> list[tuple[float, dict[str, Any]]]:
+        with self._lock:
+            return list(self._items)
+
+    def wait(self, pred: Any, timeout: float, what: str) -> dict[str, Any]:
+        """The first sample (from now on) for which ``pred`` holds."""
+        start = len(self.items)
+        deadline = time.monotonic() + timeout
+        while True:
+            for _, msg in self.items[start:]:
+                if pred(msg):
+                    return msg
+            last = self.items[-1][1] if self.items else {}
+            assert time.monotonic() < deadline, f"{what}: last state mode={last.get('mode')}"
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+HOME_Q = [0.0, 0.0, 0.0, -1.5707963, 0.0, -1.5707963, 0.0]  # config/robot-report.toml
+
+
+def test_home_gripper_and_commands_out_of_turn() -> None:
+    proc, endpoint = start_serve("--fast", backend="sim://?q0=zero")
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            log = StateLog(session)
+            first = log.wait(lambda m: m["mode"] == "idle", 10, "idle state")
+            assert max(abs(x) for x in first["q"]) < 1e-9  # sim://?q0=zero
+            assert len(first["joint_margin"]) == 7 and first["paused"] is False
+            # Out of turn: nothing runs, so there is nothing to pause or resume.
+            for name in ("pause", "resume"):
+                r = ask(session, name)
+                assert (r["ok"], r["error"]) == (False, "not_running"), r
+            # The gripper: bad actions are refused naming what is allowed; good ones move it.
+            for payload in ("{}", '{"action": "half"}', '{"action": 1}'):
+                r = ask(session, "gripper", payload)
+                assert r["error"] == "bad_payload" and '"open" or "close"' in r["message"], r
+            assert ask(session, "gripper", '{"action": "close"}')["target"] == 0.0
+            log.wait(lambda m: m["gripper"] == 0.0, 10, "gripper closed")
+            assert ask(session, "gripper", '{"action": "open"}')["ok"] is True
+            log.wait(lambda m: m["gripper"] == 1.0, 10, "gripper open")
+            # home: a planned motion outside the task, through the safety layer.
+            r = ask(session, "home")
+            assert r["ok"] and r["at_home"] is False
+            assert ask(session, "start")["error"] == "busy"
+            assert ask(session, "gripper", '{"action": "close"}')["error"] == "busy"
+            log.wait(lambda m: m["mode"] == "move", 30, "moving home")
+            done = log.wait(lambda m: m["mode"] == "done", 30, "home reached")
+            assert max(abs(a - b) for a, b in zip(done["q"], HOME_Q, strict=True)) < 2e-3
+            status = ask(session, "status")
+            assert status["last_result"] == {
+                "motion": "home",
+                "result": "done",
+                "fault": None,
+                "ticks": status["last_result"]["ticks"],
+            }
+            assert ask(session, "home")["at_home"] is True
+            # Every state went out in order; the move went idle -> move -> done.
+            modes = [m["mode"] for _, m in log.items]
+            seen = [m for i, m in enumerate(modes) if i == 0 or modes[i - 1] != m]
+            assert seen[-3:] == ["planning", "move", "done"], seen
+            seqs = [m["seq"] for _, m in log.items]
+            assert all(b > a for a, b in itertools.pairwise(seqs))
+            log.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0, proc.stderr.read() if proc.stderr else ""
+    finally:
+        finish(proc)
+
+
+def test_pause_holds_the_arm_and_resume_finishes_the_task(
+    served_realtime: tuple[subprocess.Popen[str], str],
+) -> None:
+    proc, endpoint = served_realtime
+    events: list[dict[str, Any]] = []
+    with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+        session.declare_subscriber(
+            "myarm/r7/event", lambda s: events.append(json.loads(s.payload.to_string()))
+        )
+        log = StateLog(session)
+        log.wait(lambda m: m["mode"] == "idle", 10, "idle state")
+        assert ask(session, "start")["ok"] is True
+        log.wait(lambda m: m["mode"] == "transport", 90, "transport")
+        r = ask(session, "pause")
+        assert (r["ok"], r["paused"]) == (True, True)
+        assert ask(session, "pause")["error"] == "already_paused"
+        assert ask(session, "status")["paused"] is True
+        # Within the 0.3 s ramp (and some slack) the reference stops; the arm then stands still.
+        held = log.wait(lambda m: m["speed"] == 0.0, 2, "speed 0")
+        assert held["paused"] is True and held["mode"] == "transport"
+        time.sleep(1.0)
+        later = log.items[-1][1]
+        assert later["seq"] > held["seq"] + 10  # still ticking (and commanding) while paused
+        assert later["mode"] == "transport" and later["speed"] == 0.0
+        assert max(abs(a - b) for a, b in zip(later["q"], held["q"], strict=True)) < 2e-3
+        r = ask(session, "resume")
+        assert (r["ok"], r["paused"]) == (True, False)
+        assert ask(session, "resume")["error"] == "not_paused"
+        log.wait(lambda m: m["speed"] == 1.0, 2, "speed back to 1")
+        log.wait(lambda m: m["mode"] == "done", 60, "task done")
+        assert ask(session, "status")["last_result"]["result"] == "done"
+        log.close()
+    kinds = [e["kind"] for e in events]
+    assert "paused" in kinds and "resumed" in kinds
+    assert kinds.index("paused") < kinds.index("resumed")
+    seqs = [e["seq"] for e in events]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0
+
+
+def test_stop_is_controlled_and_estop_is_immediate(
+    served_realtime: tuple[subprocess.Popen[str], str],
+) -> None:
+    proc, endpoint = served_realtime
+    with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+        log = StateLog(session)
+        log.wait(lambda m: m["mode"] == "idle", 10, "idle state")
+        assert ask(session, "start")["ok"] is True
+        log.wait(lambda m: m["mode"] == "approach" and m["speed"] == 1.0, 90, "approach")
+        time.sleep(1.0)
+        assert ask(session, "stop")["mode"] == "stopping"
+        stopped = log.wait(lambda m: m["mode"] == "stopped", 5, "stopped")
+        # Decelerated: between the command and "stopped" the speed fell through the ramp.
+        ramp = [m["speed"] for _, m in log.items if m["mode"] == "approach" and 0.0 < m["speed"] < 1.0]
+        assert len(ramp) >= 3 and ramp == sorted(ramp, reverse=True)
+        assert stopped["fault"] is None
+        # estop: latched and immediate.
+        assert ask(session, "reset")["mode"] == "idle"
+        assert ask(session, "start")["ok"] is True
+        log.wait(lambda m: m["mode"] == "approach", 90, "approach again")
+        assert ask(session, "estop")["mode"] == "fault"
+        halted = log.wait(lambda m: m["mode"] in ("stopped", "fault"), 2, "halted")
+        assert halted["speed"] == 1.0 or halted["mode"] == "fault"  # no ramp before the halt
+        log.wait(lambda m: m["mode"] == "fault", 2, "fault mode")
+        assert ask(session, "start")["error"] == "faulted"
+        assert ask(session, "home")["error"] == "faulted"
+        assert ask(session, "gripper", '{"action": "open"}')["error"] == "faulted"
+        log.close()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=20) == 0
+
+
+def test_two_robots_on_one_network_are_monitored_together() -> None:
+    a, endpoint_a = start_serve("--fast", robot_id="left")
+    b, endpoint_b = start_serve("--fast", "--connect", endpoint_a, robot_id="right")
+    mon = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "myarm_hil.cli",
+            "monitor",
+            "--all",
+            "--connect",
+            endpoint_a,
+            "--duration",
+            "60",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    lines: list[str] = []
+
+    def read() -> None:
+        assert mon.stdout is not None
+        for line in mon.stdout:
+            lines.append(line.strip())
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 20
+        while not all(
+            any(line.startswith(f"{rid} mode=idle") for line in lines) for rid in ("left", "right")
+        ):
+            assert time.monotonic() < deadline, f"not both robots seen: {lines[-6:]}"
+            time.sleep(0.05)
+        status = next(line for line in lines if line.startswith("right mode=idle"))
+        # The status line: mode, rate, the tightest joint's margin and the fault.
+        assert "margin=" in status and "°@J" in status and "fault=none" in status, status
+        # Commands go to one robot only.
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint_b])) as session:
+            replies = list(session.get("myarm/right/cmd/home", payload="{}", timeout=5.0))
+            assert json.loads(replies[0].ok.payload.to_string())["at_home"] is True
+            replies = list(session.get("myarm/*/cmd/status", payload="{}", timeout=5.0))
+            ids = sorted(str(r.ok.key_expr).split("/")[1] for r in replies)
+            assert ids == ["left", "right"]
+        b.kill()
+        deadline = time.monotonic() + 5
+        while not any(line.startswith("right LOST") for line in lines):
+            assert time.monotonic() < deadline, f"loss not reported: {lines[-6:]}"
+            time.sleep(0.02)
+        assert not any(line.startswith("left LOST") for line in lines)
+    finally:
+        mon.terminate()
+        mon.communicate(timeout=10)
+        reader.join(timeout=5)
+        finish(b)
+        finish(a)

@@ -1,7 +1,8 @@
 """The task's finite-state machine: states as an Enum, transitions as a table, events in.
 
 idle → approach → grasp → transport → insert → release → retreat → return → done, with fault
-(latched; only ``reset`` leaves it) and stopped reachable from every active state. The report's
+(latched; only ``reset`` leaves it) and stopped reachable from every active state. A single
+motion outside the task (``home``) is idle → move → done. The report's
 states map onto these: approach + wait_grasp = approach; the grasp event = grasp;
 post_grasp_motion + wait_release = transport + insert + release; return_home = retreat + return.
 """
@@ -23,6 +24,7 @@ class State(enum.Enum):
     RELEASE = "release"
     RETREAT = "retreat"
     RETURN = "return"
+    MOVE = "move"
     DONE = "done"
     FAULT = "fault"
     STOPPED = "stopped"
@@ -30,6 +32,7 @@ class State(enum.Enum):
 
 class Event(enum.Enum):
     START = "start"
+    MOVE = "move"
     MOTION_DONE = "motion_done"
     GRASPED = "grasped"
     RELEASED = "released"
@@ -38,7 +41,7 @@ class Event(enum.Enum):
     RESET = "reset"
 
 
-MOTION_STATES = (State.APPROACH, State.TRANSPORT, State.INSERT, State.RETREAT, State.RETURN)
+MOTION_STATES = (State.APPROACH, State.TRANSPORT, State.INSERT, State.RETREAT, State.RETURN, State.MOVE)
 ACTIVE_STATES = (*MOTION_STATES, State.GRASP, State.RELEASE)
 
 TRANSITIONS: dict[tuple[State, Event], State] = {
@@ -50,6 +53,8 @@ TRANSITIONS: dict[tuple[State, Event], State] = {
     (State.RELEASE, Event.RELEASED): State.RETREAT,
     (State.RETREAT, Event.MOTION_DONE): State.RETURN,
     (State.RETURN, Event.MOTION_DONE): State.DONE,
+    (State.IDLE, Event.MOVE): State.MOVE,
+    (State.MOVE, Event.MOTION_DONE): State.DONE,
     **{(s, Event.FAULT): State.FAULT for s in (*ACTIVE_STATES, State.IDLE)},
     **{(s, Event.STOP): State.STOPPED for s in (*ACTIVE_STATES, State.IDLE)},
     (State.FAULT, Event.RESET): State.IDLE,

@@ -2,6 +2,12 @@
 
 A fault latches: the loop holds the arm, records why, and stops; nothing but a new run (an
 explicit reset) moves the arm again, and a new run starts from the measured position.
+
+Pause, resume and a controlled stop act on the reference's clock, not on the commands: the
+trajectory plays at a speed that ramps linearly between 1 and 0 over ``pause_ramp`` (the way a
+robot's speed slider scales its program), so the arm decelerates along its path and tracks it
+throughout; a paused arm is still commanded to its frozen reference every tick. ``estop`` is
+the one immediate halt.
 """
 
 from __future__ import annotations
@@ -10,7 +16,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -51,6 +57,9 @@ class TickRecord:
     rotation_error: float
     T_s_cube: Array
     attached: bool
+    margin: Array  # each joint's distance to its nearer limit, measured [rad]
+    speed: float  # playback speed of the reference (1 running, 0 paused) [-]
+    paused: bool
 
 
 Sink = Callable[[TickRecord], None]
@@ -139,7 +148,7 @@ class _Stats:
     def add(self, rec: TickRecord) -> None:
         self.peak_position = max(self.peak_position, rec.position_error)
         self.peak_rotation = max(self.peak_rotation, rec.rotation_error)
-        self.min_margin = min(self.min_margin, float(np.min(joint_margin(self.model, rec.measured.q))))
+        self.min_margin = min(self.min_margin, float(np.min(rec.margin)))
         self.max_speed = max(self.max_speed, float(np.max(np.abs(rec.measured.dq))))
         for reason in rec.sent.reasons:
             self.interventions[reason.value] = self.interventions.get(reason.value, 0) + 1
@@ -165,7 +174,8 @@ class Supervisor:
 
     ``clock`` is shared with a simulated backend (SimClock: as fast as it computes) or is the
     wall clock (real time). Every tick goes to each sink; ``on_transition`` hears FSM changes
-    as they happen (the CLI prints them).
+    as they happen (the CLI prints them). A plan with a ``move`` phase (see
+    :func:`~myarm_hil.supervisor.planner.make_move_plan`) is one motion outside the task.
     """
 
     def __init__(
@@ -197,18 +207,40 @@ class Supervisor:
         self.fault: Fault | None = None
         self.T_s_cube = scene.T_s_cube.copy()
         self.T_ee_cube: Array | None = None
-        # Generous cap: every phase plus gripper waits, twice over.
+        # Generous cap on running (not paused) time: every phase plus gripper waits, twice over.
         self.max_time = max_time if max_time is not None else 2.0 * plan.duration + 30.0
-        self._phase_t0 = 0.0
-        self._phase_ticks = 0
+        self._tau = 0.0  # the current phase's reference time at the next tick [s]
+        self._task_time = 0.0  # reference time played so far [s]
+        self._speed = 1.0
         self._gripper_cmd_t: float | None = None
         self._dq_prev = np.zeros(model.n)
         self._stop_requested = False
+        self._halt_requested = False
+        self._pause_requested = False
 
-    def request_stop(self) -> None:
-        """Ask the loop to hold the arm and end in ``stopped`` at the next tick (thread-safe:
-        a flag read once per tick)."""
+    # Requests are flags read once per tick: safe from another thread or a signal handler.
+    def request_stop(self, *, immediate: bool = False) -> None:
+        """End in ``stopped`` with the arm held: after decelerating along the path (a
+        controlled stop), or with ``immediate`` at the next tick (an emergency stop)."""
         self._stop_requested = True
+        self._halt_requested = self._halt_requested or immediate
+
+    def pause(self) -> None:
+        """Decelerate along the path and hold there (reference time frozen) until resumed."""
+        self._pause_requested = True
+
+    def resume(self) -> None:
+        """Accelerate back along the path from where the pause froze it."""
+        self._pause_requested = False
+
+    @property
+    def paused(self) -> bool:
+        return self._pause_requested
+
+    @property
+    def speed(self) -> float:
+        """The reference's playback speed now (1 running, 0 paused or stopped)."""
+        return self._speed
 
     # ------------------------------------------------------------------ run
     def run(self) -> RunResult:
@@ -217,15 +249,20 @@ class Supervisor:
         t0 = self.clock.now()
         stats = _Stats(self.model)
         k = 0
-        self._fire(Event.START, t0)
-        self._phase_t0 = t0
+        # Asked to stop or pause before the first tick: the arm is at rest, so no ramp.
+        self._speed = 0.0 if self._stop_requested or self._pause_requested else 1.0
+        self._fire(Event.MOVE if State.MOVE in self.plan.phases else Event.START, t0)
         while self.fsm.state not in (State.DONE, State.FAULT, State.STOPPED):
             t = t0 + k * dt
             try:
                 self.clock.sleep_until(t)
-                if self._stop_requested:
+                if self._halt_requested:
+                    self._stop(t, "emergency stop")
+                    break
+                if self._stop_requested and self._speed == 0.0:
                     self._stop(t, "stop requested")
                     break
+                self._ramp_speed()
                 rec = self._tick(k, t)
                 k += 1
                 stats.add(rec)
@@ -241,7 +278,7 @@ class Supervisor:
                 # A failing sink (or anything else) must not leave the arm on its last command.
                 self.backend.hold()
                 raise
-            if t - t0 > self.max_time and self.fsm.state not in (State.DONE, State.FAULT):
+            if self._task_time > self.max_time + 1e-9 and self.fsm.state not in (State.DONE, State.FAULT):
                 self._latch(
                     t,
                     "timeout",
@@ -256,7 +293,7 @@ class Supervisor:
             sim_time=k * dt,
             wall_time=time.perf_counter() - wall0,
             T_s_cube_final=self.T_s_cube.copy(),
-            T_s_cube_goal=self.plan.poses.T_s_cube_goal,
+            T_s_cube_goal=self.T_s_cube_goal,
             peak_position_error=stats.peak_position,
             peak_rotation_error=stats.peak_rotation,
             min_joint_margin=stats.min_margin,
@@ -266,7 +303,21 @@ class Supervisor:
             segment_stats=stats.segments,
         )
 
+    @property
+    def T_s_cube_goal(self) -> Array:
+        """Where the plan puts the cube (a move leaves it where it is)."""
+        return self.plan.poses.T_s_cube_goal if self.plan.poses is not None else self.scene.T_s_cube
+
     # ------------------------------------------------------------------ one tick
+    def _ramp_speed(self) -> None:
+        target = 0.0 if self._pause_requested or self._stop_requested else 1.0
+        ramp = self.cfg.pause_ramp
+        step = self.cfg.dt / ramp if ramp > 0.0 else 1.0
+        if abs(target - self._speed) <= step + 1e-9:
+            self._speed = target  # exactly: "stopped" is speed == 0.0
+        else:
+            self._speed += step if target > self._speed else -step
+
     def _tick(self, k: int, t: float) -> TickRecord:
         dt = self.cfg.dt
         state = self.backend.read()
@@ -278,7 +329,8 @@ class Supervisor:
         if self.T_ee_cube is not None:
             self.T_s_cube = T @ self.T_ee_cube
         fsm_state = self.fsm.state
-        ref, finished = self._reference(t)
+        tau, speed = self._tau, self._speed
+        ref, finished = self._reference(tau, speed)
         if self.cfg.discretization == "midpoint":
             ctrl = control(
                 state.q,
@@ -286,7 +338,7 @@ class Supervisor:
                 J,
                 ref,
                 self.gains,
-                feedforward=self._reference(t + 0.5 * dt)[0].V_d,
+                feedforward=self._reference(tau + 0.5 * speed * dt, speed)[0].V_d,
                 jacobian=self._jacobian,
                 dt=dt,
             )
@@ -316,6 +368,9 @@ class Supervisor:
             er,
             self.T_s_cube.copy(),
             self.T_ee_cube is not None,
+            joint_margin(self.model, state.q),
+            speed,
+            self._pause_requested,
         )
         if sent.violation is not None:
             self.backend.hold()
@@ -324,18 +379,24 @@ class Supervisor:
             return rec
         self.backend.write(JointCommand(sent.q_target, sent.dq, self.cfg.command_timeout, t))
         self._dq_prev = sent.dq
-        self._advance(t, state, T, finished)
+        self._tau = tau + speed * dt
+        self._task_time += speed * dt
+        self._advance(t, tau, state, T, finished)
         return rec
 
     def _jacobian(self, q: Array) -> Array:
         return space_jacobian(self.model, q)
 
-    def _reference(self, t: float) -> tuple[Reference, bool]:
+    def _reference(self, tau: float, speed: float) -> tuple[Reference, bool]:
+        """The reference at phase time ``tau`` played at ``speed``; and whether the phase's
+        motion is over."""
         s = self.fsm.state
-        local = t - self._phase_t0
         if s in MOTION_STATES:
             traj = self.plan.phases[s]
-            return traj.sample(local), local >= traj.duration - 1e-9
+            ref = traj.sample(tau)
+            if speed != 1.0:
+                ref = replace(ref, V_d=ref.V_d * speed, dq_nom=ref.dq_nom * speed, sd=ref.sd * speed)
+            return ref, tau >= traj.duration - 1e-9
         if s is State.GRASP:
             end = self.plan.phases[State.APPROACH].segments[-1]
             return Hold("grasping", end.end, end.end_q, 0.0).sample(0.0), False
@@ -344,16 +405,18 @@ class Supervisor:
             return Hold("releasing", end.end, end.end_q, 0.0).sample(0.0), False
         raise AssertionError(f"no reference in state {s}")
 
-    def _advance(self, t: float, state: JointState, T: Array, finished: bool) -> None:
+    def _advance(self, t: float, local: float, state: JointState, T: Array, finished: bool) -> None:
         s = self.fsm.state
-        local = t - self._phase_t0
         if s in MOTION_STATES and finished:
             self._fire(Event.MOTION_DONE, t)
         elif s is State.GRASP:
             if self._gripper_cmd_t is None:
+                if self._speed == 0.0:
+                    return  # paused or stopping: the gripper is not commanded
                 self.backend.set_gripper(GRIPPER_CLOSED)
                 self._gripper_cmd_t = t
             elif abs(state.gripper - GRIPPER_CLOSED) <= _GRIPPER_TOL:
+                assert self.plan.poses is not None
                 T_pred = T @ self.plan.poses.T_ee_cube
                 d = float(np.linalg.norm(T_pred[:3, 3] - self.T_s_cube[:3, 3]))
                 if d > self.scene.grasp_tolerance:
@@ -370,12 +433,13 @@ class Supervisor:
                 self._latch(t, "gripper_timeout", f"gripper not closed after {self.cfg.gripper_timeout} s")
         elif s is State.RELEASE:
             if self._gripper_cmd_t is None:
+                # The settle wait runs on the reference clock: a pause freezes it.
                 if local >= self.cfg.settle_time - 1e-9:
                     self.backend.set_gripper(GRIPPER_OPEN)
                     self._gripper_cmd_t = t
             elif abs(state.gripper - GRIPPER_OPEN) <= _GRIPPER_TOL:
                 self.T_ee_cube = None
-                ep, er = pose_error(self.plan.poses.T_s_cube_goal, self.T_s_cube)
+                ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube)
                 self._fire(
                     Event.RELEASED,
                     t,
@@ -388,7 +452,7 @@ class Supervisor:
     def _fire(self, event: Event, t: float, detail: str = "") -> None:
         tr = self.fsm.fire(event, t, detail)
         # The next state starts on the next tick, with its own clock.
-        self._phase_t0 = t + self.cfg.dt if event is not Event.START else t
+        self._tau = 0.0
         self._gripper_cmd_t = None
         log.info("%.2f s: %s --%s--> %s %s", t, tr.source.value, event.value, tr.target.value, detail)
         if self.on_transition is not None:

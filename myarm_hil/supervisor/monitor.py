@@ -134,9 +134,10 @@ class Monitor:
         rate = (view.states_seen - 1) / span if view.states_seen > 1 and span > 0 else 0.0
         fault = st.get("fault")
         flag = "LOST " if view.lost else ""
+        mode = str(st.get("mode", "?")) + (" (paused)" if st.get("paused") else "")
         return (
-            f"{view.robot_id} {flag}mode={st.get('mode', '?')} seq={st.get('seq', '-')} "
-            f"rate={rate:.1f}Hz fault={fault['code'] if fault else 'none'}"
+            f"{view.robot_id} {flag}mode={mode} seq={st.get('seq', '-')} rate={rate:.1f}Hz "
+            f"margin={_margin_text(st.get('joint_margin'))} fault={fault['code'] if fault else 'none'}"
         )
 
     def send(self, robot_id: str, command: str, payload: str = "{}", timeout: float = 5.0) -> dict[str, Any]:
@@ -155,3 +156,11 @@ class Monitor:
         for sub in self._subs:
             with contextlib.suppress(Exception):  # gone with the session already
                 sub.undeclare()
+
+
+def _margin_text(margin: object) -> str:
+    """The tightest joint's distance to its limit, e.g. ``8.9°@J4`` (``?`` when not known)."""
+    if not isinstance(margin, list) or not margin or not all(isinstance(x, (int, float)) for x in margin):
+        return "?"
+    i = min(range(len(margin)), key=lambda j: margin[j])
+    return f"{math.degrees(margin[i]):.1f}°@J{i + 1}"

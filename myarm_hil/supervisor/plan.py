@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.scene import TaskPoses
@@ -25,14 +26,15 @@ class Waypoint:
 class Plan:
     """Validated task plan.
 
-    phases: the trajectory of each motion state (approach, transport, insert, retreat, return);
-    waypoints: the derived waypoints with their IK solutions; poses: the chosen yaws and depth
-    and the cube's planned goal; notes: what the planner decided and why (for the summary).
+    phases: the trajectory of each motion state (approach, transport, insert, retreat, return;
+    or a single ``move``); waypoints: the derived waypoints with their IK solutions; poses: the
+    chosen yaws and depth and the cube's planned goal (None for a move, which leaves the cube
+    alone); notes: what the planner decided and why (for the summary).
     """
 
     phases: dict[State, Trajectory]
     waypoints: tuple[Waypoint, ...]
-    poses: TaskPoses
+    poses: TaskPoses | None
     q_start: Array
     rate_hz: float
     notes: tuple[str, ...] = ()
@@ -42,6 +44,13 @@ class Plan:
             if w.name == name:
                 return w
         raise KeyError(name)
+
+    @property
+    def task(self) -> TaskPoses:
+        """The task's poses (a move plan has none)."""
+        if self.poses is None:
+            raise PlanError("plan", "a single-motion plan has no task poses")
+        return self.poses
 
     @property
     def duration(self) -> float:

@@ -359,16 +359,81 @@ def make_plan(
         else:
             segments[name] = Segment(name, (T_of[a], T_of[name]), (q_of[a], q_of[name]), dur, scaling)
 
-    def build() -> Plan:
-        phases = {
-            st: Trajectory(tuple(segments[n] for n in names if n in segments)) for st, names in PHASES.items()
-        }
+    def build(segs: dict[str, Segment]) -> Plan:
+        phases = {st: Trajectory(tuple(segs[n] for n in names if n in segs)) for st, names in PHASES.items()}
         return Plan(phases, (home, *waypoints), poses, q_start, cfg.rate_hz, tuple(notes))
 
-    plan = build()
     if not dry_run:
-        return plan
+        return build(segments)
+    return _refine(model, scene, cfg, q_start, segments, build, notes, say)
 
+
+def make_move_plan(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    q_start: Array,
+    q_goal: Array,
+    *,
+    name: str = "home",
+    dry_run: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> Plan:
+    """Plan one motion outside the task, from ``q_start`` to ``q_goal`` along the joint-space
+    path (traced as screw pieces, like the task's home and return segments).
+
+    Refused with PlanError when the goal leaves the planning joint margin or the path sweeps a
+    link, the tool or the gripper into the table or the box (checked every degree of joint
+    travel); the dry run then checks tracking, speed and the safety layer as for the task.
+    """
+    q_start = np.asarray(q_start, dtype=np.float64)
+    q_goal = np.asarray(q_goal, dtype=np.float64)
+    margin = joint_margin(model, q_goal)
+    if float(np.min(margin)) < cfg.plan_min_joint_margin:
+        i = int(np.argmin(margin))
+        raise PlanError(
+            name,
+            f"goal J{i + 1} = {math.degrees(q_goal[i]):.1f}° is {math.degrees(margin[i]):.2f}° from its "
+            f"limit; the plan keeps {math.degrees(cfg.plan_min_joint_margin):.1f}°",
+        )
+    ctx = SafetyContext.build(model, scene, cfg)
+    travel = float(np.max(np.abs(q_goal - q_start)))
+    if travel < 1e-6:
+        raise PlanError(name, "already there (no joint moves more than 1 µrad)")
+    steps = max(1, math.ceil(math.degrees(travel)))
+    for k in range(steps + 1):
+        q = q_start + (q_goal - q_start) * (k / steps)
+        problem = check_geometry(ctx, joint_transforms(model, q), None, False)
+        if problem is not None:
+            raise PlanError(name, f"the joint path to {name} at {100.0 * k / steps:.0f} %: {problem[1]}")
+    dur = _nominal_duration(model, cfg, q_start, q_goal, scene.durations.get(name, scene.durations["home"]))
+    segments = {name: _joint_path_segment(model, name, q_start, q_goal, 8, dur, cfg.time_scaling)}
+    goal = _waypoint(model, name, fk(model, q_goal), q_goal.copy())
+    notes: list[str] = []
+
+    def build(segs: dict[str, Segment]) -> Plan:
+        return Plan(
+            {State.MOVE: Trajectory((segs[name],))}, (goal,), None, q_start, cfg.rate_hz, tuple(notes)
+        )
+
+    if not dry_run:
+        return build(segments)
+    return _refine(model, scene, cfg, q_start, segments, build, notes, progress or (lambda _m: None))
+
+
+def _refine(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    q_start: Array,
+    segments: dict[str, Segment],
+    build: Callable[[dict[str, Segment]], Plan],
+    notes: list[str],
+    say: Callable[[str], None],
+) -> Plan:
+    """Dry-run the plan and mend its segments until it passes (see the module docstring, 5)."""
+    nominal = {n: seg.duration for n, seg in segments.items()}
+    plan = build(segments)
     refined: dict[str, int] = {}
     for round_ in range(_MAX_ROUNDS):
         clock = SimClock()
@@ -387,11 +452,10 @@ def make_plan(
             for name, pieces in refined.items():
                 notes.append(f"{name}: {pieces} screw pieces through FK samples of the joint-space path")
             for n, seg in segments.items():
-                if seg.duration > scene.durations[n] + 1e-9:
-                    notes.append(
-                        f"{n}: stretched to {seg.duration:.1f} s (nominal {scene.durations[n]:.1f} s)"
-                    )
-            return build()
+                want = scene.durations.get(n, nominal[n])
+                if seg.duration > want + 1e-9:
+                    notes.append(f"{n}: stretched to {seg.duration:.1f} s (nominal {want:.1f} s)")
+            return build(segments)
         for name, factor in slow.items():
             segments[name] = segments[name].with_duration(
                 math.ceil(segments[name].duration * factor * 11.0) / 10.0
@@ -403,7 +467,7 @@ def make_plan(
                 raise PlanError(name, f"dry run: {why}")
             seg = segments[name]
             if seg.pieces >= cfg.plan_max_via_points:
-                if seg.duration < 4.0 * scene.durations[name]:
+                if seg.duration < 4.0 * scene.durations.get(name, nominal[name]):
                     segments[name] = seg.with_duration(seg.duration * 1.5)
                     say(
                         f"dry run round {round_ + 1}: {name}: {why}; slower ({segments[name].duration:.1f} s)"
@@ -419,7 +483,7 @@ def make_plan(
                 model, name, seg.q_path[0], seg.q_path[-1], pieces, seg.duration, seg.scaling
             )
             refined[name] = pieces
-        plan = build()
+        plan = build(segments)
     raise PlanError("dry run", f"still outside the bounds after {_MAX_ROUNDS} rounds")
 
 

@@ -3,10 +3,18 @@
 Commands are Zenoh queries on ``myarm/<id>/cmd/<name>`` with an optional JSON object payload;
 each gets one reply, ``{"ok": true, ...}`` or an error reply ``{"ok": false, "error": <code>,
 "message": ...}``. The Zenoh callback only enqueues the query; the service loop answers it
-between ticks, so a command burst never blocks the control loop. Implemented so far:
-``start`` (plan from the measured position and run the task), ``stop`` (hold, end the task as
-stopped), ``estop`` (hold now and latch a fault), ``reset`` (clear a latched fault) and
-``status``; any other name is answered ``unknown_command``.
+between ticks, so a command burst never blocks the control loop.
+
+- ``start``: plan from the measured position and run the task; ``home``: plan and run one
+  joint-space motion to the model's home configuration (outside the task);
+- ``pause`` / ``resume``: decelerate along the path and hold there / carry on from there;
+- ``stop``: a controlled stop (decelerate along the path, then hold); ``estop``: hold now and
+  latch a fault; ``reset``: clear a fault and hold the measured position;
+- ``gripper`` {"action": "open" | "close"}: only while no motion runs;
+- ``status``: mode, pause, fault, the last result.
+
+Error codes: ``bad_payload``, ``unknown_command``, ``busy`` (a motion is running or being
+planned), ``faulted`` (reset first), ``not_running``, ``already_paused``, ``not_paused``.
 """
 
 from __future__ import annotations
@@ -20,21 +28,23 @@ from typing import Any
 
 import numpy as np
 
-from myarm_hil.backend import Backend, Clock
+from myarm_hil.backend import Backend, Clock, SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError
 from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin
 from myarm_hil.supervisor.fsm import Transition
-from myarm_hil.supervisor.loop import Supervisor, TickRecord
+from myarm_hil.supervisor.loop import GRIPPER_CLOSED, GRIPPER_OPEN, Supervisor, TickRecord
 from myarm_hil.supervisor.plan import Plan
-from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.planner import make_move_plan, make_plan
 from myarm_hil.supervisor.telemetry import Telemetry, state_dict
 
 log = logging.getLogger(__name__)
 
-COMMANDS = ("start", "stop", "estop", "reset", "status")
+COMMANDS = ("start", "pause", "resume", "stop", "estop", "reset", "home", "gripper", "status")
+GRIPPER_ACTIONS = {"open": GRIPPER_OPEN, "close": GRIPPER_CLOSED}
 _IDLE_PERIOD = 0.1  # state rate while no task runs [s]
 _QUERIES_PER_TICK = 20
+_AT_HOME = 2e-3  # no joint farther than this from home: already there [rad]
 
 
 class Service:
@@ -82,12 +92,12 @@ class Service:
         self.telemetry.event("service", status="up", mode=self.mode)
         while not self._shutdown.is_set():
             self._answer_queries()
-            if self._start_requested and self._planner is None:
-                self._start_planning()
+            if self._job is not None and self._planner is None:
+                self._start_planning(self._job)
             planner = self._planner
             if planner is not None and not planner.is_alive():
                 self._planner = None
-                self._start_requested = False
+                self._job = None
                 if self._plan_error:
                     self._latch("plan", self._plan_error)
                 elif self._planned is not None and self.fault is None and not self._cancel:
@@ -97,10 +107,13 @@ class Service:
                 continue
             self._publish_idle()
             self._shutdown.wait(_IDLE_PERIOD)
+            if isinstance(self.clock, SimClock):
+                # Simulated time passes while idle too (the gripper moves, readings stay fresh).
+                self.clock.sleep_until(self.clock.now() + _IDLE_PERIOD)
         self.backend.hold()
         self.telemetry.event("service", status="down", mode=self.mode)
 
-    _start_requested = False
+    _job: str | None = None  # "task" or "home": asked for, being planned
     _cancel = False
     _planner: threading.Thread | None = None
     _planned: Plan | None = None
@@ -135,29 +148,87 @@ class Service:
         except _Refused as exc:
             self._error(query, exc.code, str(exc))
             return
-        query.reply(query.key_expr, json.dumps({"ok": True, "command": name, **reply}))
+        except ArmError as exc:  # the backend failed while obeying: a fault, and said so
+            self._error(query, "backend", f"{name}: {exc}")
+            self._latch("backend", str(exc))
+            return
+        # On our own key (the query may have a wildcard robot id: each robot answers as itself).
+        query.reply(f"{self.telemetry.prefix}/cmd/{name}", json.dumps({"ok": True, "command": name, **reply}))
         self.telemetry.event("command", command=name, ok=True)
 
     def _error(self, query: Any, code: str, message: str) -> None:
         query.reply_err(json.dumps({"ok": False, "error": code, "message": message}))
         self.telemetry.event("command", command=str(query.key_expr).rsplit("/", 1)[-1], ok=False, error=code)
 
-    def _cmd_status(self, args: dict[str, object]) -> dict[str, object]:
-        return {"mode": self.mode, "fault": self.fault, "last_result": self.last_result}
+    @property
+    def paused(self) -> bool:
+        sup = self._supervisor
+        return sup is not None and sup.paused
 
-    def _cmd_start(self, args: dict[str, object]) -> dict[str, object]:
+    def _cmd_status(self, args: dict[str, object]) -> dict[str, object]:
+        return {
+            "mode": self.mode,
+            "paused": self.paused,
+            "fault": self.fault,
+            "last_result": self.last_result,
+        }
+
+    def _idle_or_refuse(self, what: str) -> None:
+        """Refuse a command that needs the arm to itself (no fault, nothing running)."""
         if self.fault is not None:
             raise _Refused("faulted", f"a fault is latched ({self.fault['code']}): send reset first")
-        if self._supervisor is not None or self._start_requested:
-            raise _Refused("busy", f"the task is already running (mode {self.mode})")
-        self._start_requested = True
-        self._cancel = False
+        if self._supervisor is not None or self._job is not None:
+            raise _Refused("busy", f"{what}: a motion is running or being planned (mode {self.mode})")
+
+    def _running(self, what: str) -> Supervisor:
+        sup = self._supervisor
+        if sup is None:
+            raise _Refused("not_running", f"{what}: no motion is running (mode {self.mode})")
+        return sup
+
+    def _cmd_start(self, args: dict[str, object]) -> dict[str, object]:
+        self._idle_or_refuse("start")
+        self._job, self._cancel = "task", False
         return {"mode": "planning"}
+
+    def _cmd_home(self, args: dict[str, object]) -> dict[str, object]:
+        self._idle_or_refuse("home")
+        off = float(np.max(np.abs(self.backend.read().q - self.model.home_q)))
+        if off < _AT_HOME:
+            return {"mode": self.mode, "at_home": True}
+        self._job, self._cancel = "home", False
+        return {"mode": "planning", "at_home": False}
+
+    def _cmd_pause(self, args: dict[str, object]) -> dict[str, object]:
+        sup = self._running("pause")
+        if sup.paused:
+            raise _Refused("already_paused", f"already paused (mode {self.mode}): send resume")
+        sup.pause()
+        self.telemetry.event("paused", mode=self.mode)
+        return {"mode": self.mode, "paused": True}
+
+    def _cmd_resume(self, args: dict[str, object]) -> dict[str, object]:
+        sup = self._running("resume")
+        if not sup.paused:
+            raise _Refused("not_paused", f"not paused (mode {self.mode})")
+        sup.resume()
+        self.telemetry.event("resumed", mode=self.mode)
+        return {"mode": self.mode, "paused": False}
+
+    def _cmd_gripper(self, args: dict[str, object]) -> dict[str, object]:
+        action = args.get("action")
+        if not isinstance(action, str) or action not in GRIPPER_ACTIONS:
+            raise _Refused(
+                "bad_payload", f'gripper: "action" must be "open" or "close", got {json.dumps(action)}'
+            )
+        self._idle_or_refuse("gripper")
+        self.backend.set_gripper(GRIPPER_ACTIONS[action])
+        return {"mode": self.mode, "action": action, "target": GRIPPER_ACTIONS[action]}
 
     def _cmd_stop(self, args: dict[str, object]) -> dict[str, object]:
         sup = self._supervisor
         if sup is None:
-            self._cancel = self._start_requested  # a plan being made is thrown away
+            self._cancel = self._job is not None  # a plan being made is thrown away
             self.backend.hold()
             return {"mode": self.mode}
         sup.request_stop()
@@ -167,27 +238,32 @@ class Service:
         self.backend.hold()
         self.fault = {"code": "estop", "message": "emergency stop requested"}
         self.telemetry.fault = self.fault
+        self._cancel = self._job is not None
         sup = self._supervisor
         if sup is not None:
-            sup.request_stop()
+            sup.request_stop(immediate=True)
+        self.telemetry.event("fault", code="estop", message=self.fault["message"])
         return {"mode": "fault"}
 
     def _cmd_reset(self, args: dict[str, object]) -> dict[str, object]:
         if self._supervisor is not None:
-            raise _Refused("busy", "the task is running: stop it first")
+            raise _Refused("busy", "a motion is running: stop it first")
+        # Re-enabled from where the arm is: hold the measured position.
+        self.backend.hold()
+        q = self.backend.read().q
         self.fault = None
         self.telemetry.fault = None
         self.mode = "idle"
-        return {"mode": self.mode}
+        return {"mode": self.mode, "q": [float(x) for x in q]}
 
-    # -- the task
-    def _start_planning(self) -> None:
+    # -- motions
+    def _start_planning(self, job: str) -> None:
         # Planning takes seconds: a thread makes the plan while this loop keeps answering
         # commands and publishing (mode "planning").
         try:
             q_start = self.backend.read().q
         except ArmError as exc:
-            self._start_requested = False
+            self._job = None
             self._latch("backend", str(exc))
             return
         self.mode = "planning"
@@ -195,7 +271,12 @@ class Service:
 
         def work() -> None:
             try:
-                self._planned = make_plan(self.model, self.scene, self.cfg, q_start)
+                if job == "home":
+                    self._planned = make_move_plan(
+                        self.model, self.scene, self.cfg, q_start, self.model.home_q, name="home"
+                    )
+                else:
+                    self._planned = make_plan(self.model, self.scene, self.cfg, q_start)
             except ArmError as exc:
                 self._plan_error = str(exc)
 
@@ -228,7 +309,10 @@ class Service:
             result = sup.run()
         finally:
             self._supervisor = None
-        self.last_result = {k: v for k, v in result.summary().items() if k in ("result", "fault", "ticks")}
+        self.last_result = {
+            "motion": "home" if plan.poses is None else "task",
+            **{k: v for k, v in result.summary().items() if k in ("result", "fault", "ticks")},
+        }
         if result.fault is not None and self.fault is None:
             self._latch(result.fault.code, result.fault.message)
         elif self.fault is None:
@@ -261,8 +345,8 @@ class Service:
             reasons=[],
             cond=math.nan,
             fault=self.fault,
+            margin=joint_margin(self.model, st.q),
         )
-        msg["joint_margin_min"] = float(np.min(joint_margin(self.model, st.q)))
         self.telemetry.publish_state(msg)
 
 

@@ -5,9 +5,11 @@ Key expressions (JSON payloads, encoding ``application/json``):
 - ``myarm/<id>/state``: one sample per tick (or at ``state_rate_hz``): ``seq`` (strictly
   increasing), ``t`` [s], ``mode`` (FSM state), ``q``, ``dq``, ``q_cmd`` [rad, rad/s],
   ``ee`` {``position`` [m], ``quaternion_xyzw``}, ``gripper``, ``safety`` {``status``,
-  ``cond``}, ``fault`` (null or {code, message}); published with a dropping congestion
-  policy, so a slow network never stalls the control loop;
-- ``myarm/<id>/event``: FSM transitions and faults, each with its own ``seq``;
+  ``cond``}, ``fault`` (null or {code, message}), ``joint_margin`` (each joint's distance to
+  its nearer limit [rad]), ``paused`` and ``speed`` (the reference's playback speed, 0…1);
+  published with a dropping congestion policy, so a slow network never stalls the control loop;
+- ``myarm/<id>/event``: FSM transitions, faults, pauses and command results, each with its
+  own ``seq``;
 - ``myarm/<id>/alive``: a liveliness token while the session lives, plus a heartbeat put every
   ``heartbeat_s`` from a background thread, so a monitor notices a lost supervisor in well
   under the Zenoh lease (about 10 s).
@@ -105,6 +107,9 @@ def state_dict(
     reasons: list[str],
     cond: float,
     fault: dict[str, str] | None,
+    margin: np.ndarray,
+    paused: bool = False,
+    speed: float = 0.0,
 ) -> dict[str, object]:
     """The JSON object published on ``myarm/<id>/state`` (one schema for ticks and idle holds)."""
     return {
@@ -121,6 +126,9 @@ def state_dict(
         "gripper": state.gripper,
         "safety": {"status": status, "reasons": reasons, "cond": cond if math.isfinite(cond) else None},
         "fault": fault,
+        "joint_margin": [float(x) for x in margin],
+        "paused": paused,
+        "speed": speed,
     }
 
 
@@ -138,6 +146,9 @@ def state_message(seq: int, rec: TickRecord, fault: dict[str, str] | None) -> di
         reasons=reasons,
         cond=rec.control.cond,
         fault=fault,
+        margin=rec.margin,
+        paused=rec.paused,
+        speed=rec.speed,
     )
 
 
