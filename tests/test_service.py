@@ -31,10 +31,11 @@ def free_port() -> int:
 
 
 def start_serve(
-    *extra: str, robot_id: str = "r7", backend: str = "sim://"
+    *extra: str, robot_id: str = "r7", backend: str = "sim://", listen: bool = True
 ) -> tuple[subprocess.Popen[str], str]:
     """``myarm-hil serve --backend sim:// --robot-id r7`` on a free loopback port, once it is ready."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    where = ["--listen", endpoint] if listen else []
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -45,8 +46,7 @@ def start_serve(
             backend,
             "--robot-id",
             robot_id,
-            "--listen",
-            endpoint,
+            *where,
             *extra,
         ],
         cwd=ROOT,
@@ -522,3 +522,52 @@ def test_two_robots_on_one_network_are_monitored_together() -> None:
         reader.join(timeout=5)
         finish(b)
         finish(a)
+
+
+def test_a_site_router_from_the_example_config_carries_two_clients() -> None:
+    # The router is config/zenoh-router.json5 opened in this process (zenohd reads the same
+    # schema), on a free loopback port; serve and monitor run as its clients.
+    router_ep = f"tcp/127.0.0.1:{free_port()}"
+    client = str(ROOT / "config" / "zenoh-client.json5")
+    with zenoh.open(zenoh_config(file=str(ROOT / "config" / "zenoh-router.json5"), listen=[router_ep])):
+        procs = [
+            start_serve("--fast", "--zenoh", client, "--connect", router_ep, robot_id=rid, listen=False)[0]
+            for rid in ("arm1", "arm2")
+        ]
+        try:
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "myarm_hil.cli",
+                    "monitor",
+                    "--all",
+                    "--zenoh",
+                    client,
+                    "--connect",
+                    router_ep,
+                    "--duration",
+                    "2.5",
+                ],
+                cwd=ROOT,
+                env={**os.environ, "PYTHONPATH": str(ROOT)},
+                capture_output=True,
+                text=True,
+                timeout=30,
+                check=False,
+            )
+            assert out.returncode == 0, out.stderr
+            for rid in ("arm1", "arm2"):
+                assert any(line.startswith(f"{rid} mode=idle") for line in out.stdout.splitlines()), (
+                    out.stdout
+                )
+            # And a command through the router reaches the one robot it names.
+            with zenoh.open(zenoh_config(file=client, connect=[router_ep])) as session:
+                replies = list(session.get("myarm/arm2/cmd/status", payload="{}", timeout=5.0))
+                assert [str(r.ok.key_expr) for r in replies] == ["myarm/arm2/cmd/status"]
+            for p in procs:
+                p.send_signal(signal.SIGTERM)
+                assert p.wait(timeout=20) == 0
+        finally:
+            for p in procs:
+                finish(p)
