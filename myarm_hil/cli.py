@@ -32,9 +32,11 @@ from myarm_hil.errors import ArmError, PlanError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import log3
 from myarm_hil.supervisor.fsm import Transition
-from myarm_hil.supervisor.loop import RunResult, Supervisor
+from myarm_hil.supervisor.loop import RunResult, Supervisor, TickRecord
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
+
+RERUN_HELP = "show it in Rerun: save:PATH.rrd, spawn, connect[:URL] or serve (web viewer)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -61,6 +63,10 @@ def _parser() -> argparse.ArgumentParser:
     common(run)
     run.add_argument("--backend", default="sim://", metavar="URL", help="backend URL (default sim://)")
     run.add_argument("--realtime", action="store_true", help="pace the simulator in wall-clock time")
+    run.add_argument("--rerun", default=None, metavar="SPEC", help=RERUN_HELP)
+    run.add_argument(
+        "--plots", type=Path, default=None, metavar="DIR", help="write the report's figures as PNG files here"
+    )
 
     plan = sub.add_parser("plan", help="validate the plan and print the waypoint table")
     common(plan)
@@ -96,6 +102,7 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--fast", action="store_true", help="sim:// only: simulated time, as fast as it computes"
     )
+    serve.add_argument("--rerun", default=None, metavar="SPEC", help=RERUN_HELP)
     mon = sub.add_parser("monitor", help="watch robots on a Zenoh network; report lost supervisors")
     who = mon.add_mutually_exclusive_group()
     who.add_argument("--robot-id", default=None, metavar="ID", help="one robot (default: all)")
@@ -112,6 +119,10 @@ def _parser() -> argparse.ArgumentParser:
     mon.add_argument(
         "--lost-after", type=float, default=0.3, metavar="S", help="heartbeat silence that means lost"
     )
+    mon.add_argument("--rerun", default=None, metavar="SPEC", help=RERUN_HELP + " (robots/<id>/...)")
+    mon.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML (for --rerun)")
+    mon.add_argument("--scene", type=Path, default=DEFAULT_SCENE, help="scene TOML (for --rerun)")
+    mon.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML (for --rerun)")
     # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
     sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)
     return p
@@ -214,10 +225,22 @@ def _monitor(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    recording = painter = None
+    if args.rerun:
+        from myarm_hil.supervisor import viz
+
+        model = load_robot(args.robot)
+        roots = [f"robots/{args.robot_id}"] if args.robot_id else []
+        recording, line = viz.open_recording(args.rerun, viz.blueprint(roots, model))
+        if line:
+            print(line, file=sys.stderr, flush=True)
+        painter = viz.RemotePainter(recording, model, load_scene(args.scene), load_supervisor(args.config))
     with zenoh.open(conf) as session:
         monitor = Monitor(
             session, args.robot_id, lost_after=args.lost_after, out=lambda line: print(line, flush=True)
         )
+        if painter is not None:
+            monitor.listeners.append(painter.listener)
         try:
             if args.send:
                 if not args.robot_id:
@@ -236,6 +259,9 @@ def _monitor(args: argparse.Namespace) -> int:
                 time.sleep(0.02)
         finally:
             monitor.close()
+            if painter is not None:
+                painter.close()
+                viz.close_recording(recording)
     return 0
 
 
@@ -254,6 +280,19 @@ def _serve(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: S
     backend = open_backend(args.backend, model=model, clock=clock)
     with backend, zenoh.open(conf) as session:
         service = Service(backend, model, scene, cfg, session, args.robot_id, clock=clock)
+        recording = None
+        if args.rerun:
+            from myarm_hil.supervisor import viz
+
+            recording, line = viz.open_recording(
+                args.rerun, viz.blueprint([f"robots/{args.robot_id}"], model)
+            )
+            if line:
+                print(line, file=sys.stderr, flush=True)
+            painter = viz.RemotePainter(recording, model, scene, cfg)
+            rid = args.robot_id
+            service.telemetry.listeners.append(lambda kind, msg: painter.listener(rid, kind, msg))
+            service.plan_listeners.append(lambda plan: painter.plan(rid, plan))
 
         def on_signal(signum: int, _frame: object) -> None:
             service.shutdown()
@@ -268,6 +307,9 @@ def _serve(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: S
             service.run()
         finally:
             service.close()
+            if recording is not None:
+                painter.close()
+                viz.close_recording(recording)
     return 0
 
 
@@ -357,10 +399,44 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
                 flush=True,
             )
 
-        sup = Supervisor(backend, model, scene, cfg, plan, clock=clock, on_transition=on_transition)
-        result = sup.run()
+        sinks: list[Callable[[TickRecord], None]] = []
+        listeners = [on_transition]
+        records: list[TickRecord] = []
+        if args.plots is not None:
+            sinks.append(records.append)
+        recording = None
+        if args.rerun:
+            from myarm_hil.supervisor import viz
+
+            recording, line = viz.open_recording(args.rerun, viz.blueprint([""], model))
+            if line:
+                print(line, file=sys.stderr, flush=True)
+            rerun_sink = viz.RerunSink(recording, model, scene, cfg, plan)
+            sinks.append(rerun_sink)
+            listeners.append(rerun_sink.on_transition)
+
+        def on_any_transition(tr: Transition) -> None:
+            for listener in listeners:
+                listener(tr)
+
+        sup = Supervisor(
+            backend, model, scene, cfg, plan, clock=clock, sinks=sinks, on_transition=on_any_transition
+        )
+        try:
+            result = sup.run()
+        finally:
+            if recording is not None:
+                rerun_sink.finish()
+                viz.close_recording(recording)
         # Backends that can say what their link saw (serial://, emulator://) add it.
         report = backend.report() if hasattr(backend, "report") else None
+    if args.plots is not None:
+        from myarm_hil.supervisor.figures import write_figures
+
+        written = write_figures(args.plots, records, plan, model, cfg)
+        print(f"figures: {len(written)} PNG files in {args.plots}", file=out)
+    if args.rerun and args.rerun == "serve":
+        _serve_viewer_until_interrupted()
     summary = {
         **result.summary(),
         "insertion_depth_m": plan.task.depth,
@@ -373,6 +449,18 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
     else:
         _print_summary(result, summary, plan)
     return 0 if result.result == "done" else 1
+
+
+def _serve_viewer_until_interrupted() -> None:
+    # The web viewer lives as long as this process: keep it up for the user until Ctrl-C.
+    import time
+
+    print("rerun: serving the recording; Ctrl-C to stop", file=sys.stderr, flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        return
 
 
 def _print_summary(result: RunResult, s: dict[str, object], plan: Plan) -> None:

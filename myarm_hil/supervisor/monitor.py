@@ -50,6 +50,8 @@ class Monitor:
         self.lost_after = lost_after
         self.out = out
         self.robots: dict[str, RobotView] = {}
+        # Called from Zenoh's threads with (robot id, "state" | "event", message): the Rerun view.
+        self.listeners: list[Callable[[str, str, dict[str, Any]], None]] = []
         self._lock = threading.Lock()
         self._lines: list[str] = []
         who = robot_id or "*"
@@ -76,6 +78,8 @@ class Monitor:
             msg = json.loads(sample.payload.to_string())
         except ValueError:
             return
+        if not isinstance(msg, dict):
+            return
         now = time.monotonic()
         with self._lock:
             view = self._view(self._robot_of(sample.key_expr))
@@ -84,11 +88,22 @@ class Monitor:
             view.states_seen += 1
             if math.isnan(view.first_state):
                 view.first_state = now
+            rid = view.robot_id
+        for listener in self.listeners:
+            listener(rid, "state", msg)
 
     def _on_event(self, sample: Any) -> None:
         rid = self._robot_of(sample.key_expr)
+        text = sample.payload.to_string()
         with self._lock:
-            self._lines.append(f"{rid} event {sample.payload.to_string()}")
+            self._lines.append(f"{rid} event {text}")
+        try:
+            msg = json.loads(text)
+        except ValueError:
+            return
+        if isinstance(msg, dict):
+            for listener in self.listeners:
+                listener(rid, "event", msg)
 
     def _on_beat(self, sample: Any) -> None:
         now = time.monotonic()

@@ -24,6 +24,7 @@ import logging
 import math
 import queue
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -73,6 +74,8 @@ class Service:
         self._queries: queue.Queue[Any] = queue.Queue()
         self._shutdown = threading.Event()
         self._supervisor: Supervisor | None = None
+        # Told of every plan about to run (serve's Rerun view draws its waypoints and path).
+        self.plan_listeners: list[Callable[[Plan], None]] = []
         self._queryable = session.declare_queryable(f"{self.telemetry.prefix}/cmd/**", self._queries.put)
 
     # -- lifecycle
@@ -304,6 +307,8 @@ class Service:
             sinks=[self.telemetry.sink, between_ticks],
             on_transition=on_transition,
         )
+        for listener in self.plan_listeners:
+            listener(plan)
         self._supervisor = sup
         try:
             result = sup.run()

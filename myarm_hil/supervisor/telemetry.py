@@ -5,8 +5,11 @@ Key expressions (JSON payloads, encoding ``application/json``):
 - ``myarm/<id>/state``: one sample per tick (or at ``state_rate_hz``): ``seq`` (strictly
   increasing), ``t`` [s], ``mode`` (FSM state), ``q``, ``dq``, ``q_cmd`` [rad, rad/s],
   ``ee`` {``position`` [m], ``quaternion_xyzw``}, ``gripper``, ``safety`` {``status``,
-  ``cond``}, ``fault`` (null or {code, message}), ``joint_margin`` (each joint's distance to
-  its nearer limit [rad]), ``paused`` and ``speed`` (the reference's playback speed, 0…1);
+  ``reasons``, ``scale``, ``cond``}, ``tracking`` (null or {``position`` [m], ``orientation``
+  [rad]} against the reference), ``fault`` (null or {code, message}), ``joint_margin``
+  (each joint's distance to its nearer limit [rad]), ``paused`` and ``speed`` (the
+  reference's playback speed, 0…1), ``cube`` (null while idle, or the cube's pose as the
+  supervisor tracks it: {``position``, ``quaternion_xyzw``, ``attached``});
   published with a dropping congestion policy, so a slow network never stalls the control loop;
 - ``myarm/<id>/event``: FSM transitions, faults, pauses and command results, each with its
   own ``seq``;
@@ -24,7 +27,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -110,6 +113,10 @@ def state_dict(
     margin: np.ndarray,
     paused: bool = False,
     speed: float = 0.0,
+    scale: float = 0.0,
+    tracking: tuple[float, float] | None = None,
+    T_s_cube: np.ndarray | None = None,
+    attached: bool = False,
 ) -> dict[str, object]:
     """The JSON object published on ``myarm/<id>/state`` (one schema for ticks and idle holds)."""
     return {
@@ -124,11 +131,24 @@ def state_dict(
             "quaternion_xyzw": quaternion_xyzw(T_s_ee[:3, :3]),
         },
         "gripper": state.gripper,
-        "safety": {"status": status, "reasons": reasons, "cond": cond if math.isfinite(cond) else None},
+        "safety": {
+            "status": status,
+            "reasons": reasons,
+            "scale": scale,
+            "cond": cond if math.isfinite(cond) else None,
+        },
         "fault": fault,
         "joint_margin": [float(x) for x in margin],
         "paused": paused,
         "speed": speed,
+        "tracking": None if tracking is None else {"position": tracking[0], "orientation": tracking[1]},
+        "cube": None
+        if T_s_cube is None
+        else {
+            "position": [float(x) for x in T_s_cube[:3, 3]],
+            "quaternion_xyzw": quaternion_xyzw(T_s_cube[:3, :3]),
+            "attached": attached,
+        },
     }
 
 
@@ -149,6 +169,10 @@ def state_message(seq: int, rec: TickRecord, fault: dict[str, str] | None) -> di
         margin=rec.margin,
         paused=rec.paused,
         speed=rec.speed,
+        scale=rec.sent.scale,
+        tracking=(rec.position_error, rec.rotation_error),
+        T_s_cube=rec.T_s_cube,
+        attached=rec.attached,
     )
 
 
@@ -188,6 +212,8 @@ class Telemetry:
         self.state_seq = 0
         self.event_seq = 0
         self.fault: dict[str, str] | None = None
+        # Called with ("state" | "event", message) after each put (serve's Rerun view).
+        self.listeners: list[Callable[[str, dict[str, object]], None]] = []
         self._stop = threading.Event()
         self._heartbeat_s = heartbeat_s
         self._beat = threading.Thread(target=self._heartbeat, name=f"{self.prefix}/alive", daemon=True)
@@ -214,11 +240,16 @@ class Telemetry:
     def publish_state(self, message: dict[str, object]) -> None:
         """Put one state message (its ``seq`` taken from ``state_seq`` by the caller)."""
         self._state.put(json.dumps(message))
+        for listener in self.listeners:
+            listener("state", message)
 
     def event(self, kind: str, **data: object) -> None:
         """Publish one event {seq, kind, ...}."""
         self.event_seq += 1
-        self._event.put(json.dumps({"seq": self.event_seq, "kind": kind, **data}))
+        message = {"seq": self.event_seq, "kind": kind, **data}
+        self._event.put(json.dumps(message))
+        for listener in self.listeners:
+            listener("event", message)
 
     def on_transition(self, tr: Transition) -> None:
         """Supervisor transition callback: every FSM change is an event; a fault is remembered."""
