@@ -433,7 +433,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
     if args.plots is not None:
         from myarm_hil.supervisor.figures import write_figures
 
-        written = write_figures(args.plots, records, plan, model, cfg)
+        written = write_figures(args.plots, records, plan, model, cfg, final_state=sup.fsm.state)
         print(f"figures: {len(written)} PNG files in {args.plots}", file=out)
     if args.rerun and args.rerun == "serve":
         _serve_viewer_until_interrupted()

@@ -52,9 +52,17 @@ def _pyplot() -> Any:
 
 
 def write_figures(
-    out_dir: str | Path, records: Sequence[TickRecord], plan: Plan, model: ArmModel, cfg: SupervisorConfig
+    out_dir: str | Path,
+    records: Sequence[TickRecord],
+    plan: Plan,
+    model: ArmModel,
+    cfg: SupervisorConfig,
+    *,
+    final_state: State | None = None,
 ) -> list[Path]:
-    """Write every figure of FIGURES into ``out_dir`` (made if missing); the paths written."""
+    """Write every figure of FIGURES into ``out_dir`` (made if missing); the paths written.
+
+    ``final_state``: where the run ended (done, fault, stopped), which no tick records."""
     if not records:
         raise ConfigError("--plots", "records", 0, "the run has no ticks to plot")
     plt = _pyplot()
@@ -148,7 +156,12 @@ def write_figures(
 
     order = [s for s in State]
     fig, ax = plt.subplots(figsize=(9, 3.5))
-    ax.step(t, [order.index(r.state) for r in records], where="post")
+    levels = [order.index(r.state) for r in records]
+    t_fsm = list(t)
+    if final_state is not None:
+        levels.append(order.index(final_state))
+        t_fsm.append(t[-1] + cfg.dt)
+    ax.step(t_fsm, levels, where="post")
     ax.set_yticks(range(len(order)), [s.value for s in order])
     ax.set(xlabel="t [s]", title="FSM state")
     save(fig, "fsm_states")
