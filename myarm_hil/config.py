@@ -395,6 +395,9 @@ class SupervisorConfig:
     settle_time: float = 1.0
     gripper_timeout: float = 3.0
     pause_ramp: float = 0.3
+    overrun: float = 0.1
+    max_tracking_position: float = 0.02
+    max_tracking_rotation: float = 0.2
     kp_rotation: float = 2.5
     kp_translation: float = 4.0
     damping_max: float = 0.05
@@ -434,6 +437,7 @@ def load_supervisor(
     settle = lp.number("settle_time_s", d.settle_time, lo=0.0, hi=10.0, unit="s")
     gripper_timeout = lp.number("gripper_timeout_s", d.gripper_timeout, lo=0.1, hi=60.0, unit="s")
     pause_ramp = lp.number("pause_ramp_s", d.pause_ramp, lo=0.0, hi=5.0, unit="s")
+    overrun = lp.number("overrun_s", d.overrun, lo=0.001, hi=5.0, unit="s")
     lp.finish()
     if rate_hz is not None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 1000.0):
@@ -465,6 +469,12 @@ def load_supervisor(
     ddq = li.number("ddq_max", d.ddq_max, lo=0.0, hi=1000.0, lo_open=True, unit="rad/s²")
     cond_slow = li.number("cond_slow", d.cond_slow, lo=1.0, hi=1e9, unit="")
     cond_stop = li.number("cond_stop", d.cond_stop, lo=1.0, hi=1e9, unit="")
+    max_track_p = li.number(
+        "max_tracking_position_m", d.max_tracking_position, lo=0.0, hi=1.0, lo_open=True, unit="m"
+    )
+    max_track_r = li.number(
+        "max_tracking_rotation_rad", d.max_tracking_rotation, lo=0.0, hi=3.2, lo_open=True, unit="rad"
+    )
     if cond_stop <= cond_slow:
         raise li.fail("cond_stop", cond_stop, f"must be above cond_slow = {cond_slow}")
     li.finish()
@@ -493,6 +503,9 @@ def load_supervisor(
         settle_time=settle,
         gripper_timeout=gripper_timeout,
         pause_ramp=pause_ramp,
+        overrun=overrun,
+        max_tracking_position=max_track_p,
+        max_tracking_rotation=max_track_r,
         kp_rotation=kp_r,
         kp_translation=kp_t,
         damping_max=lam,

@@ -13,7 +13,7 @@
      │    ├── NotConnected           used before connect() or after close()
      │    ├── LinkTimeout            no answer in time (also TimeoutError)
      │    └── ProtocolError          a frame or value the wire protocol cannot carry, or a bad reply
-     ├── SafetyViolation             the safety layer held the arm; carries the last tick records
+     ├── SafetyViolation             the safety layer or a loop check held the arm (code, last ticks)
      ├── GraspError                  the grasp point was not at the cube when the gripper closed
      └── InvalidTransition           an FSM event that the current state does not accept
 """
@@ -95,6 +95,7 @@ class SafetyViolation(ArmError):
 
     def __init__(self, code: str, message: str, log: Sequence[Any] = ()) -> None:
         self.code = code
+        self.message = message
         self.log = tuple(log)
         super().__init__(f"{code}: {message}")
 

@@ -376,7 +376,9 @@ def test_grasp_miss_latches_a_fault_and_holds(
     assert len(run.records) == r.ticks
     # Held at the moment of the fault (the clock has not moved since).
     assert run.sim.holds[0] == pytest.approx(run.records[-1].t)
-    assert r.summary()["fault"] == {"code": "grasp_missed", "message": r.fault.message}
+    assert r.summary()["fault"] == {"code": "grasp_missed", "message": r.fault.message, "last_ticks": 20}
+    # The fault carries the ticks that led to it, the last one last.
+    assert [rec.k for rec in r.fault.log] == [rec.k for rec in run.records[-20:]]
 
 
 @pytest.mark.timeout(120)

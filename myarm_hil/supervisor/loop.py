@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -22,7 +23,7 @@ import numpy as np
 
 from myarm_hil.backend import Backend, Clock, JointCommand, JointState
 from myarm_hil.config import SceneConfig, SupervisorConfig
-from myarm_hil.errors import ArmError, BackendError
+from myarm_hil.errors import ArmError, BackendError, SafetyViolation
 from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin, space_jacobian
 from myarm_hil.kinematics.lie import Array, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
@@ -39,6 +40,12 @@ GRIPPER_OPEN = 1.0
 _GRIPPER_TOL = 0.02
 # A reading older than this many control periods is stale: the link is not keeping up.
 _STALE_PERIODS = 3.0
+# A joint reading that moved more than this since the last one is an encoder glitch, not motion:
+# 1.5 × the joint's speed limit over the time between readings (at least one period), plus 1°.
+_JUMP_SPEED_FACTOR = 1.5
+_JUMP_SLACK = math.radians(1.0)
+# Tick records a latched fault keeps.
+FAULT_LOG_TICKS = 20
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,10 +74,12 @@ Sink = Callable[[TickRecord], None]
 
 @dataclass(frozen=True)
 class Fault:
-    """A latched fault: a stable code and a readable message."""
+    """A latched fault: a stable code, a readable message and, like libfranka's
+    ControlException, the last tick records before it (oldest first)."""
 
     code: str
     message: str
+    log: tuple[TickRecord, ...] = ()
 
 
 @dataclass
@@ -104,7 +113,9 @@ class RunResult:
         ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube_final)
         return {
             "result": self.result,
-            "fault": None if self.fault is None else {"code": self.fault.code, "message": self.fault.message},
+            "fault": None
+            if self.fault is None
+            else {"code": self.fault.code, "message": self.fault.message, "last_ticks": len(self.fault.log)},
             "backend": self.backend,
             "ticks": self.ticks,
             "rate_hz": self.rate_hz,
@@ -217,6 +228,8 @@ class Supervisor:
         self._stop_requested = False
         self._halt_requested = False
         self._pause_requested = False
+        self._recent: deque[TickRecord] = deque(maxlen=FAULT_LOG_TICKS)
+        self._last_reading: JointState | None = None
 
     # Requests are flags read once per tick: safe from another thread or a signal handler.
     def request_stop(self, *, immediate: bool = False) -> None:
@@ -256,6 +269,16 @@ class Supervisor:
             t = t0 + k * dt
             try:
                 self.clock.sleep_until(t)
+                late = self.clock.now() - t
+                if late > self.cfg.overrun:
+                    # The loop stalled: the backend has halted on its own watchdog by now.
+                    self._latch(
+                        t,
+                        "overrun",
+                        f"tick {k} started {late:.3f} s late (limit {self.cfg.overrun:.3f} s); "
+                        "the backend halted on its command timeout",
+                    )
+                    break
                 if self._halt_requested:
                     self._stop(t, "emergency stop")
                     break
@@ -268,6 +291,9 @@ class Supervisor:
                 stats.add(rec)
                 for sink in self.sinks:
                     sink(rec)
+            except SafetyViolation as exc:
+                self._latch(t, exc.code, exc.message)
+                break
             except ArmError as exc:
                 self._latch(t, "backend" if isinstance(exc, BackendError) else "error", str(exc))
                 break
@@ -325,6 +351,7 @@ class Supervisor:
             raise BackendError("backend reports: " + ", ".join(state.faults))
         if self.clock.now() - state.t > _STALE_PERIODS * dt:
             raise BackendError(f"stale joint state: {self.clock.now() - state.t:.3f} s old")
+        self._check_reading(state)
         T, J = fk_jacobian(self.model, state.q)
         if self.T_ee_cube is not None:
             self.T_s_cube = T @ self.T_ee_cube
@@ -355,6 +382,14 @@ class Supervisor:
             allow_channel=fsm_state in (State.INSERT, State.RELEASE, State.RETREAT),
         )
         ep, er = pose_error(ref.T_d, T)
+        if ep > self.cfg.max_tracking_position or er > self.cfg.max_tracking_rotation:
+            self.backend.hold()
+            raise SafetyViolation(
+                "tracking",
+                f"the arm is not following: {ep * 1000:.1f} mm / {er * 1000:.0f} mrad from the reference "
+                f"(limits {self.cfg.max_tracking_position * 1000:.0f} mm / "
+                f"{self.cfg.max_tracking_rotation * 1000:.0f} mrad) in {fsm_state.value}",
+            )
         rec = TickRecord(
             k,
             t,
@@ -372,6 +407,7 @@ class Supervisor:
             speed,
             self._pause_requested,
         )
+        self._recent.append(rec)  # before anything below can latch a fault
         if sent.violation is not None:
             self.backend.hold()
             self._dq_prev = np.zeros(self.model.n)
@@ -383,6 +419,28 @@ class Supervisor:
         self._task_time += speed * dt
         self._advance(t, tau, state, T, finished)
         return rec
+
+    def _check_reading(self, state: JointState) -> None:
+        """A reading must be finite and physically reachable from the one before."""
+        if not (np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.dq))):
+            self.backend.hold()
+            raise SafetyViolation(
+                "bad_reading", f"joint reading is not finite: q = {state.q}, dq = {state.dq}"
+            )
+        prev, self._last_reading = self._last_reading, state
+        if prev is None:
+            return
+        span = max(state.t - prev.t, self.cfg.dt)
+        allowed = _JUMP_SPEED_FACTOR * self.model.dq_max * span + _JUMP_SLACK
+        jump = np.abs(state.q - prev.q)
+        if np.any(jump > allowed):
+            i = int(np.argmax(jump - allowed))
+            self.backend.hold()
+            raise SafetyViolation(
+                "encoder_jump",
+                f"J{i + 1} reading jumped {math.degrees(jump[i]):.1f}° in {span:.3f} s "
+                f"(at most {math.degrees(allowed[i]):.1f}° is possible)",
+            )
 
     def _jacobian(self, q: Array) -> Array:
         return space_jacobian(self.model, q)
@@ -468,7 +526,7 @@ class Supervisor:
     def _latch(self, t: float, code: str, message: str) -> None:
         if self.fault is not None:
             return
-        self.fault = Fault(code, message)
+        self.fault = Fault(code, message, tuple(self._recent))
         try:
             self.backend.hold()
         except ArmError as exc:

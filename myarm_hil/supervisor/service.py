@@ -37,7 +37,7 @@ from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.loop import GRIPPER_CLOSED, GRIPPER_OPEN, Supervisor, TickRecord
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_move_plan, make_plan
-from myarm_hil.supervisor.telemetry import Telemetry, state_dict
+from myarm_hil.supervisor.telemetry import Telemetry, state_dict, tick_summary
 
 log = logging.getLogger(__name__)
 
@@ -319,18 +319,21 @@ class Service:
             **{k: v for k, v in result.summary().items() if k in ("result", "fault", "ticks")},
         }
         if result.fault is not None and self.fault is None:
-            self._latch(result.fault.code, result.fault.message)
+            self._latch(
+                result.fault.code, result.fault.message, log=[tick_summary(r) for r in result.fault.log]
+            )
         elif self.fault is None:
             self.mode = result.result
         else:
             self.mode = "fault"
 
-    def _latch(self, code: str, message: str) -> None:
+    def _latch(self, code: str, message: str, log: list[dict[str, object]] | None = None) -> None:
         self.backend.hold()
         self.fault = {"code": code, "message": message}
         self.telemetry.fault = self.fault
         self.mode = "fault"
-        self.telemetry.event("fault", code=code, message=message)
+        # Like libfranka's ControlException: the last ticks before the fault go with it.
+        self.telemetry.event("fault", code=code, message=message, log=log or [])
 
     def _publish_idle(self) -> None:
         try:

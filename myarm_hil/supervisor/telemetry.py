@@ -176,6 +176,22 @@ def state_message(seq: int, rec: TickRecord, fault: dict[str, str] | None) -> di
     )
 
 
+def tick_summary(rec: TickRecord) -> dict[str, object]:
+    """One tick in a fault's log: what was measured, asked and sent."""
+    return {
+        "k": rec.k,
+        "t": rec.t,
+        "mode": rec.state.value,
+        "q": [float(x) for x in rec.measured.q],
+        "dq": [float(x) for x in rec.measured.dq],
+        "q_cmd": [float(x) for x in rec.sent.q_target],
+        "dq_cmd": [float(x) for x in rec.sent.dq],
+        "position_error": rec.position_error,
+        "rotation_error": rec.rotation_error,
+        "safety": [r.value for r in rec.sent.reasons],
+    }
+
+
 class Telemetry:
     """Publishes state and events of one robot on an open Zenoh session.
 
