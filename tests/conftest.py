@@ -6,6 +6,9 @@
 
 from __future__ import annotations
 
+import sys
+from typing import Any
+
 import pytest
 from hypothesis import settings
 
@@ -49,3 +52,16 @@ def scene() -> SceneConfig:
 @pytest.fixture(scope="session")
 def cfg() -> SupervisorConfig:
     return load_supervisor()
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    """After the fault matrix ran: its measured detection per row (the README table)."""
+    faults = sys.modules.get("test_faults")
+    measured = getattr(faults, "MEASURED", None)
+    if not measured:
+        return
+    terminalreporter.section("fault matrix: detection as measured")
+    for name, by in measured.items():
+        terminalreporter.write_line(
+            f"| {name} | " + " | ".join(f"{k}: {v}" for k, v in sorted(by.items())) + " |"
+        )

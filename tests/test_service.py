@@ -571,3 +571,43 @@ def test_a_site_router_from_the_example_config_carries_two_clients() -> None:
         finally:
             for p in procs:
                 finish(p)
+
+
+def test_a_fault_in_serve_is_published_with_its_last_ticks_and_no_event_is_lost() -> None:
+    # The simulator glitches J1's reading 12 s (simulated) after connecting: mid-task.
+    proc, endpoint = start_serve("--fast", backend="sim://?inject=glitch@12")
+    events: list[dict[str, Any]] = []
+    lock = threading.Lock()
+
+    def on_event(sample: Any) -> None:
+        with lock:
+            events.append(json.loads(sample.payload.to_string()))
+
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            session.declare_subscriber("myarm/r7/event", on_event)
+            log = StateLog(session)
+            log.wait(lambda m: m["mode"] == "idle", 10, "idle state")
+            assert ask(session, "start")["ok"] is True
+            faulted = log.wait(lambda m: m["mode"] == "fault", 60, "the injected fault")
+            assert faulted["fault"]["code"] == "encoder_jump"
+            assert ask(session, "start")["error"] == "faulted"
+            # Reset re-enables from where the arm is; the task then runs to the end.
+            assert ask(session, "reset")["mode"] == "idle"
+            assert ask(session, "start")["ok"] is True
+            log.wait(lambda m: m["mode"] == "done", 60, "done after the reset")
+            time.sleep(0.3)
+            log.close()
+        with lock:
+            got = list(events)
+        seqs = [e["seq"] for e in got]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), seqs  # no gaps, no repeats
+        fault = next(e for e in got if e["kind"] == "fault")
+        assert fault["code"] == "encoder_jump" and "J1" in fault["message"]
+        assert len(fault["log"]) == 20
+        assert fault["log"][-1]["k"] == fault["log"][0]["k"] + 19
+        assert {"q", "q_cmd", "dq_cmd", "position_error", "mode"} <= set(fault["log"][-1])
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        finish(proc)

@@ -7,7 +7,10 @@ period, clipped to the limits — at a speed percentage derived from that veloci
 outside the limits ever reaches the wire. A position target cannot run away: if the
 supervisor stops talking, the arm stops at most one period's motion further on, which is this
 backend's watchdog. ``read`` queries the angles every time (a missing reply is a
-``LinkTimeout``, never the last value) and estimates velocity from successive readings.
+``LinkTimeout``, never the last value) and estimates velocity from successive readings; every
+``power_check_every`` reads it also asks whether the controller is powered (a powered-off
+controller still answers GET_ANGLES: the reading then carries the fault ``power_off``), and
+while a gripper command plays out it reads the gripper's opening back.
 
 URL: ``serial:///dev/ttyAMA0?baud=115200&timeout=0.1&full_speed_deg_s=180&lead=0.05`` (any pyserial URL
 after ``serial://``, e.g. ``serial://socket://127.0.0.1:5000``).
@@ -40,6 +43,9 @@ _SPEED_HEADROOM = 1.0
 # joint with no extra lead, 1.3° with one more period). Bounded: if the stream stops, the
 # arm stops at most this much motion further on.
 DEFAULT_LEAD = 0.05
+POWER_CHECK_EVERY = 10
+# The gripper is read back for this long after its stroke time following a command [s].
+_GRIPPER_WATCH = 3.0
 
 
 def speed_percent(dq: Array, full_speed: float) -> int:
@@ -90,7 +96,12 @@ class MyArmBackend(BackendBase):
         self._gripper_from = 1.0
         self._gripper_to = 1.0
         self._gripper_t = -math.inf
+        self._gripper_measured: float | None = None
         self._connected = False
+        # Every this many reads the power state is asked too (one extra query): a controller
+        # that lost its power still answers GET_ANGLES, and its servos ignore every target.
+        self.power_check_every = POWER_CHECK_EVERY
+        self._reads = 0
 
     @classmethod
     def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> MyArmBackend:
@@ -186,9 +197,27 @@ class MyArmBackend(BackendBase):
     # -- the Backend protocol
     def read(self) -> JointState:
         self._need()
-        q = self.arm.angles()
+        # No retry in the loop: a missing reading is the supervisor's fault to handle this
+        # period, not a half-second stall waiting for a second try.
+        q = self.arm.angles(retries=0)
         t = self.clock.now()
-        return JointState(q, self._velocity.update(t, q), self._gripper_estimate(t), t)
+        self._reads += 1
+        faults: tuple[str, ...] = ()
+        if (
+            self.power_check_every
+            and self._reads % self.power_check_every == 0
+            and not self.arm.is_powered(retries=0)
+        ):
+            faults = ("power_off",)
+        gripper = self._gripper_estimate(t)
+        if t - self._gripper_t < self.gripper_time + _GRIPPER_WATCH:
+            # While a gripper command is playing out, read the opening back (one more query):
+            # a gripper that does not move must not pass for one that did.
+            gripper = self.arm.gripper_value(retries=0) / 100.0
+            self._gripper_measured = gripper
+        elif self._gripper_measured is not None:
+            gripper = self._gripper_measured
+        return JointState(q, self._velocity.update(t, q), gripper, t, faults)
 
     def _gripper_estimate(self, t: float) -> float:
         a = min(1.0, max(0.0, (t - self._gripper_t) / self.gripper_time))

@@ -10,7 +10,9 @@ Built on ``serial.serial_for_url``, so a device path, ``socket://host:port``, ``
 - a reply counts only if its command byte is the request's; anything else is dropped and
   counted;
 - timeouts raise :class:`~myarm_hil.errors.LinkTimeout` (a ``TimeoutError``), queries are
-  retried a bounded number of times, and motion frames are written without waiting.
+  retried a bounded number of times, and motion frames are written without waiting. The last
+  timeout raises at once (a control loop learns of it within its period): the wait for the late
+  reply is then done before the next request, and motion frames (a STOP) are not held back.
 """
 
 from __future__ import annotations
@@ -77,6 +79,8 @@ class SerialLink:
         # After a late reply failed to show up within ``resync``: until when it may still come.
         self.late_ttl = 2.0
         self._suspect: dict[int, float] = {}
+        # A request that timed out for good: (its command, its request bytes, wait until when).
+        self._pending_resync: tuple[int, bytes, float] | None = None
         self._opener = opener
         self._port: Any = None
         self._parser = FrameParser()
@@ -138,6 +142,7 @@ class SerialLink:
         wait = self.timeouts.get(cmd, self.timeout) if timeout is None else timeout
         tries = 1 + (self.retries if retries is None else retries)
         with self._lock:
+            self._finish_resync()
             for attempt in range(tries):
                 if attempt:
                     self.stats.retries += 1
@@ -154,23 +159,35 @@ class SerialLink:
                         del self.stats.round_trip_s[:500]
                     return reply
                 self.stats.timeouts += 1
-                # The reply may still be coming. Until it does (or ``resync`` passes — the
-                # controller's documented bound is 500 ms), nothing else is sent, so it
-                # cannot be taken for the answer to a later request.
-                if self._await(cmd, time.monotonic() + self.resync, data) is not None:
-                    self.stats.foreign_frames += 1
-                    self._suspect.pop(cmd, None)
-                else:
-                    # Later than the controller's bound: it may yet arrive just before the
-                    # answer to a later request. Until ``late_ttl`` passes, each reply to this
-                    # command is followed by a short look for a second one (see _freshest).
-                    self._suspect[cmd] = time.monotonic() + self.late_ttl
-                self._drain_until_quiet(self.quiet)
+                if attempt == tries - 1:
+                    # Out of tries: say so now; the late reply is waited for before the next request.
+                    self._pending_resync = (cmd, data, time.monotonic() + self.resync)
+                    break
+                self._resync(cmd, data, time.monotonic() + self.resync)
         raise LinkTimeout(
             f"{self.url}: no reply to command 0x{cmd:02X} within {wait * 1000:.0f} ms ({tries} tries)"
         )
 
     # -- internals (called with the lock held)
+    def _resync(self, cmd: int, request: bytes, deadline: float) -> None:
+        # The reply may still be coming. Until it does (or ``resync`` passes — the controller's
+        # documented bound is 500 ms), no other request is sent, so it cannot be taken for the
+        # answer to a later one.
+        if self._await(cmd, deadline, request) is not None:
+            self.stats.foreign_frames += 1
+            self._suspect.pop(cmd, None)
+        else:
+            # Later than the controller's bound: it may yet arrive just before the answer to a
+            # later request. Until ``late_ttl`` passes, each reply to this command is followed
+            # by a short look for a second one (see _freshest).
+            self._suspect[cmd] = time.monotonic() + self.late_ttl
+        self._drain_until_quiet(self.quiet)
+
+    def _finish_resync(self) -> None:
+        pending, self._pending_resync = self._pending_resync, None
+        if pending is not None:
+            self._resync(*pending)
+
     def _need(self) -> Any:
         if self._port is None:
             raise NotConnected(f"{self.url}: link not open")

@@ -38,11 +38,11 @@ class MyArm:
     def __init__(self, link: SerialLink) -> None:
         self.link = link
 
-    def _query(self, data: bytes, cmd: Command) -> bytes:
-        return self.link.request(data, cmd).payload
+    def _query(self, data: bytes, cmd: Command, retries: int | None = None) -> bytes:
+        return self.link.request(data, cmd, retries=retries).payload
 
-    def _flag(self, cmd: Command) -> int:
-        return p.decode_u8(self._query(p.encode_query(cmd), cmd), cmd.name)
+    def _flag(self, cmd: Command, retries: int | None = None) -> int:
+        return p.decode_u8(self._query(p.encode_query(cmd), cmd, retries), cmd.name)
 
     # -- identity
     def system_version(self) -> float:
@@ -66,8 +66,8 @@ class MyArm:
     def power_off(self) -> None:
         self.link.send(p.encode_query(Command.POWER_OFF))
 
-    def is_powered(self) -> bool:
-        return self._flag(Command.IS_POWER_ON) == 1
+    def is_powered(self, *, retries: int | None = None) -> bool:
+        return self._flag(Command.IS_POWER_ON, retries) == 1
 
     def release_all_servos(self) -> None:
         self.link.send(p.encode_release_all_servos())
@@ -93,9 +93,11 @@ class MyArm:
         return self._flag(Command.GET_FRESH_MODE)
 
     # -- joints
-    def angles(self) -> Array:
-        """Joint positions [rad]."""
-        payload = self._query(p.encode_query(Command.GET_ANGLES), Command.GET_ANGLES)
+    def angles(self, *, retries: int | None = None) -> Array:
+        """Joint positions [rad] (``retries``: the link's own count unless given)."""
+        payload = self.link.request(
+            p.encode_query(Command.GET_ANGLES), Command.GET_ANGLES, retries=retries
+        ).payload
         return np.array(p.decode_angles(payload))
 
     def send_angles(self, q: Array, speed: int) -> None:
@@ -143,9 +145,9 @@ class MyArm:
         """Opening 0 (closed) … 100 (open)."""
         self.link.send(p.encode_gripper_value(value, speed))
 
-    def gripper_value(self) -> int:
+    def gripper_value(self, *, retries: int | None = None) -> int:
         """Opening 0–100 (GET_GRIPPER_VALUE; pymycobot 4.0.7 no longer exposes it)."""
-        return self._flag(Command.GET_GRIPPER_VALUE)
+        return self._flag(Command.GET_GRIPPER_VALUE, retries)
 
     def set_color(self, r: int, g: int, b: int) -> None:
         self.link.send(p.encode_color(r, g, b))

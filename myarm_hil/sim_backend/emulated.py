@@ -8,13 +8,14 @@ emulated controller's time per query; the real one is reported at about 20 ms).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Self
 
 from myarm_hil.backend import Clock, parse_url
 from myarm_hil.driver.backend import DEFAULT_FULL_SPEED, MyArmBackend
 from myarm_hil.driver.link import SerialLink
-from myarm_hil.errors import ConfigError
+from myarm_hil.errors import ArmError, ConfigError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.sim_backend.emulator import FirmwareEmulator
 
@@ -61,6 +62,14 @@ class EmulatedArmBackend(MyArmBackend):
             self.link = SerialLink(self._device, timeout=max(0.1, 5.0 * self.emulator.query_delay))
             self.arm.link = self.link
         super().connect()
+
+    def reconnect(self) -> None:
+        """Our end of the link anew over a fresh pty to the same emulator (replugging the cable:
+        the arm keeps its state), then the start-up probe again (powers it on if it is off)."""
+        with contextlib.suppress(ArmError):  # the old link may be gone: that is why we reconnect
+            MyArmBackend.close(self)
+        self._device = ""
+        self.connect()
 
     def report(self) -> dict[str, object]:
         em = self.emulator

@@ -71,7 +71,18 @@ log = logging.getLogger(__name__)
 
 BoolArray = NDArray[np.bool_]
 
-FAULT_KINDS = ("drop", "corrupt", "delay", "wrong_cmd", "garbage", "close", "power_loss")
+FAULT_KINDS = (
+    "drop",
+    "corrupt",
+    "delay",
+    "wrong_cmd",
+    "garbage",
+    "close",
+    "power_loss",
+    "noise",
+    "glitch",
+    "gripper_stuck",
+)
 # What a servo-bus reply ending in its checksum FE looks like before an Atom frame (pymycobot #28).
 DEFAULT_GARBAGE = b"\x55\xff\xff\x01\x02\x00\xfe"
 ACK_PAYLOAD = b"\x01"
@@ -413,6 +424,7 @@ class FirmwareEmulator:
         self._resume: tuple[Array, Array] | None = None
         self._gripper = 100.0
         self._gripper_target = 100.0
+        self._gripper_stuck = False
         self._color = (0, 0, 0)
         self._t = time.monotonic()
 
@@ -421,6 +433,8 @@ class FirmwareEmulator:
         self._ignored: Counter[int] = Counter()
         self._malformed: Counter[int] = Counter()
         self._faults: deque[_Fault] = deque()
+        # Every reply an injected fault changed: (time.monotonic(), kind, command byte).
+        self.fault_log: list[tuple[float, str, int]] = []
         self._replies_sent = 0
 
         self._links: list[_Link] = []
@@ -552,7 +566,13 @@ class FirmwareEmulator:
             (default a stray servo-bus packet) before the reply. ``close``: close the link
             instead of replying (a pty is gone for good; a TCP server accepts a new client).
             ``power_loss``: the power fails now (``count`` is ignored): motion is ignored and
-            IS_POWER_ON answers 0 until a POWER_ON.
+            IS_POWER_ON answers 0 until a POWER_ON. ``noise``: each byte of the reply is
+            flipped (XOR a random non-zero byte) with probability ``p`` (default 1e-3), from a
+            generator seeded with ``seed`` (default 0): line noise on the cable. ``glitch``: a
+            GET_ANGLES reply reports joint ``joint`` (default 0) off by ``offset`` rad (default
+            0.3), the joint itself does not move (an encoder glitch; other replies pass).
+            ``gripper_stuck``: from now on the gripper ignores every command (``count`` is
+            ignored).
         """
         if kind not in FAULT_KINDS:
             raise _bad("inject.kind", kind, "must be one of " + ", ".join(FAULT_KINDS))
@@ -566,6 +586,9 @@ class FirmwareEmulator:
             "garbage": {"data"},
             "close": set(),
             "power_loss": set(),
+            "noise": {"p", "seed"},
+            "glitch": {"joint", "offset"},
+            "gripper_stuck": set(),
         }[kind]
         for key in params:
             if key not in allowed:
@@ -586,6 +609,18 @@ class FirmwareEmulator:
             cmd = p.get("cmd")
             if cmd is not None and not (isinstance(cmd, int) and 0 <= cmd <= 255):
                 raise _bad("inject.cmd", cmd, "must be a command byte in [0, 255]")
+        elif kind == "noise":
+            prob = p.setdefault("p", 1e-3)
+            if not (isinstance(prob, int | float) and 0.0 < prob <= 1.0):
+                raise _bad("inject.p", prob, "must be a probability in (0, 1]")
+            p["rng"] = np.random.default_rng(int(p.setdefault("seed", 0)))
+        elif kind == "glitch":
+            joint = p.setdefault("joint", 0)
+            offset = p.setdefault("offset", 0.3)
+            if not (isinstance(joint, int) and 0 <= joint < self.model.n):
+                raise _bad("inject.joint", joint, f"must be a joint index in [0, {self.model.n})")
+            if not (isinstance(offset, int | float) and math.isfinite(offset)):
+                raise _bad("inject.offset", offset, "must be a finite number of radians")
         elif kind == "garbage":
             data = p.setdefault("data", DEFAULT_GARBAGE)
             if not isinstance(data, bytes | bytearray) or not data:
@@ -596,6 +631,10 @@ class FirmwareEmulator:
                 self._advance(time.monotonic())
                 self._cut_power()
                 log.info("emulator: injected power loss")
+                return
+            if kind == "gripper_stuck":
+                self._advance(time.monotonic())
+                self._gripper_stuck = True
                 return
             for _ in range(count):
                 self._faults.append(_Fault(kind, p))
@@ -1007,7 +1046,7 @@ class FirmwareEmulator:
 
     def _a_gripper_state(self, payload: bytes, now: float) -> None:
         self._length(payload, 2, 3)
-        if not self._powered:
+        if not self._powered or self._gripper_stuck:
             return
         if payload[0] == 0:
             self._gripper_target = 100.0
@@ -1019,7 +1058,7 @@ class FirmwareEmulator:
         self._length(payload, 2, 3)
         if payload[0] > 100:
             raise _Malformed("gripper value must be in [0, 100]")
-        if self._powered:
+        if self._powered and not self._gripper_stuck:
             self._gripper_target = float(payload[0])
 
     def _a_color(self, payload: bytes, now: float) -> None:
@@ -1113,6 +1152,13 @@ class FirmwareEmulator:
                 continue
             with self._lock:
                 fault = self._faults.popleft() if self._faults else None
+                if fault is not None and fault.kind == "glitch" and fr.cmd != Command.GET_ANGLES:
+                    self._faults.appendleft(fault)  # waits for a reading to corrupt
+                    fault = None
+                if fault is not None and fault.kind == "glitch":
+                    q = self._q.copy()
+                    q[int(fault.params["joint"])] += float(fault.params["offset"])
+                    payload = b"".join(_i16(_centideg(x)) for x in q)
             delay = self.query_delay
             if fault is not None and fault.kind == "delay":
                 delay = float(fault.params["seconds"])
@@ -1123,6 +1169,8 @@ class FirmwareEmulator:
         fault = reply.fault
         if fault is not None:
             log.info("emulator: fault %r on the 0x%02X reply", fault.kind, reply.cmd)
+            if fault.kind != "noise":
+                self.fault_log.append((time.monotonic(), fault.kind, reply.cmd))
             if fault.kind == "drop":
                 return
             if fault.kind == "close":
@@ -1137,6 +1185,15 @@ class FirmwareEmulator:
                 data = frame(reply.cmd ^ 0x01 if other is None else int(other), reply.data)
             elif fault.kind == "garbage":
                 data = bytes(fault.params["data"]) + data
+            elif fault.kind == "noise":
+                rng = fault.params["rng"]
+                buf = bytearray(data)
+                flips = np.nonzero(rng.random(len(buf)) < float(fault.params["p"]))[0]
+                for i in flips:
+                    buf[int(i)] ^= int(rng.integers(1, 256))
+                if flips.size:
+                    self.fault_log.append((time.monotonic(), "noise", reply.cmd))
+                data = bytes(buf)
         self._replies_sent += 1
         link.out += data
         self._flush(link)

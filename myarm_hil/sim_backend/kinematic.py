@@ -5,7 +5,19 @@ what real servos add when asked: a first-order velocity lag, a command latency, 
 (a command expires after its ``valid_for``; then the joints stop). Time comes from a
 :class:`~myarm_hil.backend.Clock`, so the same simulator runs in simulated or in real time.
 
-URL: ``sim://?q0=home|zero|d1,d2,...(deg)&lag=S&latency=S&gripper_time=S``.
+URL: ``sim://?q0=home|zero|d1,d2,...(deg)&lag=S&latency=S&gripper_time=S&inject=KIND@S``
+(``inject``: the fault KIND, default parameters, S seconds after connecting; for demos and
+end-to-end tests of ``serve``).
+
+Fault injection (:meth:`KinematicSim.inject`), for tests and the fault matrix, mirrors the
+firmware emulator's: ``disconnect`` (every call raises ConnectionFailed until a reconnect),
+``drop`` (the next ``count`` reads time out), ``stale`` (the next ``count`` reads repeat the
+previous one, old timestamp and all), ``glitch`` (the next ``count`` readings of ``joint`` are
+off by ``offset`` rad; the arm itself does not move), ``nan`` (the next ``count`` readings of
+``joint`` are NaN), ``power_loss`` (the joints stop and ignore commands; reads report the fault
+``power_off`` until a reconnect), ``gripper_stuck`` (the gripper ignores every command from
+now on). Every command is recorded (:attr:`KinematicSim.targets`: time, q target, dq) with
+the count of targets outside the joint limits (:attr:`KinematicSim.out_of_limit_targets`).
 """
 
 from __future__ import annotations
@@ -17,9 +29,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, SimClock, parse_url
-from myarm_hil.errors import BackendError, ConfigError, NotConnected
+from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array
+
+FAULTS: dict[str, set[str]] = {
+    "disconnect": set(),
+    "drop": set(),
+    "stale": set(),
+    "glitch": {"joint", "offset"},
+    "nan": {"joint"},
+    "power_loss": set(),
+    "gripper_stuck": set(),
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,11 +84,17 @@ class KinematicSim(BackendBase):
         self._active: _Pending | None = None
         self._connected = False
         self.commands_received = 0
+        self.targets: list[tuple[float, Array, Array]] = []
+        self.out_of_limit_targets = 0
+        self._faults: dict[str, dict[str, float]] = {}
+        self._last_state: JointState | None = None
+        self._scheduled: list[tuple[float, str]] = []
+        self._t_connect = self._t
 
     @classmethod
     def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> KinematicSim:
         _, _, query = parse_url(url)
-        allowed = {"q0", "lag", "latency", "gripper_time"}
+        allowed = {"q0", "lag", "latency", "gripper_time", "inject"}
         for key in query:
             if key not in allowed:
                 raise ConfigError(
@@ -98,7 +126,7 @@ class KinematicSim(BackendBase):
                 raise ConfigError("--backend", key, x, "must be in [0, 10] s")
             return x
 
-        return cls(
+        sim = cls(
             model,
             clock=clock,
             q0=q0,
@@ -107,10 +135,63 @@ class KinematicSim(BackendBase):
             gripper_time=seconds("gripper_time", 0.5),
             url=url,
         )
+        if "inject" in query:
+            kind, sep, at = query["inject"].partition("@")
+            try:
+                t_at = float(at)
+            except ValueError:
+                t_at = math.nan
+            if not sep or kind not in FAULTS or not (math.isfinite(t_at) and t_at >= 0.0):
+                raise ConfigError(
+                    "--backend",
+                    "inject",
+                    query["inject"],
+                    f"must be KIND@SECONDS, KIND one of {', '.join(FAULTS)}",
+                )
+            sim.schedule(kind, t_at)
+        return sim
+
+    # -- faults
+    def schedule(self, kind: str, after: float) -> None:
+        """Inject ``kind`` (default parameters) ``after`` seconds past the next connect."""
+        self._scheduled.append((after, kind))
+
+    def inject(self, kind: str, count: int = 1, **params: float) -> None:
+        """Inject a fault (see the module docstring for the kinds and their parameters)."""
+        allowed = FAULTS
+        if kind not in allowed:
+            raise ConfigError("inject", "kind", kind, f"must be one of {', '.join(allowed)}")
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise ConfigError("inject", "count", count, "must be a whole number ≥ 1")
+        for key in params:
+            if key not in allowed[kind]:
+                raise ConfigError("inject", key, params[key], f"not a parameter of {kind!r}")
+        p = {"count": float(count), "joint": 0.0, "offset": 0.3, **params}
+        if not (0 <= p["joint"] < self.n_joints and p["joint"] == int(p["joint"])):
+            raise ConfigError("inject", "joint", p["joint"], f"must be a joint index in [0, {self.n_joints})")
+        self._advance(self.clock.now())
+        if kind == "power_loss":
+            self._queue.clear()
+            self._active = None
+            self._dq = np.zeros(self.n_joints)
+        self._faults[kind] = p
+
+    def _take(self, kind: str) -> dict[str, float] | None:
+        """The fault's parameters if one of its counted occurrences is due now."""
+        p = self._faults.get(kind)
+        if p is None:
+            return None
+        p["count"] -= 1
+        if p["count"] <= 0:
+            del self._faults[kind]
+        return p
 
     # -- lifecycle
     def connect(self) -> None:
-        self._t = self.clock.now()
+        self._t = self._t_connect = self.clock.now()
+        # Reconnecting clears the link's faults and restores power (what a reset does on the
+        # arm); a stuck gripper stays stuck.
+        self._faults = {k: v for k, v in self._faults.items() if k == "gripper_stuck"}
         self._connected = True
 
     def close(self) -> None:
@@ -123,12 +204,41 @@ class KinematicSim(BackendBase):
     def _need(self) -> None:
         if not self._connected:
             raise NotConnected(f"{self.url}: not connected (call connect() first)")
+        if self._scheduled:
+            now = self.clock.now() - self._t_connect
+            due = [kind for at, kind in self._scheduled if at <= now]
+            self._scheduled = [(at, kind) for at, kind in self._scheduled if at > now]
+            for kind in due:
+                self.inject(kind)
+        if "disconnect" in self._faults:
+            raise ConnectionFailed(f"{self.url}: link lost (injected)")
+
+    def truth(self) -> tuple[Array, Array]:
+        """The arm's own joint positions and velocities now, whatever the link or the injected
+        faults say (what a test compares the readings against)."""
+        self._advance(self.clock.now())
+        return self._q.copy(), self._dq.copy()
 
     # -- the Backend protocol
     def read(self) -> JointState:
         self._need()
         self._advance(self.clock.now())
-        return JointState(self._q.copy(), self._dq.copy(), self._gripper, self._t)
+        if self._take("drop") is not None:
+            raise LinkTimeout(f"{self.url}: no reading (injected drop)")
+        stale = self._take("stale") if self._last_state is not None else None
+        if stale is not None and self._last_state is not None:
+            return self._last_state
+        q = self._q.copy()
+        glitch = self._take("glitch")
+        if glitch is not None:
+            q[int(glitch["joint"])] += glitch["offset"]
+        nan = self._take("nan")
+        if nan is not None:
+            q[int(nan["joint"])] = math.nan
+        faults = ("power_off",) if "power_loss" in self._faults else ()
+        state = JointState(q, self._dq.copy(), self._gripper, self._t, faults)
+        self._last_state = state
+        return state
 
     def write(self, command: JointCommand) -> None:
         self._need()
@@ -137,8 +247,14 @@ class KinematicSim(BackendBase):
         dq = np.asarray(command.dq, dtype=np.float64)
         if dq.shape != (self.n_joints,) or not np.all(np.isfinite(dq)):
             raise BackendError(f"{self.url}: command dq must be {self.n_joints} finite numbers")
-        self._queue.append(_Pending(now + self.latency, dq, now + self.latency + command.valid_for))
+        q_target = np.asarray(command.q, dtype=np.float64)
+        self.targets.append((now, q_target.copy(), dq.copy()))
+        if np.any(q_target < self.model.q_min - 1e-9) or np.any(q_target > self.model.q_max + 1e-9):
+            self.out_of_limit_targets += 1
         self.commands_received += 1
+        if "power_loss" in self._faults:
+            return  # no power: the servos ignore it
+        self._queue.append(_Pending(now + self.latency, dq, now + self.latency + command.valid_for))
 
     def hold(self) -> None:
         self._need()
@@ -152,6 +268,8 @@ class KinematicSim(BackendBase):
         if not (math.isfinite(opening) and 0.0 <= opening <= 1.0):
             raise BackendError(f"{self.url}: gripper opening must be in [0, 1], got {opening}")
         self._advance(self.clock.now())
+        if "gripper_stuck" in self._faults or "power_loss" in self._faults:
+            return
         self._gripper_target = opening
 
     # -- integration

@@ -29,7 +29,7 @@ from myarm_hil.kinematics.lie import Array, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import MOTION_STATES, Event, State, TaskFSM, Transition
 from myarm_hil.supervisor.plan import Plan
-from myarm_hil.supervisor.safety import SafetyContext, SafetyResult, limit_command
+from myarm_hil.supervisor.safety import Limit, SafetyContext, SafetyResult, limit_command
 from myarm_hil.supervisor.trajectory import Hold, Reference
 
 log = logging.getLogger(__name__)
@@ -230,6 +230,7 @@ class Supervisor:
         self._pause_requested = False
         self._recent: deque[TickRecord] = deque(maxlen=FAULT_LOG_TICKS)
         self._last_reading: JointState | None = None
+        self._last_reasons: tuple[Limit, ...] = ()
 
     # Requests are flags read once per tick: safe from another thread or a signal handler.
     def request_stop(self, *, immediate: bool = False) -> None:
@@ -358,6 +359,11 @@ class Supervisor:
         fsm_state = self.fsm.state
         tau, speed = self._tau, self._speed
         ref, finished = self._reference(tau, speed)
+        if not (
+            np.all(np.isfinite(ref.T_d)) and np.all(np.isfinite(ref.V_d)) and np.all(np.isfinite(ref.q_nom))
+        ):
+            self.backend.hold()
+            raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref.segment!r}")
         if self.cfg.discretization == "midpoint":
             ctrl = control(
                 state.q,
@@ -384,11 +390,17 @@ class Supervisor:
         ep, er = pose_error(ref.T_d, T)
         if ep > self.cfg.max_tracking_position or er > self.cfg.max_tracking_rotation:
             self.backend.hold()
+            # Slowed for a singularity, the arm falls behind on purpose: say so.
+            why = (
+                f"; slowed near a singularity (cond {ctrl.cond:.0f})"
+                if Limit.SINGULARITY_SLOW in self._last_reasons
+                else ""
+            )
             raise SafetyViolation(
                 "tracking",
                 f"the arm is not following: {ep * 1000:.1f} mm / {er * 1000:.0f} mrad from the reference "
                 f"(limits {self.cfg.max_tracking_position * 1000:.0f} mm / "
-                f"{self.cfg.max_tracking_rotation * 1000:.0f} mrad) in {fsm_state.value}",
+                f"{self.cfg.max_tracking_rotation * 1000:.0f} mrad) in {fsm_state.value}{why}",
             )
         rec = TickRecord(
             k,
@@ -415,6 +427,7 @@ class Supervisor:
             return rec
         self.backend.write(JointCommand(sent.q_target, sent.dq, self.cfg.command_timeout, t))
         self._dq_prev = sent.dq
+        self._last_reasons = sent.reasons
         self._tau = tau + speed * dt
         self._task_time += speed * dt
         self._advance(t, tau, state, T, finished)

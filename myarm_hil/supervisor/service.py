@@ -45,6 +45,8 @@ COMMANDS = ("start", "pause", "resume", "stop", "estop", "reset", "home", "gripp
 GRIPPER_ACTIONS = {"open": GRIPPER_OPEN, "close": GRIPPER_CLOSED}
 _IDLE_PERIOD = 0.1  # state rate while no task runs [s]
 _QUERIES_PER_TICK = 20
+# Faults after which reset reconnects the backend before holding.
+_RECONNECT_ON = ("backend", "overrun", "tracking")
 _AT_HOME = 2e-3  # no joint farther than this from home: already there [rad]
 
 
@@ -251,6 +253,14 @@ class Service:
     def _cmd_reset(self, args: dict[str, object]) -> dict[str, object]:
         if self._supervisor is not None:
             raise _Refused("busy", "a motion is running: stop it first")
+        if self.fault is not None and self.fault["code"] in _RECONNECT_ON:
+            # The link or the power went: connect again (the start-up probe powers the arm on).
+            reconnect = getattr(self.backend, "reconnect", None)
+            if reconnect is not None:
+                reconnect()
+            else:
+                self.backend.close()
+                self.backend.connect()
         # Re-enabled from where the arm is: hold the measured position.
         self.backend.hold()
         q = self.backend.read().q
@@ -339,7 +349,8 @@ class Service:
         try:
             st = self.backend.read()
         except ArmError as exc:
-            self._latch("backend", str(exc))
+            if self.fault is None:  # latched once; a dead link is not a new fault every 0.1 s
+                self._latch("backend", str(exc))
             return
         self.telemetry.state_seq += 1
         msg = state_dict(
