@@ -55,7 +55,13 @@ def cfg() -> SupervisorConfig:
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:
-    """After the fault matrix ran: its measured detection per row (the README table)."""
+    """After the soak and the fault matrix ran: each cycle's figures, and the measured
+    detection per fault row (the README table)."""
+    soak = getattr(sys.modules.get("test_soak"), "LINES", None)
+    if soak:
+        terminalreporter.section("soak")
+        for line in soak:
+            terminalreporter.write_line(line)
     faults = sys.modules.get("test_faults")
     measured = getattr(faults, "MEASURED", None)
     if not measured:

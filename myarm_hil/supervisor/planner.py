@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from myarm_hil.backend import SimClock
-from myarm_hil.config import SceneConfig, SupervisorConfig
+from myarm_hil.config import SEGMENTS, SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError, UnreachableError
 from myarm_hil.kinematics.arm import (
     ArmModel,
@@ -38,7 +38,7 @@ from myarm_hil.kinematics.arm import (
     joint_transforms,
     space_jacobian,
 )
-from myarm_hil.kinematics.lie import Array
+from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import RunResult, Supervisor
@@ -63,6 +63,8 @@ PHASES: dict[State, tuple[str, ...]] = {
     State.RETURN: ("return",),
 }
 _MAX_ROUNDS = 10
+# Segments inside the hole's channel: their tool path must stay the straight line.
+_STRAIGHT = ("place", "retreat")
 
 
 @dataclass(frozen=True)
@@ -302,6 +304,32 @@ def _joint_path_segment(
     return Segment(name, tuple(fk(model, q) for q in qs), qs, duration, scaling)
 
 
+def _cartesian_segment(
+    model: ArmModel,
+    name: str,
+    seg: Segment,
+    pieces: int,
+    min_margin: float,
+) -> Segment:
+    """The same straight screw path as ``seg`` (a two-pose segment), cut into ``pieces``, with
+    each cut's joints solved by IK from the previous cut's (continuation; the self-motion then
+    climbs away from the nearest limit, locally): the tool stays on its line (in the hole's
+    channel) and the joints stay on the start's branch. The end's joints may differ from the
+    waypoint's own solution, which may lie on another branch (see :func:`_rechain`)."""
+    T_a, T_b = seg.poses[0], seg.poses[-1]
+    X = log6(inv_T(T_a) @ T_b)
+    poses = [T_a @ exp6(X * (k / pieces)) for k in range(pieces + 1)]
+    qs = [seg.q_path[0]]
+    for k, T in enumerate(poses[1:], start=1):
+        r = ik(model, T, (qs[-1],), restarts=0, min_margin=min_margin)
+        if not r.ok:
+            raise PlanError(
+                name, f"no IK along the straight path at {100 * k / pieces:.0f} % ({r.status.value})"
+            )
+        qs.append(r.q)
+    return Segment(name, tuple(poses), tuple(qs), seg.duration, seg.scaling)
+
+
 def _waypoint(model: ArmModel, name: str, T: Array, q: Array) -> Waypoint:
     return Waypoint(
         name, T, q, float(np.min(joint_margin(model, q))), condition_number(space_jacobian(model, q))
@@ -478,13 +506,45 @@ def _refine(
                     f"dry run: {why} even with {seg.pieces} intermediate waypoints and {seg.duration:.1f} s",
                 )
             pieces = 8 if seg.pieces == 1 else 2 * seg.pieces
-            say(f"dry run round {round_ + 1}: {name}: {why}; {pieces} screw pieces")
-            segments[name] = _joint_path_segment(
-                model, name, seg.q_path[0], seg.q_path[-1], pieces, seg.duration, seg.scaling
-            )
+            if name in _STRAIGHT:
+                # In the hole's channel the tool path must stay a line: mend the joints, not the
+                # path (a joint-space path would swing the tool into the box walls).
+                base = Segment(
+                    name,
+                    (seg.poses[0], seg.poses[-1]),
+                    (seg.q_path[0], seg.q_path[-1]),
+                    seg.duration,
+                    seg.scaling,
+                )
+                say(f"dry run round {round_ + 1}: {name}: {why}; {pieces} IK-continued pieces of the line")
+                segments[name] = _cartesian_segment(model, name, base, pieces, cfg.plan_min_joint_margin)
+                _rechain(model, segments, name)
+            else:
+                say(f"dry run round {round_ + 1}: {name}: {why}; {pieces} screw pieces")
+                segments[name] = _joint_path_segment(
+                    model, name, seg.q_path[0], seg.q_path[-1], pieces, seg.duration, seg.scaling
+                )
             refined[name] = pieces
         plan = build(segments)
     raise PlanError("dry run", f"still outside the bounds after {_MAX_ROUNDS} rounds")
+
+
+def _rechain(model: ArmModel, segments: dict[str, Segment], name: str) -> None:
+    """The segment after ``name`` starts where ``name`` now ends (its joints may have moved)."""
+    order = [n for n in SEGMENTS if n in segments]
+    i = order.index(name)
+    if i + 1 >= len(order):
+        return
+    nxt = segments[order[i + 1]]
+    q_end = segments[name].q_path[-1]
+    if nxt.pieces > 1 or order[i + 1] in ("home", "return"):
+        segments[order[i + 1]] = _joint_path_segment(
+            model, nxt.name, q_end, nxt.q_path[-1], max(nxt.pieces, 8), nxt.duration, nxt.scaling
+        )
+    else:
+        segments[order[i + 1]] = Segment(
+            nxt.name, nxt.poses, (q_end, nxt.q_path[-1]), nxt.duration, nxt.scaling
+        )
 
 
 @dataclass

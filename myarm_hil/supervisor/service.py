@@ -9,7 +9,8 @@ between ticks, so a command burst never blocks the control loop.
   joint-space motion to the model's home configuration (outside the task);
 - ``pause`` / ``resume``: decelerate along the path and hold there / carry on from there;
 - ``stop``: a controlled stop (decelerate along the path, then hold); ``estop``: hold now and
-  latch a fault; ``reset``: clear a fault and hold the measured position;
+  latch a fault; ``reset``: clear a fault and hold the measured position (after a link,
+  power, overrun or tracking fault it reconnects the backend first);
 - ``gripper`` {"action": "open" | "close"}: only while no motion runs;
 - ``status``: mode, pause, fault, the last result.
 
