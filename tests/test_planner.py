@@ -202,3 +202,30 @@ def test_return_home_ends_on_the_home_configuration(plan: Plan) -> None:
     assert res.result == "done"
     # Same configuration as home, not merely the same pose (the report ended with J3/J5 at 180°).
     assert float(np.max(np.abs(q_end - MODEL.home_q))) < math.radians(0.5)
+
+
+@pytest.mark.timeout(120)
+def test_a_mended_segment_in_the_hole_stays_on_its_line() -> None:
+    # The soak's seventh cube (5 mm off and turned 0.26°): the retreat waypoint's own IK
+    # solution lies on another branch (J5 swings 226°), the straight retreat does not track, and
+    # mending it through the joint-space path swung the tool into the box. Mended along its
+    # line with IK continuation, it stays in the channel and the task completes.
+    from test_soak import displaced
+
+    rng = np.random.default_rng(2026)
+    for _ in range(7):
+        scene = displaced(SCENE, rng)
+    p = make_plan(MODEL, scene, CFG)
+    retreat = p.phases[State.RETREAT].segments[0]
+    assert retreat.pieces > 1  # it was mended
+    a, b = retreat.poses[0][:3, 3], retreat.poses[-1][:3, 3]
+    axis = (b - a) / np.linalg.norm(b - a)
+    for pose in retreat.poses:
+        off = pose[:3, 3] - a
+        assert np.linalg.norm(off - axis * float(off @ axis)) < 1e-9  # on the line
+    # The next segment starts where the mended one ends.
+    ret = p.phases[State.RETURN].segments[0]
+    np.testing.assert_allclose(ret.q_path[0], retreat.q_path[-1])
+    result = run(p, scene=scene)
+    assert result.result == "done", result.fault
+    assert result.peak_position_error < 1e-3
