@@ -87,7 +87,7 @@ def soak(kind: str, cycles: int, model: ArmModel, scene: SceneConfig, cfg: Super
                 em = backend.emulator
                 targets = [r.q for r in em.targets]
                 assert not em.out_of_limit_targets
-                em.targets.clear()
+                em.clear_records()
             for q in targets:
                 p = fk(model, q)[:3, 3]
                 assert np.all(p >= lo - 1e-9) and np.all(p <= hi + 1e-9)

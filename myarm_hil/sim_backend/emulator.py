@@ -71,6 +71,7 @@ log = logging.getLogger(__name__)
 
 BoolArray = NDArray[np.bool_]
 
+RECORD_LIMIT = 100_000  # recorded targets kept (about 80 min of a 20 Hz stream)
 FAULT_KINDS = (
     "drop",
     "corrupt",
@@ -428,13 +429,15 @@ class FirmwareEmulator:
         self._color = (0, 0, 0)
         self._t = time.monotonic()
 
-        self._targets: list[TargetRecord] = []
+        # Bounded: a long-running emulator must not grow; the out-of-limit ones are kept apart.
+        self._targets: deque[TargetRecord] = deque(maxlen=RECORD_LIMIT)
+        self._out_of_limit: deque[TargetRecord] = deque(maxlen=RECORD_LIMIT)
         self._commands: Counter[int] = Counter()
         self._ignored: Counter[int] = Counter()
         self._malformed: Counter[int] = Counter()
         self._faults: deque[_Fault] = deque()
         # Every reply an injected fault changed: (time.monotonic(), kind, command byte).
-        self.fault_log: list[tuple[float, str, int]] = []
+        self.fault_log: deque[tuple[float, str, int]] = deque(maxlen=RECORD_LIMIT)
         self._replies_sent = 0
 
         self._links: list[_Link] = []
@@ -704,15 +707,22 @@ class FirmwareEmulator:
 
     @property
     def targets(self) -> list[TargetRecord]:
-        """Every joint target received, in order."""
+        """The joint targets received, in order (the latest ``RECORD_LIMIT``)."""
         with self._lock:
             return list(self._targets)
 
     @property
     def out_of_limit_targets(self) -> list[TargetRecord]:
-        """The targets that were outside the model's joint limits."""
+        """The targets that were outside the model's joint limits (since the last clear)."""
         with self._lock:
-            return [r for r in self._targets if r.out_of_limits]
+            return list(self._out_of_limit)
+
+    def clear_records(self) -> None:
+        """Forget the recorded targets and the fault log (a soak test between cycles)."""
+        with self._lock:
+            self._targets.clear()
+            self._out_of_limit.clear()
+            self.fault_log.clear()
 
     @property
     def commands(self) -> Counter[int]:
@@ -851,9 +861,10 @@ class FirmwareEmulator:
         x = np.clip(q_req, self._q_min, self._q_max)
         clamped = bool(np.any(x[mask] != q_req[mask]))
         accepted = self._powered
-        self._targets.append(
-            TargetRecord(time.monotonic(), cmd, q_req.copy(), speed, joint, out, clamped, accepted)
-        )
+        record = TargetRecord(time.monotonic(), cmd, q_req.copy(), speed, joint, out, clamped, accepted)
+        self._targets.append(record)
+        if out:
+            self._out_of_limit.append(record)
         if out or clamped:
             log.warning(
                 "emulator: %s target %s deg outside the %s limits, clamped",

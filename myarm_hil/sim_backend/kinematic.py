@@ -84,7 +84,8 @@ class KinematicSim(BackendBase):
         self._active: _Pending | None = None
         self._connected = False
         self.commands_received = 0
-        self.targets: list[tuple[float, Array, Array]] = []
+        # Bounded, so a long-running sim:// (serve) does not grow: the latest 100 000 commands.
+        self.targets: deque[tuple[float, Array, Array]] = deque(maxlen=100_000)
         self.out_of_limit_targets = 0
         self._faults: dict[str, dict[str, float]] = {}
         self._last_state: JointState | None = None
