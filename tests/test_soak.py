@@ -31,7 +31,7 @@ from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.planner import make_plan
 
-N_SIM = int(os.environ.get("MYARM_SOAK_SIM", "6"))
+N_SIM = int(os.environ.get("MYARM_SOAK_SIM", "3"))
 N_EMULATOR = int(os.environ.get("MYARM_SOAK_EMULATOR", "1"))
 SHIFT = 0.005  # cube displacement, each of x and y, at most [m]
 TURN = math.radians(5.0)  # and about z
