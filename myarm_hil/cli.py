@@ -13,6 +13,7 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -231,9 +232,7 @@ def _monitor(args: argparse.Namespace) -> int:
 
         model = load_robot(args.robot)
         roots = [f"robots/{args.robot_id}"] if args.robot_id else []
-        recording, line = viz.open_recording(args.rerun, viz.blueprint(roots, model))
-        if line:
-            print(line, file=sys.stderr, flush=True)
+        recording = _open_rerun(args.rerun, roots, model)
         painter = viz.RemotePainter(recording, model, load_scene(args.scene), load_supervisor(args.config))
     with zenoh.open(conf) as session:
         monitor = Monitor(
@@ -284,11 +283,7 @@ def _serve(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: S
         if args.rerun:
             from myarm_hil.supervisor import viz
 
-            recording, line = viz.open_recording(
-                args.rerun, viz.blueprint([f"robots/{args.robot_id}"], model)
-            )
-            if line:
-                print(line, file=sys.stderr, flush=True)
+            recording = _open_rerun(args.rerun, [f"robots/{args.robot_id}"], model)
             painter = viz.RemotePainter(recording, model, scene, cfg)
             rid = args.robot_id
             service.telemetry.listeners.append(lambda kind, msg: painter.listener(rid, kind, msg))
@@ -408,9 +403,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
         if args.rerun:
             from myarm_hil.supervisor import viz
 
-            recording, line = viz.open_recording(args.rerun, viz.blueprint([""], model))
-            if line:
-                print(line, file=sys.stderr, flush=True)
+            recording = _open_rerun(args.rerun, [""], model)
             rerun_sink = viz.RerunSink(recording, model, scene, cfg, plan)
             sinks.append(rerun_sink)
             listeners.append(rerun_sink.on_transition)
@@ -449,6 +442,16 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
     else:
         _print_summary(result, summary, plan)
     return 0 if result.result == "done" else 1
+
+
+def _open_rerun(spec: str, roots: list[str], model: ArmModel) -> Any:
+    """The recording ``--rerun SPEC`` asks for, laid out for ``roots``; its URL (serve) on stderr."""
+    from myarm_hil.supervisor import viz
+
+    recording, line = viz.open_recording(spec, viz.blueprint(roots, model))
+    if line:
+        print(line, file=sys.stderr, flush=True)
+    return recording
 
 
 def _serve_viewer_until_interrupted() -> None:

@@ -64,6 +64,19 @@ def start_serve(
     return proc, endpoint
 
 
+def run_cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
+    """``myarm-hil ARGS`` as a real process, to completion."""
+    return subprocess.run(
+        [sys.executable, "-m", "myarm_hil.cli", *args],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
 def finish(proc: subprocess.Popen[str]) -> None:
     if proc.poll() is None:
         proc.kill()
@@ -245,26 +258,7 @@ def test_monitor_reports_a_killed_supervisor_within_half_a_second(
 
 def test_monitor_sends_a_command(served: tuple[subprocess.Popen[str], str]) -> None:
     proc, endpoint = served
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "myarm_hil.cli",
-            "monitor",
-            "--connect",
-            endpoint,
-            "--robot-id",
-            "r7",
-            "--send",
-            "status",
-        ],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        capture_output=True,
-        text=True,
-        timeout=30,
-        check=False,
-    )
+    out = run_cli("monitor", "--connect", endpoint, "--robot-id", "r7", "--send", "status")
     assert out.returncode == 0, out.stderr
     reply = json.loads(out.stdout.strip().splitlines()[-1])
     assert reply["ok"] is True and reply["mode"] == "idle"
@@ -535,27 +529,7 @@ def test_a_site_router_from_the_example_config_carries_two_clients() -> None:
             for rid in ("arm1", "arm2")
         ]
         try:
-            out = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "myarm_hil.cli",
-                    "monitor",
-                    "--all",
-                    "--zenoh",
-                    client,
-                    "--connect",
-                    router_ep,
-                    "--duration",
-                    "2.5",
-                ],
-                cwd=ROOT,
-                env={**os.environ, "PYTHONPATH": str(ROOT)},
-                capture_output=True,
-                text=True,
-                timeout=30,
-                check=False,
-            )
+            out = run_cli("monitor", "--all", "--zenoh", client, "--connect", router_ep, "--duration", "2.5")
             assert out.returncode == 0, out.stderr
             for rid in ("arm1", "arm2"):
                 assert any(line.startswith(f"{rid} mode=idle") for line in out.stdout.splitlines()), (

@@ -35,7 +35,7 @@ import numpy as np
 
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ConfigError
-from myarm_hil.kinematics.arm import ArmModel, fk, link_points
+from myarm_hil.kinematics.arm import ArmModel, link_points
 from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.loop import TickRecord
@@ -446,11 +446,7 @@ class RemotePainter:
         q = np.asarray(msg["q"], dtype=np.float64)
         pt.time(tick=int(msg["seq"]), sim_time=float(msg["t"]), wall=True)
         pt.mode(str(msg["mode"]))
-        ee = msg["ee"]
-        T = fk(self.model, q)
-        T[:3, 3] = ee["position"]
-        T[:3, :3] = _rotation_xyzw(ee["quaternion_xyzw"])
-        pt.arm(q, T, float(msg["gripper"]))
+        pt.arm(q, _pose(msg["ee"]), float(msg["gripper"]))
         pt.joints(q, np.asarray(msg["dq"], dtype=np.float64))
         safety = msg.get("safety") or {}
         cond = safety.get("cond")
@@ -461,10 +457,7 @@ class RemotePainter:
         )
         cube = msg.get("cube")
         if cube:
-            T_c = np.eye(4)
-            T_c[:3, 3] = cube["position"]
-            T_c[:3, :3] = _rotation_xyzw(cube["quaternion_xyzw"])
-            pt.cube(T_c)
+            pt.cube(_pose(cube))
         tracking = msg.get("tracking")
         if tracking:
             pt.tracking(float(tracking["position"]), float(tracking["orientation"]))
@@ -481,6 +474,14 @@ class RemotePainter:
         with self._lock:
             for pt in self.painters.values():
                 pt.flush_path()
+
+
+def _pose(d: dict[str, Any]) -> Array:
+    """The 4×4 pose of a published {"position", "quaternion_xyzw"} object."""
+    T = np.eye(4)
+    T[:3, 3] = d["position"]
+    T[:3, :3] = _rotation_xyzw(d["quaternion_xyzw"])
+    return T
 
 
 def _rotation_xyzw(q: Sequence[float]) -> Array:
