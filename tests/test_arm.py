@@ -504,3 +504,82 @@ def test_fk_of_a_rotated_copy_is_consistent(report: ArmModel) -> None:
         np.testing.assert_allclose(
             space_jacobian(moved, q), adjoint(base) @ space_jacobian(report, q), atol=1e-12
         )
+
+
+# ------------------------------------------------------------------- fast paths vs plain
+
+
+def test_fast_fk_and_jacobian_equal_the_textbook_products(model: ArmModel) -> None:
+    from myarm_hil.kinematics.arm import fk_plain, joint_transforms_plain, space_jacobian_plain
+
+    for q in [*_random_qs(model, 50), np.zeros(model.n), model.q_min, model.q_max]:
+        P_plain = joint_transforms_plain(model, q)
+        np.testing.assert_allclose(joint_transforms(model, q), np.array(P_plain), atol=1e-14)
+        np.testing.assert_allclose(fk(model, q), fk_plain(model, q), atol=1e-14)
+        T, J = fk_jacobian(model, q)
+        np.testing.assert_allclose(T, fk_plain(model, q), atol=1e-14)
+        np.testing.assert_allclose(J, space_jacobian_plain(model, P_plain), atol=1e-14)
+        np.testing.assert_allclose(space_jacobian(model, q), J, atol=0.0)
+
+
+def test_batched_fk_equals_fk_one_by_one(model: ArmModel) -> None:
+    from myarm_hil.kinematics.arm import fk_batch, fk_plain
+
+    Q = np.array(_random_qs(model, 300))
+    T = fk_batch(model, Q)
+    assert T.shape == (300, 4, 4)
+    for Ti, q in zip(T, Q, strict=True):
+        np.testing.assert_allclose(Ti, fk_plain(model, q), atol=1e-14)
+    assert fk_batch(model, Q[:0]).shape == (0, 4, 4)
+
+
+@pytest.mark.parametrize(
+    "Q",
+    [
+        pytest.param(np.zeros(7), id="one-q"),
+        pytest.param(np.zeros((3, 6)), id="six-columns"),
+        pytest.param(np.array([[0.0] * 6 + [math.nan]]), id="nan"),
+    ],
+)
+def test_batched_fk_rejects_bad_input(report: ArmModel, Q: np.ndarray) -> None:
+    from myarm_hil.kinematics.arm import fk_batch
+
+    with pytest.raises(KinematicsError, match="Q"):
+        fk_batch(report, Q)
+
+
+def test_a_prismatic_joint_takes_the_plain_path_and_agrees_with_modern_robotics(report: ArmModel) -> None:
+    from myarm_hil.kinematics.arm import fk_batch
+
+    S = report.screw_axes.copy()
+    S[:, 2] = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # J3 slides along z
+    slider = ArmModel(
+        name="slider",
+        screw_axes=S,
+        M=report.M.copy(),
+        q_min=report.q_min,
+        q_max=report.q_max,
+        dq_max=report.dq_max,
+        home_q=report.home_q,
+        joint_names=report.joint_names,
+    )
+    for q in _random_qs(slider, 10):
+        T, J = fk_jacobian(slider, q)
+        np.testing.assert_allclose(T, mr.FKinSpace(slider.M, S, q), atol=1e-12)
+        np.testing.assert_allclose(J, mr.JacobianSpace(S, q), atol=1e-12)
+        np.testing.assert_allclose(fk_batch(slider, q[None])[0], T, atol=1e-12)
+
+
+def test_newton_gives_up_a_stuck_seed_and_ik_still_solves_from_another(report: ArmModel) -> None:
+    from myarm_hil.kinematics.arm import _newton
+
+    # Seeded with every joint at a limit, on the far side of the target: the steps press against
+    # the limits; the run stops well before its iteration budget instead of spending it.
+    q_target = np.radians([120.0, 60.0, -100.0, -60.0, 120.0, 60.0, 0.0])
+    T = fk(report, q_target)
+    _q, iterations, converged = _newton(report, T, report.q_min.copy(), 1e-7, 1e-7, 500)
+    assert not converged and iterations < 100, iterations  # measured: 42
+    r = ik(report, T, [report.q_min.copy()], optimize_margin=False)
+    assert r.ok
+    ep, er = pose_error(T, fk(report, r.q))
+    assert ep < 1e-7 and er < 1e-7

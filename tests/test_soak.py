@@ -5,13 +5,14 @@ bounds (tracking ≤ 1 mm / 10 mrad, cube ≤ 1 mm from its goal) with no target
 limits or the workspace; across the cycles neither memory (tracemalloc) nor the thread count
 grows. CI runs a few cycles (each plans for about 5 s; an emulator cycle runs 30 s of real
 time); the issue's 200 on sim:// and 20 on emulator:// run with
-``MYARM_SOAK_SIM=200 MYARM_SOAK_EMULATOR=20 pytest tests/test_soak.py``.
+``MYARM_SOAK_SIM=200 MYARM_SOAK_EMULATOR=20 pytest tests/test_soak.py --log-cli-level=INFO``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import gc
+import logging
 import math
 import os
 import threading
@@ -36,6 +37,7 @@ N_EMULATOR = int(os.environ.get("MYARM_SOAK_EMULATOR", "1"))
 SHIFT = 0.005  # cube displacement, each of x and y, at most [m]
 TURN = math.radians(5.0)  # and about z
 LINES: list[str] = []  # one per cycle, shown in the terminal summary (conftest.py)
+log = logging.getLogger(__name__)  # a long soak shows its progress with --log-cli-level=INFO
 
 
 def displaced(scene: SceneConfig, rng: np.random.Generator) -> SceneConfig:
@@ -72,6 +74,7 @@ def soak(kind: str, cycles: int, model: ArmModel, scene: SceneConfig, cfg: Super
                 f"{result.peak_rotation_error * 1000:.2f} mrad, "
                 f"cube {summary['cube_position_error_m'] * 1000:.4f} mm, planned in {t_plan:.1f} s"
             )
+            log.info(lines[-1])
             assert result.result == "done", (cycle, result.fault)
             # The final error within the P1 bound; on the simulator the tracking too (the
             # emulated servos' own trapezoid profiles lag by a millimetre or two on the way).
@@ -115,14 +118,14 @@ def traced() -> Any:
     tracemalloc.stop()
 
 
-@pytest.mark.timeout(3600)
+@pytest.mark.timeout(max(3600, 60 * N_SIM))
 def test_soak_on_the_simulator(
     traced: Any, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig
 ) -> None:
     LINES.extend(soak("sim", N_SIM, model, scene, cfg))
 
 
-@pytest.mark.timeout(3600)
+@pytest.mark.timeout(max(3600, 120 * N_EMULATOR))
 def test_soak_on_the_emulator(
     traced: Any, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig
 ) -> None:

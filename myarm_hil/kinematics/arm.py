@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from myarm_hil.errors import KinematicsError
-from myarm_hil.kinematics.lie import Array, exp6, hat3, inv_T, log6, pose_error
+from myarm_hil.kinematics.lie import Array, adjoint, all_finite, exp6, hat3, inv_T, log6, pose_error
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,76 +76,130 @@ def _check_q(model: ArmModel, q: Array) -> Array:
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (model.n,):
         raise KinematicsError(f"q must have shape ({model.n},), got {q.shape}")
-    if not np.all(np.isfinite(q)):
+    if not all_finite(q):
         raise KinematicsError(f"q is not finite: {q!r}")
     return q
 
 
-def _screw_tables(model: ArmModel) -> tuple[Array, Array, Array, Array, Array]:
-    # Per-joint [ω], [ω]², v, [ω]v, [ω]²v, computed once per model: FK runs every tick.
-    cached = model._exp_cache.get("tables")
-    if cached is None:
+@dataclass(frozen=True, eq=False)
+class _Tables:
+    """Per-model constants of the fast path, computed once (FK runs every tick)."""
+
+    # (n, 3, 12): row k of joint i is the flattened 3×4 block [R | t] of e^[S_i]θ multiplied by
+    # coefficient k of (sin θ, cos θ, θ); ``constant`` is the rest. Rodrigues for unit-ω screws:
+    # all n exponentials come out of one batched product.
+    rodrigues: Array
+    constant: Array  # (n, 3, 4)
+    # (n, 2, 3): rows ω_i and v_i, so this @ R_{i−1}ᵀ gives both halves of Ad(P_{i−1}) S_i.
+    axes_t: Array
+    base: Array  # (n + 2, 4, 4): P_0 = I, the factors' bottom rows [0 0 0 1], and M last
+
+
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+
+
+def _tables(model: ArmModel) -> _Tables | None:
+    """The fast path's constants, or None when a screw has |ω| ≠ 1 (prismatic joints)."""
+    if "tables" not in model._exp_cache:
         S = model.screw_axes
-        K = np.array([hat3(S[:3, i]) for i in range(model.n)])
-        K2 = K @ K
-        v = S[3:].T.copy()
-        Kv = np.einsum("nij,nj->ni", K, v)
-        K2v = np.einsum("nij,nj->ni", K2, v)
-        cached = (K, K2, v, Kv, K2v)
-        model._exp_cache["tables"] = cached
-    return cached  # type: ignore[return-value]
+        n = model.n
+        tables: _Tables | None = None
+        if np.allclose(np.linalg.norm(S[:3], axis=0), 1.0):
+            # e^[S]θ = [I + sinθ K + (1 − cosθ) K², θ v + (1 − cosθ) K v + (θ − sinθ) K² v]
+            K = np.array([hat3(S[:3, i]) for i in range(n)])
+            K2 = K @ K
+            v = S[3:].T
+            Kv = np.einsum("nij,nj->ni", K, v)
+            K2v = np.einsum("nij,nj->ni", K2, v)
+            block = np.zeros((n, 3, 3, 4))
+            block[:, 0, :, :3], block[:, 0, :, 3] = K, -K2v  # · sin θ
+            block[:, 1, :, :3], block[:, 1, :, 3] = -K2, -Kv  # · cos θ
+            block[:, 2, :, 3] = v + K2v  # · θ
+            constant = np.zeros((n, 3, 4))
+            constant[:, :, :3] = np.eye(3) + K2
+            constant[:, :, 3] = Kv
+            base = np.zeros((n + 2, 4, 4))
+            base[:, 3, 3] = 1.0
+            base[0] = np.eye(4)
+            base[-1] = model.M
+            tables = _Tables(block.reshape(n, 3, 12), constant, np.stack([S[:3].T, v], axis=1), base)
+        model._exp_cache["tables"] = tables
+    return model._exp_cache["tables"]  # type: ignore[return-value]
 
 
-def joint_transforms(model: ArmModel, q: Array) -> list[Array]:
-    """Partial products P_i = e^[S1]q1 ··· e^[Si]qi for i = 0..n (P_0 = I)."""
+def joint_transforms_plain(model: ArmModel, q: Array) -> list[Array]:
+    """The textbook definition: P_i = e^[S1]q1 ··· e^[Si]qi, one exp6 and one product at a time.
+
+    The reference for :func:`joint_transforms` (tests compare the two) and the path for screws
+    it does not cover.
+    """
     q = _check_q(model, q)
-    K, K2, v, Kv, K2v = _screw_tables(model)
-    unit = model._exp_cache.get("unit")
-    if unit is None:
-        unit = bool(np.allclose(np.linalg.norm(model.screw_axes[:3], axis=0), 1.0))
-        model._exp_cache["unit"] = unit
-    if unit:  # revolute joints with unit axes: all n exponentials at once (Rodrigues)
-        s = np.sin(q)[:, None]
-        c1 = (1.0 - np.cos(q))[:, None]
-        E = np.zeros((model.n, 4, 4))
-        E[:, :3, :3] = s[:, :, None] * K + c1[:, :, None] * K2
-        E[:, 0, 0] += 1.0
-        E[:, 1, 1] += 1.0
-        E[:, 2, 2] += 1.0
-        E[:, :3, 3] = q[:, None] * v + c1 * Kv + (q[:, None] - s) * K2v
-        E[:, 3, 3] = 1.0
-    else:
-        E = np.array([exp6(model.screw_axes[:, i] * q[i]) for i in range(model.n)])
     out = [np.eye(4)]
-    P = out[0]
     for i in range(model.n):
-        P = P @ E[i]
-        out.append(P)
+        out.append(out[-1] @ exp6(model.screw_axes[:, i] * q[i]))
     return out
+
+
+def _chain(model: ArmModel, q: Array) -> Array:
+    """(n + 2, 4, 4): P_0 = I, the partial products P_1 … P_n, and T_s_ee = P_n M last."""
+    q = _check_q(model, q)
+    tab = _tables(model)
+    if tab is None:
+        plain = joint_transforms_plain(model, q)
+        return np.array([*plain, plain[-1] @ model.M])
+    n = model.n
+    coef = np.empty((n, 1, 3))
+    coef[:, 0, 0] = np.sin(q)
+    coef[:, 0, 1] = np.cos(q)
+    coef[:, 0, 2] = q
+    P = tab.base.copy()
+    X = P[1:]  # the factors e^[S_1]q_1 … e^[S_n]q_n, M
+    X[:n, :3, :] = (coef @ tab.rodrigues).reshape(n, 3, 4) + tab.constant
+    # Prefix products in log2(n + 1) batched steps (Hillis–Steele): after the step with stride
+    # d, X_i holds the product of the factors i − 2d + 1 … i. The right side is evaluated first.
+    d = 1
+    while d < n + 1:
+        X[d:] = X[:-d] @ X[d:]
+        d *= 2
+    return P
+
+
+def joint_transforms(model: ArmModel, q: Array) -> Array:
+    """Partial products P_i = e^[S1]q1 ··· e^[Si]qi for i = 0..n (P_0 = I), shape (n + 1, 4, 4)."""
+    return _chain(model, q)[:-1]
 
 
 def fk(model: ArmModel, q: Array) -> Array:
     """Tool pose T_s_ee(q) = e^[S1]q1 ··· e^[Sn]qn · M."""
-    return joint_transforms(model, q)[-1] @ model.M
+    T: Array = _chain(model, q)[-1]
+    return T
 
 
-def jacobian_from_transforms(model: ArmModel, P: Sequence[Array]) -> Array:
+def fk_plain(model: ArmModel, q: Array) -> Array:
+    """:func:`fk` by the textbook product (the reference the fast path is tested against)."""
+    return joint_transforms_plain(model, q)[-1] @ model.M
+
+
+def jacobian_from_transforms(model: ArmModel, P: Array | Sequence[Array]) -> Array:
     """J_s from the partial products of :func:`joint_transforms` (saves a second FK pass)."""
-    S = model.screw_axes
-    stack = np.array(P[: model.n])
-    R, p = stack[:, :3, :3], stack[:, :3, 3]
-    w = np.einsum("nij,jn->ni", R, S[:3])
-    # p × w row by row (np.cross is slow for small arrays)
-    pxw = np.stack(
-        [
-            p[:, 1] * w[:, 2] - p[:, 2] * w[:, 1],
-            p[:, 2] * w[:, 0] - p[:, 0] * w[:, 2],
-            p[:, 0] * w[:, 1] - p[:, 1] * w[:, 0],
-        ],
-        axis=1,
-    )
-    v = np.einsum("nij,jn->ni", R, S[3:]) + pxw
-    return np.concatenate([w.T, v.T])
+    n = model.n
+    P = np.asarray(P)
+    tab = _tables(model)
+    if tab is None:
+        return space_jacobian_plain(model, P)
+    # Row i of Jᵀ is [R ω; R v] of joint i, from (axesᵀ Rᵀ): one batched product whose (n, 2, 3)
+    # result is already laid out as the (n, 6) rows.
+    Jt = (tab.axes_t @ P[:n, :3, :3].transpose(0, 2, 1)).reshape(n, 6)
+    # v_i = R v + p × (R ω); einsum with ε is the cheapest cross product for a few rows.
+    Jt[:, 3:] += np.einsum("ijk,nj,nk->ni", _LEVI_CIVITA, P[:n, :3, 3], Jt[:, :3])
+    return Jt.T
+
+
+def space_jacobian_plain(model: ArmModel, P: Array | Sequence[Array]) -> Array:
+    """The textbook J_s: column i = Ad(P_{i−1}) S_i (the reference for the fast path)."""
+    return np.column_stack([adjoint(P[i]) @ model.screw_axes[:, i] for i in range(model.n)])
 
 
 def space_jacobian(model: ArmModel, q: Array) -> Array:
@@ -155,8 +209,40 @@ def space_jacobian(model: ArmModel, q: Array) -> Array:
 
 def fk_jacobian(model: ArmModel, q: Array) -> tuple[Array, Array]:
     """(T_s_ee, J_s) in one pass: the control loop needs both every tick."""
-    P = joint_transforms(model, q)
-    return P[-1] @ model.M, jacobian_from_transforms(model, P)
+    P = _chain(model, q)
+    return P[-1], jacobian_from_transforms(model, P)
+
+
+def fk_batch(model: ArmModel, Q: Array) -> Array:
+    """Tool poses (m, 4, 4) for m configurations Q (m, n) at once (vectorised over m).
+
+    For sampling: workspace maps, reach studies, collision sweeps. Same maths as :func:`fk`.
+    """
+    Q = np.asarray(Q, dtype=np.float64)
+    if Q.ndim != 2 or Q.shape[1] != model.n:
+        raise KinematicsError(f"Q must have shape (m, {model.n}), got {Q.shape}")
+    if not math.isfinite(Q.sum()):
+        raise KinematicsError("Q is not finite")
+    tab = _tables(model)
+    if tab is None:
+        return np.array([fk_plain(model, q) for q in Q]).reshape(-1, 4, 4)
+    m, n = Q.shape
+    coef = np.empty((n, m, 3))  # joint-major: one (m, 3) @ (3, 12) product per joint
+    coef[:, :, 0] = np.sin(Q.T)
+    coef[:, :, 1] = np.cos(Q.T)
+    coef[:, :, 2] = Q.T
+    blocks = (coef @ tab.rodrigues).reshape(n, m, 3, 4) + tab.constant[:, None]
+    R = blocks[0, :, :, :3]
+    p = blocks[0, :, :, 3]
+    for i in range(1, n):
+        Ri, pi = blocks[i, :, :, :3], blocks[i, :, :, 3]
+        p = p + (R @ pi[:, :, None])[:, :, 0]
+        R = R @ Ri
+    out = np.zeros((m, 4, 4))
+    out[:, :3, :3] = R @ model.M[:3, :3]
+    out[:, :3, 3] = (R @ model.M[:3, 3]) + p
+    out[:, 3, 3] = 1.0
+    return out
 
 
 def link_points(model: ArmModel, q: Array, *, samples_per_link: int = 4) -> Array:
@@ -272,13 +358,13 @@ def ik(
     """
     value = score if score is not None else (lambda x: float(np.min(joint_margin(model, x))))
     T_target = np.asarray(T_target, dtype=np.float64)
-    if T_target.shape != (4, 4) or not np.all(np.isfinite(T_target)):
+    if T_target.shape != (4, 4) or not all_finite(T_target):
         raise KinematicsError("T_target must be a finite 4×4 transform")
     R = T_target[:3, :3]
     if (
-        not np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+        float(abs(R.T @ R - _I3).max()) > 1e-6
         or np.linalg.det(R) < 0.0
-        or not np.allclose(T_target[3], [0.0, 0.0, 0.0, 1.0])
+        or T_target[3].tolist() != [0.0, 0.0, 0.0, 1.0]
     ):
         raise KinematicsError(
             "T_target is not a rigid transform (RᵀR ≠ I, det R < 0 or bottom row ≠ [0 0 0 1]); "
@@ -356,6 +442,13 @@ def _worst_joint(model: ArmModel, q: Array) -> str:
     return f"J{i + 1} at {math.degrees(q[i]):.1f}°"
 
 
+_I3 = np.eye(3)
+_DLS_DAMPING2 = 1e-8 * np.eye(6)  # λ = 1e-4: only regularises; Newton needs the full step
+# A Newton run whose error has not improved by 0.1 % in this many steps is stuck (pressed
+# against a joint limit, or circling a local minimum): the next seed does better than more steps.
+_STALL_STEPS = 10
+
+
 def _newton(
     model: ArmModel,
     T_target: Array,
@@ -364,18 +457,29 @@ def _newton(
     tol_r: float,
     max_iterations: int,
 ) -> tuple[Array, int, bool]:
-    q = np.clip(seed, model.q_min, model.q_max)
+    lo, hi = model.q_min, model.q_max
+    q = np.minimum(np.maximum(seed, lo), hi)
+    p_target = T_target[:3, 3]
+    best, stalled = math.inf, 0
     for it in range(max_iterations):
         T, J = fk_jacobian(model, q)
         V = log6(T_target @ inv_T(T))
         # The space-frame twist's v is not the TCP position error; check that error directly.
-        if np.linalg.norm(V[:3]) < tol_r and np.linalg.norm(T_target[:3, 3] - T[:3, 3]) < tol_p:
+        er = math.hypot(*V[:3].tolist())
+        ep = math.hypot(*(p_target - T[:3, 3]).tolist())
+        if er < tol_r and ep < tol_p:
             return q, it, True
-        dq = dls_solve(J, V, 1e-4)
-        step = float(np.max(np.abs(dq)))
+        if ep + er < 0.999 * best:
+            best, stalled = ep + er, 0
+        else:
+            stalled += 1
+            if stalled >= _STALL_STEPS:
+                return q, it + 1, False
+        dq = J.T @ np.linalg.solve(J @ J.T + _DLS_DAMPING2, V)
+        step = float(abs(dq).max())
         if step > 0.5:
             dq *= 0.5 / step
-        q = np.clip(q + dq, model.q_min, model.q_max)
+        q = np.minimum(np.maximum(q + dq, lo), hi)
     return q, max_iterations, False
 
 

@@ -3,6 +3,11 @@
 Twists are ``[ω; v]`` (angular first). Exponential coordinates carry the angle: ``exp3(ω θ)``,
 ``exp6(S θ)``. Every function is numerically sound near θ = 0 (series expansions) and, for the
 logarithms, near θ = π (axis from the symmetric part).
+
+The exponentials and logarithms run every tick on 3-vectors and 3×3 matrices, where numpy's
+per-call overhead is most of the cost: they work on Python floats (``tolist``) with the closed
+forms [φ]² = φφᵀ − θ² I and [φ]v = φ × v, and build one array at the end. tests/test_lie.py
+checks them against modern_robotics and against the matrix forms.
 """
 
 from __future__ import annotations
@@ -23,7 +28,8 @@ _NEAR_PI = 1e-3
 
 def hat3(w: Array) -> Array:
     """[w]: the 3×3 skew matrix with [w] x = w × x."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], dtype=np.float64)
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def vee3(W: Array) -> Array:
@@ -53,78 +59,116 @@ def _exp_coeffs(theta: float) -> tuple[float, float, float]:
     return s / theta, (1.0 - c) / theta**2, (theta - s) / theta**3
 
 
+def _rodrigues(
+    x: float, y: float, z: float, A: float, B: float
+) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """Entries of I + A [φ] + B [φ]² (row-major) for φ = (x, y, z)."""
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return (
+        1.0 - B * (yy + zz), B * xy - A * z, B * xz + A * y,
+        B * xy + A * z, 1.0 - B * (xx + zz), B * yz - A * x,
+        B * xz - A * y, B * yz + A * x, 1.0 - B * (xx + yy),
+    )  # fmt: skip
+
+
 def exp3(phi: Array) -> Array:
     """Rotation matrix e^[φ] for a rotation vector φ = ω θ (Rodrigues)."""
-    theta = float(np.linalg.norm(phi))
-    A, B, _ = _exp_coeffs(theta)
-    K = hat3(phi)
-    return np.eye(3) + A * K + B * (K @ K)
+    x, y, z = np.asarray(phi, dtype=np.float64).tolist()
+    A, B, _ = _exp_coeffs(math.sqrt(x * x + y * y + z * z))
+    return np.array(_rodrigues(x, y, z, A, B)).reshape(3, 3)
 
 
 def log3(R: Array) -> Array:
     """Rotation vector φ = ω θ with e^[φ] = R and θ ∈ [0, π]."""
-    skew = vee3(R)  # = sinθ ω
-    s = float(np.linalg.norm(skew))
-    c = max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(R, dtype=np.float64).tolist()
+    sx, sy, sz = 0.5 * (r21 - r12), 0.5 * (r02 - r20), 0.5 * (r10 - r01)  # = sinθ ω
+    s = math.sqrt(sx * sx + sy * sy + sz * sz)
+    c = max(-1.0, min(1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
     theta = math.atan2(s, c)
     if theta < _SMALL:
-        return skew * (1.0 + theta * theta / 6.0)
+        k = 1.0 + theta * theta / 6.0
+        return np.array([sx * k, sy * k, sz * k])
     if theta < math.pi - _NEAR_PI:
-        return skew * (theta / s)
+        k = theta / s
+        return np.array([sx * k, sy * k, sz * k])
     # Near π: (R + Rᵀ)/2 − cosθ I = (1 − cosθ) ω ωᵀ; take its best-conditioned column.
+    R = np.asarray(R, dtype=np.float64)
     S = 0.5 * (R + R.T) - c * np.eye(3)
     i = int(np.argmax(np.diag(S)))
     w = S[:, i] / math.sqrt(max(S[i, i], 1e-300))
     w /= np.linalg.norm(w)
-    if float(w @ skew) < 0.0:
+    if float(w @ np.array([sx, sy, sz])) < 0.0:
         w = -w
-    return w * theta
+    return np.asarray(w * theta, dtype=np.float64)
 
 
 def exp6(V: Array) -> Array:
     """Homogeneous transform e^[V] for exponential coordinates V = [ω θ; v θ]."""
-    phi = V[:3]
-    theta = float(np.linalg.norm(phi))
-    A, B, C = _exp_coeffs(theta)
-    K = hat3(phi)
-    K2 = K @ K
-    T = np.eye(4)
-    T[:3, :3] = np.eye(3) + A * K + B * K2
-    T[:3, 3] = (np.eye(3) + B * K + C * K2) @ V[3:]
-    return T
+    x, y, z, a, b, c = np.asarray(V, dtype=np.float64).tolist()
+    A, B, C = _exp_coeffs(math.sqrt(x * x + y * y + z * z))
+    r = _rodrigues(x, y, z, A, B)
+    # t = (I + B [φ] + C [φ]²) v, with [φ]v = φ × v and [φ]²v = φ × (φ × v)
+    cx, cy, cz = y * c - z * b, z * a - x * c, x * b - y * a
+    ccx, ccy, ccz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
+    return np.array(
+        [
+            [r[0], r[1], r[2], a + B * cx + C * ccx],
+            [r[3], r[4], r[5], b + B * cy + C * ccy],
+            [r[6], r[7], r[8], c + B * cz + C * ccz],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def log6(T: Array) -> Array:
     """Exponential coordinates V = [ω θ; v θ] with e^[V] = T (θ ∈ [0, π])."""
-    phi = log3(T[:3, :3])
-    theta = float(np.linalg.norm(phi))
-    K = hat3(phi)
+    T = np.asarray(T, dtype=np.float64)
+    x, y, z = log3(T[:3, :3]).tolist()
+    a, b, c = T[:3, 3].tolist()
+    theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-4:
         d = 1.0 / 12.0 + theta * theta / 720.0
     else:
         half = 0.5 * theta
         d = (1.0 - half * math.cos(half) / math.sin(half)) / (theta * theta)
-    G_inv = np.eye(3) - 0.5 * K + d * (K @ K)
-    return np.concatenate([phi, G_inv @ T[:3, 3]])
+    # v = (I − ½[φ] + d [φ]²) p
+    cx, cy, cz = y * c - z * b, z * a - x * c, x * b - y * a
+    ccx, ccy, ccz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
+    return np.array([x, y, z, a - 0.5 * cx + d * ccx, b - 0.5 * cy + d * ccy, c - 0.5 * cz + d * ccz])
 
 
 def adjoint(T: Array) -> Array:
     """Ad_T (6×6) mapping twists [ω; v] from the frame of T to the frame it is expressed in."""
-    R = T[:3, :3]
-    out = np.zeros((6, 6))
-    out[:3, :3] = R
-    out[3:, 3:] = R
-    out[3:, :3] = hat3(T[:3, 3]) @ R
-    return out
+    (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z) = np.asarray(T, dtype=np.float64)[:3].tolist()
+    # [p] R, column by column: p × (column of R)
+    pr = [
+        [y * r2 - z * r1 for r1, r2 in ((r10, r20), (r11, r21), (r12, r22))],
+        [z * r0 - x * r2 for r0, r2 in ((r00, r20), (r01, r21), (r02, r22))],
+        [x * r1 - y * r0 for r0, r1 in ((r00, r10), (r01, r11), (r02, r12))],
+    ]
+    return np.array(
+        [
+            [r00, r01, r02, 0.0, 0.0, 0.0],
+            [r10, r11, r12, 0.0, 0.0, 0.0],
+            [r20, r21, r22, 0.0, 0.0, 0.0],
+            [*pr[0], r00, r01, r02],
+            [*pr[1], r10, r11, r12],
+            [*pr[2], r20, r21, r22],
+        ]
+    )
 
 
 def inv_T(T: Array) -> Array:
     """Inverse of a homogeneous transform, without a general matrix inverse."""
-    R = T[:3, :3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
+    (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z) = np.asarray(T, dtype=np.float64)[:3].tolist()
+    return np.array(
+        [
+            [r00, r10, r20, -(r00 * x + r10 * y + r20 * z)],
+            [r01, r11, r21, -(r01 * x + r11 * y + r21 * z)],
+            [r02, r12, r22, -(r02 * x + r12 * y + r22 * z)],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def make_T(R: Array, p: Array) -> Array:
@@ -174,14 +218,27 @@ def rotation_angle(R: Array) -> float:
 
 
 def pose_error(T_d: Array, T: Array) -> tuple[float, float]:
-    """Tracking error of T against T_d: (‖p_d − p‖ [m], ‖log(R_d Rᵀ)‖ [rad])."""
-    return (
-        float(np.linalg.norm(T_d[:3, 3] - T[:3, 3])),
-        rotation_angle(T_d[:3, :3] @ T[:3, :3].T),
-    )
+    """Tracking error of T against T_d: (‖p_d − p‖ [m], ‖log(R_d Rᵀ)‖ [rad]).
+
+    The angle comes from ‖R_d − R‖_F = 2√2 sin(θ/2), without forming the logarithm.
+    """
+    D = T_d[:3] - T[:3]
+    dp = D[:, 3].tolist()
+    dR = D[:, :3].ravel()
+    half = min(1.0, math.sqrt(float(dR @ dR)) / (2.0 * math.sqrt(2.0)))
+    return math.hypot(*dp), 2.0 * math.asin(half)
+
+
+def all_finite(x: Array) -> bool:
+    """True when no entry of ``x`` is NaN or inf.
+
+    On the few entries of a joint vector or a pose, a Python pass over ``tolist()`` costs a
+    fraction of numpy's isfinite + all (two calls of ~1 µs overhead each); this runs ~10× a tick.
+    """
+    return all(map(math.isfinite, x.ravel().tolist()))
 
 
 def check_finite(x: Array, what: str) -> None:
     """Raise KinematicsError when ``x`` holds NaN or inf."""
-    if not np.all(np.isfinite(x)):
+    if not all_finite(x):
         raise KinematicsError(f"{what} is not finite: {x!r}")

@@ -31,7 +31,7 @@ import numpy as np
 from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, SimClock, parse_url
 from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import Array
+from myarm_hil.kinematics.lie import Array, all_finite
 
 FAULTS: dict[str, set[str]] = {
     "disconnect": set(),
@@ -246,11 +246,11 @@ class KinematicSim(BackendBase):
         now = self.clock.now()
         self._advance(now)
         dq = np.asarray(command.dq, dtype=np.float64)
-        if dq.shape != (self.n_joints,) or not np.all(np.isfinite(dq)):
+        if dq.shape != (self.n_joints,) or not all_finite(dq):
             raise BackendError(f"{self.url}: command dq must be {self.n_joints} finite numbers")
         q_target = np.asarray(command.q, dtype=np.float64)
         self.targets.append((now, q_target.copy(), dq.copy()))
-        if np.any(q_target < self.model.q_min - 1e-9) or np.any(q_target > self.model.q_max + 1e-9):
+        if (q_target < self.model.q_min - 1e-9).any() or (q_target > self.model.q_max + 1e-9).any():
             self.out_of_limit_targets += 1
         self.commands_received += 1
         if "power_loss" in self._faults:
@@ -302,7 +302,7 @@ class KinematicSim(BackendBase):
         else:
             dq_new = target
             q = self._q + target * h
-        clipped = np.clip(q, self.model.q_min, self.model.q_max)
+        clipped = np.minimum(np.maximum(q, self.model.q_min), self.model.q_max)
         dq_new = np.where(clipped != q, 0.0, dq_new)
         self._q, self._dq = clipped, dq_new
         if self.gripper_time > 0.0:

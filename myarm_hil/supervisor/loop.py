@@ -25,7 +25,7 @@ from myarm_hil.backend import Backend, Clock, JointCommand, JointState
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
 from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin, space_jacobian
-from myarm_hil.kinematics.lie import Array, inv_T, pose_error
+from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import MOTION_STATES, Event, State, TaskFSM, Transition
 from myarm_hil.supervisor.plan import Plan
@@ -159,8 +159,8 @@ class _Stats:
     def add(self, rec: TickRecord) -> None:
         self.peak_position = max(self.peak_position, rec.position_error)
         self.peak_rotation = max(self.peak_rotation, rec.rotation_error)
-        self.min_margin = min(self.min_margin, float(np.min(rec.margin)))
-        self.max_speed = max(self.max_speed, float(np.max(np.abs(rec.measured.dq))))
+        self.min_margin = min(self.min_margin, float(rec.margin.min()))
+        self.max_speed = max(self.max_speed, float(abs(rec.measured.dq).max()))
         for reason in rec.sent.reasons:
             self.interventions[reason.value] = self.interventions.get(reason.value, 0) + 1
         st = self.segments.setdefault(
@@ -175,8 +175,8 @@ class _Stats:
         )
         st["position_error"] = max(st["position_error"], rec.position_error)
         st["rotation_error"] = max(st["rotation_error"], rec.rotation_error)
-        st["min_margin"] = min(st["min_margin"], float(np.min(joint_margin(self.model, rec.sent.q_target))))
-        st["speed_share"] = max(st["speed_share"], float(np.max(np.abs(rec.control.dq) / self.model.dq_max)))
+        st["min_margin"] = min(st["min_margin"], float(joint_margin(self.model, rec.sent.q_target).min()))
+        st["speed_share"] = max(st["speed_share"], float((abs(rec.control.dq) / self.model.dq_max).max()))
         st["interventions"] += float(bool(rec.sent.reasons))
 
 
@@ -359,9 +359,7 @@ class Supervisor:
         fsm_state = self.fsm.state
         tau, speed = self._tau, self._speed
         ref, finished = self._reference(tau, speed)
-        if not (
-            np.all(np.isfinite(ref.T_d)) and np.all(np.isfinite(ref.V_d)) and np.all(np.isfinite(ref.q_nom))
-        ):
+        if not (all_finite(ref.T_d) and all_finite(ref.V_d) and all_finite(ref.q_nom)):
             self.backend.hold()
             raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref.segment!r}")
         if self.cfg.discretization == "midpoint":
@@ -371,7 +369,7 @@ class Supervisor:
                 J,
                 ref,
                 self.gains,
-                feedforward=self._reference(tau + 0.5 * speed * dt, speed)[0].V_d,
+                feedforward=self._feedforward(tau + 0.5 * speed * dt, speed),
                 jacobian=self._jacobian,
                 dt=dt,
             )
@@ -435,7 +433,7 @@ class Supervisor:
 
     def _check_reading(self, state: JointState) -> None:
         """A reading must be finite and physically reachable from the one before."""
-        if not (np.all(np.isfinite(state.q)) and np.all(np.isfinite(state.dq))):
+        if not (all_finite(state.q) and all_finite(state.dq)):
             self.backend.hold()
             raise SafetyViolation(
                 "bad_reading", f"joint reading is not finite: q = {state.q}, dq = {state.dq}"
@@ -446,7 +444,7 @@ class Supervisor:
         span = max(state.t - prev.t, self.cfg.dt)
         allowed = _JUMP_SPEED_FACTOR * self.model.dq_max * span + _JUMP_SLACK
         jump = np.abs(state.q - prev.q)
-        if np.any(jump > allowed):
+        if (jump > allowed).any():
             i = int(np.argmax(jump - allowed))
             self.backend.hold()
             raise SafetyViolation(
@@ -475,6 +473,13 @@ class Supervisor:
             end = self.plan.phases[State.INSERT].segments[-1]
             return Hold("releasing", end.end, end.end_q, 0.0).sample(0.0), False
         raise AssertionError(f"no reference in state {s}")
+
+    def _feedforward(self, tau: float, speed: float) -> Array:
+        """V_d alone at phase time ``tau`` (what the midpoint law needs of the next half step)."""
+        s = self.fsm.state
+        if s in MOTION_STATES:
+            return self.plan.phases[s].twist(tau) * speed
+        return np.zeros(6)
 
     def _advance(self, t: float, local: float, state: JointState, T: Array, finished: bool) -> None:
         s = self.fsm.state

@@ -20,6 +20,7 @@ Order of the limits, each on the output of the one before:
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass
 
@@ -32,7 +33,7 @@ from myarm_hil.kinematics.arm import (
     jacobian_from_transforms,
     joint_transforms,
 )
-from myarm_hil.kinematics.lie import Array
+from myarm_hil.kinematics.lie import Array, all_finite
 from myarm_hil.supervisor.scene import box_distance, cube_points, in_box, in_channel
 
 
@@ -87,6 +88,11 @@ class SafetyContext:
     def build(model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> SafetyContext:
         return SafetyContext(model, scene, cfg, cube_local=cube_points(scene.cube_size))
 
+    @functools.cached_property
+    def body_layout(self) -> _BodyLayout:
+        """Where :func:`body_points` samples the arm (fixed per model, built on first use)."""
+        return _body_layout(self)
+
 
 def _hold(q: Array, reasons: list[Limit], code: str, message: str) -> SafetyResult:
     return SafetyResult(np.zeros_like(q), q.copy(), tuple(reasons), Violation(code, message), 0.0)
@@ -106,7 +112,7 @@ def limit_command(
     """Turn a joint velocity request [rad/s] into the command actually sent."""
     model, cfg = ctx.model, ctx.cfg
     reasons: list[Limit] = []
-    if not np.all(np.isfinite(dq_request)):
+    if not all_finite(dq_request):
         return _hold(q, [Limit.NON_FINITE], "non_finite", f"requested dq is not finite: {dq_request}")
     dq = np.array(dq_request, dtype=np.float64)
     scale = 1.0
@@ -129,7 +135,7 @@ def limit_command(
             reasons.append(Limit.SINGULARITY_SLOW)
 
     # 3. velocity: one common scale keeps the direction
-    ratio = float(np.max(np.abs(dq) / model.dq_max))
+    ratio = float((abs(dq) / model.dq_max).max())
     if ratio > 1.0:
         dq /= ratio
         scale /= ratio
@@ -137,7 +143,7 @@ def limit_command(
 
     # 4. acceleration
     delta = dq - dq_previous
-    worst = float(np.max(np.abs(delta))) / (cfg.ddq_max * dt)
+    worst = float(abs(delta).max()) / (cfg.ddq_max * dt)
     if worst > 1.0:
         dq = dq_previous + delta / worst
         reasons.append(Limit.ACCELERATION)
@@ -147,8 +153,8 @@ def limit_command(
     q_next = q + dq * dt
     allowed_lo = np.minimum(lo, q)  # a joint already in the band may not go further out
     allowed_hi = np.maximum(hi, q)
-    clipped = np.clip(q_next, allowed_lo, allowed_hi)
-    if np.any(clipped != q_next):
+    clipped = np.minimum(np.maximum(q_next, allowed_lo), allowed_hi)
+    if (clipped != q_next).any():
         dq = (clipped - q) / dt
         q_next = clipped
         reasons.append(Limit.JOINT_BOUND)
@@ -165,7 +171,7 @@ def limit_command(
 
 def check_geometry(
     ctx: SafetyContext,
-    P: list[Array],
+    P: Array,
     T_ee_cube: Array | None,
     allow_channel: bool,
 ) -> tuple[Limit, str] | None:
@@ -175,20 +181,20 @@ def check_geometry(
     tcp = T_ee[:3, 3]
     P_arr, r_arr, labels = body_points(ctx, P)
     low = P_arr[:, 2] - r_arr < scene.table_z + cfg.clearance
-    if np.any(low):
+    if low.any():
         i = int(np.argmax(low))
         return (
             Limit.TABLE,
             f"{labels[i]} {P_arr[i, 2] - r_arr[i]:.3f} m above the table (clearance {cfg.clearance} m)",
         )
     inside = in_box(scene.T_s_box, scene.box_size, P_arr, r_arr + cfg.clearance)
-    if allow_channel and np.any(inside):
+    if allow_channel and inside.any():
         inside &= ~in_channel(scene, P_arr, r_arr)
-    if np.any(inside):
+    if inside.any():
         i = int(np.argmax(inside))
         return Limit.KEEP_OUT, f"{labels[i]} at {np.round(P_arr[i], 3).tolist()} inside the box"
     wmin, wmax = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
-    if np.any(tcp < wmin) or np.any(tcp > wmax):
+    if (tcp < wmin).any() or (tcp > wmax).any():
         return (
             Limit.WORKSPACE,
             f"tool at {np.round(tcp, 3).tolist()} outside the workspace {wmin.tolist()}…{wmax.tolist()}",
@@ -202,40 +208,67 @@ def check_geometry(
                 Limit.TABLE,
                 f"held cube {np.min(cp[:, 2]) - scene.table_z:.4f} m below the table",
             )
-        if np.any(cp < wmin - 1e-3) or np.any(cp > wmax + 1e-3):  # resting on the table is inside
+        if (cp < wmin - 1e-3).any() or (cp > wmax + 1e-3).any():  # resting on the table is inside
             return Limit.WORKSPACE, f"held cube outside the workspace {wmin.tolist()}…{wmax.tolist()}"
         inside_c = in_box(scene.T_s_box, scene.box_size, cp, cfg.clearance)
-        if allow_channel and np.any(inside_c):
+        if allow_channel and inside_c.any():
             inside_c &= ~in_channel(scene, cp, 0.0)
-        if np.any(inside_c):
+        if inside_c.any():
             i = int(np.argmax(inside_c))
             return Limit.KEEP_OUT, f"held cube point {np.round(cp[i], 3).tolist()} inside the box"
     return None
 
 
-def body_points(ctx: SafetyContext, P: list[Array]) -> tuple[Array, Array, list[str]]:
-    """Sample points of the links (centre line, link radius) and the tool (tool radius) for the
-    pose with partial products P: (points (k, 3) [m], radii (k,) [m], labels)."""
+@dataclass(frozen=True, eq=False)
+class _BodyLayout:
+    """Where the sample points of :func:`body_points` sit, fixed per model: the anchors (chain
+    points and the TCP) move with P[joints]; each sample is a fixed blend of two anchors."""
+
+    joints: Array  # (a,) int: the partial product that moves each anchor
+    local: Array  # (a, 4, 1): each anchor at q = 0, homogeneous
+    blend: Array  # (k, a): sample = blend @ anchors
+    radii: Array  # (k,)
+    labels: tuple[str, ...]
+
+
+def _body_layout(ctx: SafetyContext) -> _BodyLayout:
     model = ctx.model
-    T_ee = P[-1] @ model.M
-    chain = [(P[c.joints] @ np.append(c.p0, 1.0))[:3] for c in model.chain]
-    names = [c.name for c in model.chain]
-    pts, radii, labels = [], [], []
-    for a, b, na, nb in zip(chain[:-1], chain[1:], names[:-1], names[1:], strict=True):
+    chain = model.chain
+    a = len(chain) + 1  # the chain points, then the TCP
+    joints = np.array([c.joints for c in chain] + [model.n])
+    local = np.array([[*c.p0, 1.0] for c in chain] + [[*model.M[:3, 3], 1.0]])[:, :, None]
+    rows: list[Array] = []
+    radii: list[float] = []
+    labels: list[str] = []
+
+    def blend(i: int, j: int, f: float) -> Array:
+        row = np.zeros(a)
+        row[i] += 1.0 - f
+        row[j] += f
+        return row
+
+    for i in range(len(chain) - 1):
         for k in range(4):
-            pts.append(a + (b - a) * (k / 4))
+            rows.append(blend(i, i + 1, k / 4))
             radii.append(model.link_radius)
-            labels.append(f"link {na}-{nb}")
-    tcp = T_ee[:3, 3]
-    flange = chain[-1] if chain else tcp
+            labels.append(f"link {chain[i].name}-{chain[i + 1].name}")
+    flange = len(chain) - 1 if chain else a - 1
     for k in range(5):
-        pts.append(flange + (tcp - flange) * (k / 4))
+        rows.append(blend(flange, a - 1, k / 4))
         radii.append(ctx.tool_radius)
         labels.append("tool")
-    return np.array(pts), np.array(radii), labels
+    return _BodyLayout(joints, local, np.array(rows), np.array(radii), tuple(labels))
 
 
-def body_clearance(ctx: SafetyContext, P: list[Array]) -> float:
+def body_points(ctx: SafetyContext, P: Array) -> tuple[Array, Array, tuple[str, ...]]:
+    """Sample points of the links (centre line, link radius) and the tool (tool radius) for the
+    pose with partial products P: (points (k, 3) [m], radii (k,) [m], labels)."""
+    layout = ctx.body_layout
+    anchors = (np.asarray(P)[layout.joints] @ layout.local)[:, :3, 0]
+    return layout.blend @ anchors, layout.radii, layout.labels
+
+
+def body_clearance(ctx: SafetyContext, P: Array) -> float:
     """Smallest gap [m] between the links / tool and the table or the box, less the required
     clearance (negative: too close). The planner maximises it along the self-motion."""
     pts, radii, _ = body_points(ctx, P)

@@ -113,17 +113,18 @@ def cube_points(size: float, per_edge: int = 3) -> Array:
 
 def box_distance(T_s_box: Array, size: Array, pts: Array) -> Array:
     """Distance [m] from each point (k, 3) to the box (0 inside)."""
-    local = (pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]
-    outside = np.maximum(np.abs(local) - 0.5 * size, 0.0)
-    return np.asarray(np.linalg.norm(outside, axis=1))
+    outside = np.maximum(abs((pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]) - 0.5 * size, 0.0)
+    d: Array = np.sqrt((outside * outside).sum(axis=1))
+    return d
 
 
 def in_box(T_s_box: Array, size: Array, pts: Array, inflate: Array | float) -> Mask:
     """Mask of points (k, 3) closer than ``inflate`` [m] (one value, or one per point) to the
     box, or inside it: balls of that radius that touch the box."""
-    d = box_distance(T_s_box, size, pts)
-    inside = np.all(np.abs((pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]) < 0.5 * size, axis=1)
-    return np.asarray(inside | (d < np.asarray(inflate, dtype=np.float64)))
+    depth = abs((pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]) - 0.5 * size  # < 0 inside, per axis
+    outside = np.maximum(depth, 0.0)
+    inside = (depth < 0.0).all(axis=1)
+    return np.asarray(inside | (np.sqrt((outside * outside).sum(axis=1)) < np.asarray(inflate)))
 
 
 def in_channel(scene: SceneConfig, pts: Array, radius: Array | float, tol: float = 1e-3) -> Mask:

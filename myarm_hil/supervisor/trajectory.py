@@ -3,7 +3,9 @@
 A segment maps its local time t ∈ [0, duration] to a :class:`Reference`: the desired tool pose
 T_d, its spatial twist V_d (closed form, not differenced), and a nominal joint configuration
 for the controller's null-space term. Screw interpolation: T(s) = T_a · exp(log(T_a⁻¹ T_b) · s),
-whose spatial twist is V_d = Ad(T(s)) · log(T_a⁻¹ T_b) · ṡ.
+whose spatial twist is V_d = Ad(T(s)) · log(T_a⁻¹ T_b) · ṡ = Ad(T_a) · log(T_a⁻¹ T_b) · ṡ (a screw
+is invariant under its own motion: Ad(exp(X u)) X = X), so each piece's twist direction is
+computed once.
 """
 
 from __future__ import annotations
@@ -89,6 +91,7 @@ class Segment:
     duration: float
     scaling: str = "quintic"
     _screws: tuple[Array, ...] = field(default=(), repr=False)
+    _twists: tuple[Array, ...] = field(default=(), repr=False)  # Ad(T_a) X per piece
 
     def __post_init__(self) -> None:
         if len(self.poses) < 2 or len(self.poses) != len(self.q_path):
@@ -101,6 +104,8 @@ class Segment:
             )
         screws = tuple(log6(inv_T(a) @ b) for a, b in zip(self.poses[:-1], self.poses[1:], strict=True))
         object.__setattr__(self, "_screws", screws)
+        twists = tuple(adjoint(a) @ X for a, X in zip(self.poses[:-1], screws, strict=True))
+        object.__setattr__(self, "_twists", twists)
 
     @property
     def pieces(self) -> int:
@@ -118,20 +123,29 @@ class Segment:
     def end_q(self) -> Array:
         return self.q_path[-1]
 
-    def sample(self, t: float) -> Reference:
-        """The reference at local time t [s] (clamped to the segment)."""
+    def _locate(self, t: float) -> tuple[float, float, float, int, float]:
+        """(s, ṡ, s̈, piece j, position u ∈ [0, 1] along it) at local time t."""
         s, sd, sdd = time_scaling(self.scaling, t, self.duration)
         m = self.pieces
         x = s * m
         j = min(int(x), m - 1)
-        u = x - j
-        X = self._screws[j]
-        T_d = self.poses[j] @ exp6(X * u)
-        V_d = adjoint(T_d) @ (X * (sd * m))
+        return s, sd, sdd, j, x - j
+
+    def sample(self, t: float) -> Reference:
+        """The reference at local time t [s] (clamped to the segment)."""
+        s, sd, sdd, j, u = self._locate(t)
+        m = self.pieces
+        T_d = self.poses[j] @ exp6(self._screws[j] * u)
+        V_d = self._twists[j] * (sd * m)
         qa, qb = self.q_path[j], self.q_path[j + 1]
         q_nom = qa + (qb - qa) * u
         dq_nom = (qb - qa) * (sd * m)
         return Reference(T_d, V_d, q_nom, dq_nom, self.name, s, sd, sdd)
+
+    def twist(self, t: float) -> Array:
+        """V_d alone at local time t (the controller's midpoint feed-forward)."""
+        _, sd, _, j, _ = self._locate(t)
+        return self._twists[j] * (sd * self.pieces)
 
     def with_duration(self, duration: float) -> Segment:
         return Segment(self.name, self.poses, self.q_path, duration, self.scaling)
@@ -152,6 +166,9 @@ class Hold:
 
     def sample(self, t: float) -> Reference:
         return Reference(self.pose, np.zeros(6), self.q, np.zeros_like(self.q), self.name)
+
+    def twist(self, t: float) -> Array:
+        return np.zeros(6)
 
     @property
     def end(self) -> Array:
@@ -195,6 +212,11 @@ class Trajectory:
     def sample(self, t: float) -> Reference:
         i, local = self.locate(t)
         return self.segments[i].sample(local)
+
+    def twist(self, t: float) -> Array:
+        """V_d alone at time t."""
+        i, local = self.locate(t)
+        return self.segments[i].twist(local)
 
 
 def concat(parts: Sequence[Segment | Hold]) -> Trajectory:
