@@ -74,6 +74,8 @@ class KinematicSim(BackendBase):
             raise BackendError(f"sim: q0 needs {model.n} values, got {q_init.shape}")
         self._q = np.clip(q_init, model.q_min, model.q_max)
         self._dq = np.zeros(model.n)
+        self._rest = np.zeros(model.n)  # the target when no command is in force
+        self._q_lo, self._q_hi = model.q_min - 1e-9, model.q_max + 1e-9  # what counts as out of limits
         self.lag = lag
         self.latency = latency
         self.gripper_time = gripper_time
@@ -250,7 +252,7 @@ class KinematicSim(BackendBase):
             raise BackendError(f"{self.url}: command dq must be {self.n_joints} finite numbers")
         q_target = np.asarray(command.q, dtype=np.float64)
         self.targets.append((now, q_target.copy(), dq.copy()))
-        if (q_target < self.model.q_min - 1e-9).any() or (q_target > self.model.q_max + 1e-9).any():
+        if ((q_target < self._q_lo) | (q_target > self._q_hi)).any():
             self.out_of_limit_targets += 1
         self.commands_received += 1
         if "power_loss" in self._faults:
@@ -292,7 +294,7 @@ class KinematicSim(BackendBase):
             self._t = t_next
 
     def _step(self, h: float) -> None:
-        target = np.zeros(self.n_joints)
+        target = self._rest
         if self._active is not None and self._active.t_expires > self._t + 1e-12:
             target = self._active.dq
         if self.lag > 0.0:
@@ -307,6 +309,6 @@ class KinematicSim(BackendBase):
         self._q, self._dq = clipped, dq_new
         if self.gripper_time > 0.0:
             step = h / self.gripper_time
-            self._gripper += float(np.clip(self._gripper_target - self._gripper, -step, step))
+            self._gripper += max(-step, min(step, self._gripper_target - self._gripper))
         else:
             self._gripper = self._gripper_target

@@ -12,6 +12,8 @@ the joint limits and on the same branch as the plan (the report returned home wi
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -30,6 +32,11 @@ class Gains:
     damping_max: float = 0.05
     damping_sigma: float = 0.02
     null_gain: float = 2.0
+
+    @functools.cached_property
+    def K(self) -> Array:
+        """The gain matrix's diagonal, [rotation ×3, translation ×3]."""
+        return np.array([self.kp_rotation] * 3 + [self.kp_translation] * 3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,37 +65,40 @@ def control(
     """Joint velocity [rad/s] that tracks ``ref`` from the measured q, with T = FK(q), J = J_s(q).
 
     With ``jacobian`` and ``dt`` the law is discretised at the step's midpoint: the twist
-    ``feedforward`` (V_d at t + dt/2) is mapped through J at q + dq·dt/2 (a predictor pass
-    gives dq). A velocity held for one period then lands O(dt³) off the reference instead of
-    O(dt²): the report's Euler form lags by mm on every curved segment at 20 Hz.
+    ``feedforward`` (V_d at t + dt/2) is mapped through J at q + dq·dt/2. A velocity held for one
+    period then lands O(dt³) off the reference instead of O(dt²): the report's Euler form lags by
+    mm on every curved segment at 20 Hz. dq there is predicted by a first pass at J. (The loop
+    predicts it by the command it sent last instead, and passes J at the midpoint with no
+    ``jacobian``: one pass, one SVD per tick.)
     """
     V_err = log6(ref.T_d @ inv_T(T))
-    K = np.array([gains.kp_rotation] * 3 + [gains.kp_translation] * 3)
-    V_cmd = (ref.V_d if feedforward is None else feedforward) + K * V_err
-    out = _solve(q, J, ref, V_cmd, V_err, gains)
+    V_cmd = (ref.V_d if feedforward is None else feedforward) + gains.K * V_err
     if jacobian is None or dt <= 0.0:
-        return out
-    J_mid = jacobian(q + out.dq * (0.5 * dt))
-    mid = _solve(q, J_mid, ref, V_cmd, V_err, gains)
+        return _solve(q, J, ref, V_cmd, V_err, gains)
+    first = _solve(q, J, ref, V_cmd, V_err, gains)
+    mid = _solve(q, jacobian(q + first.dq * (0.5 * dt)), ref, V_cmd, V_err, gains)
     # cond and σ_min describe the measured pose (the safety layer's singularity check uses them).
-    return ControlOutput(mid.dq, V_err, V_cmd, out.sigma_min, out.cond, mid.damping)
+    return ControlOutput(mid.dq, V_err, V_cmd, first.sigma_min, first.cond, mid.damping)
 
 
 def _solve(q: Array, J: Array, ref: Reference, V_cmd: Array, V_err: Array, gains: Gains) -> ControlOutput:
     U, sig, Vt = np.linalg.svd(J)
-    s_min = float(sig[-1])
+    s_max, s_min = float(sig[0]), float(sig[-1])
+    cond = s_max / s_min if s_min > 1e-12 else math.inf
     lam2 = 0.0
     if s_min < gains.damping_sigma:
         lam2 = gains.damping_max**2 * (1.0 - (s_min / gains.damping_sigma) ** 2)
     # θ̇ = θ̇_nom + J⁺_DLS (V − J θ̇_nom) + N k (θ_nom − θ). Undamped this is exactly
     # J⁺V + N θ̇_nom + N k (θ_nom − θ); damped, only the correction is throttled, so a
     # reference that follows a joint path out of a singularity (the start at q = 0) is not.
-    residual = V_cmd - J @ ref.dq_nom
-    dq = ref.dq_nom + Vt[: sig.size].T @ ((sig / (sig * sig + lam2)) * (U.T @ residual))
+    m = sig.size
+    dq = ref.dq_nom + ((V_cmd - J @ ref.dq_nom) @ U * (sig / (sig * sig + lam2))) @ Vt[:m]
     # Exact projector onto the null space of J: right singular vectors with σ ≈ 0 or past rank.
-    rank = int(np.count_nonzero(sig > 1e-9 * max(float(sig[0]), 1.0)))
+    rank = m
+    tiny = 1e-9 * max(s_max, 1.0)
+    while rank and float(sig[rank - 1]) <= tiny:
+        rank -= 1
     null = Vt[rank:]
     if null.shape[0] and gains.null_gain > 0.0:
-        dq = dq + null.T @ (null @ (gains.null_gain * (ref.q_nom - q)))
-    cond = float(sig[0] / s_min) if s_min > 1e-12 else float("inf")
-    return ControlOutput(dq, V_err, V_cmd, s_min, cond, float(np.sqrt(lam2)))
+        dq = dq + ((gains.null_gain * (ref.q_nom - q)) @ null.T) @ null
+    return ControlOutput(dq, V_err, V_cmd, s_min, cond, math.sqrt(lam2))

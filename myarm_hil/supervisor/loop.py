@@ -24,7 +24,7 @@ import numpy as np
 from myarm_hil.backend import Backend, Clock, JointCommand, JointState
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
-from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin, space_jacobian
+from myarm_hil.kinematics.arm import ArmModel, fk, space_jacobian
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import MOTION_STATES, Event, State, TaskFSM, Transition
@@ -157,26 +157,30 @@ class _Stats:
     segments: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def add(self, rec: TickRecord) -> None:
+        # Python's min/max over tolist(): for 7 numbers, cheaper than numpy's reductions.
+        model = self.model
         self.peak_position = max(self.peak_position, rec.position_error)
         self.peak_rotation = max(self.peak_rotation, rec.rotation_error)
-        self.min_margin = min(self.min_margin, float(rec.margin.min()))
-        self.max_speed = max(self.max_speed, float(abs(rec.measured.dq).max()))
+        self.min_margin = min(self.min_margin, min(rec.margin.tolist()))
+        self.max_speed = max(self.max_speed, max(map(abs, rec.measured.dq.tolist())))
         for reason in rec.sent.reasons:
             self.interventions[reason.value] = self.interventions.get(reason.value, 0) + 1
-        st = self.segments.setdefault(
-            rec.reference.segment,
-            {
+        st = self.segments.get(rec.reference.segment)
+        if st is None:
+            st = self.segments[rec.reference.segment] = {
                 "position_error": 0.0,
                 "rotation_error": 0.0,
                 "min_margin": math.inf,
                 "speed_share": 0.0,
                 "interventions": 0.0,
-            },
-        )
+            }
+        q_sent = rec.sent.q_target
         st["position_error"] = max(st["position_error"], rec.position_error)
         st["rotation_error"] = max(st["rotation_error"], rec.rotation_error)
-        st["min_margin"] = min(st["min_margin"], float(joint_margin(self.model, rec.sent.q_target).min()))
-        st["speed_share"] = max(st["speed_share"], float((abs(rec.control.dq) / self.model.dq_max).max()))
+        st["min_margin"] = min(
+            st["min_margin"], min(np.minimum(q_sent - model.q_min, model.q_max - q_sent).tolist())
+        )
+        st["speed_share"] = max(st["speed_share"], max((abs(rec.control.dq) / model.dq_max).tolist()))
         st["interventions"] += float(bool(rec.sent.reasons))
 
 
@@ -230,6 +234,7 @@ class Supervisor:
         self._pause_requested = False
         self._recent: deque[TickRecord] = deque(maxlen=FAULT_LOG_TICKS)
         self._last_reading: JointState | None = None
+        self._dq_floor = float(model.dq_max.min())  # the slowest joint's speed limit
         self._last_reasons: tuple[Limit, ...] = ()
 
     # Requests are flags read once per tick: safe from another thread or a signal handler.
@@ -353,7 +358,7 @@ class Supervisor:
         if self.clock.now() - state.t > _STALE_PERIODS * dt:
             raise BackendError(f"stale joint state: {self.clock.now() - state.t:.3f} s old")
         self._check_reading(state)
-        T, J = fk_jacobian(self.model, state.q)
+        T = fk(self.model, state.q)
         if self.T_ee_cube is not None:
             self.T_s_cube = T @ self.T_ee_cube
         fsm_state = self.fsm.state
@@ -363,18 +368,14 @@ class Supervisor:
             self.backend.hold()
             raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref.segment!r}")
         if self.cfg.discretization == "midpoint":
-            ctrl = control(
-                state.q,
-                T,
-                J,
-                ref,
-                self.gains,
-                feedforward=self._feedforward(tau + 0.5 * speed * dt, speed),
-                jacobian=self._jacobian,
-                dt=dt,
-            )
+            # The law at the step's midpoint: J there, V_d there. The arm moves at the command
+            # sent last, which predicts the midpoint (one SVD per tick; cond and σ_min are then
+            # those of the midpoint, half a period ahead of the measured pose).
+            J_mid = space_jacobian(self.model, state.q + self._dq_prev * (0.5 * dt))
+            ff = self._feedforward(tau + 0.5 * speed * dt, speed)
+            ctrl = control(state.q, T, J_mid, ref, self.gains, feedforward=ff)
         else:
-            ctrl = control(state.q, T, J, ref, self.gains)
+            ctrl = control(state.q, T, space_jacobian(self.model, state.q), ref, self.gains)
         sent = limit_command(
             self.safety,
             state.q,
@@ -385,7 +386,9 @@ class Supervisor:
             T_ee_cube=self.T_ee_cube,
             allow_channel=fsm_state in (State.INSERT, State.RELEASE, State.RETREAT),
         )
-        ep, er = pose_error(ref.T_d, T)
+        # The tracking error: the rotation angle is |ω| of the controller's log(T_d T⁻¹) already.
+        ep = math.hypot(*(ref.T_d[:3, 3] - T[:3, 3]).tolist())
+        er = math.hypot(*ctrl.V_err[:3].tolist())
         if ep > self.cfg.max_tracking_position or er > self.cfg.max_tracking_rotation:
             self.backend.hold()
             # Slowed for a singularity, the arm falls behind on purpose: say so.
@@ -413,7 +416,7 @@ class Supervisor:
             er,
             self.T_s_cube.copy(),
             self.T_ee_cube is not None,
-            joint_margin(self.model, state.q),
+            np.minimum(state.q - self.model.q_min, self.model.q_max - state.q),  # = joint_margin
             speed,
             self._pause_requested,
         )
@@ -442,8 +445,11 @@ class Supervisor:
         if prev is None:
             return
         span = max(state.t - prev.t, self.cfg.dt)
+        jump = abs(state.q - prev.q)
+        # The common case first, on the largest jump alone: far below the slowest joint's bound.
+        if max(jump.tolist()) <= _JUMP_SPEED_FACTOR * self._dq_floor * span + _JUMP_SLACK:
+            return
         allowed = _JUMP_SPEED_FACTOR * self.model.dq_max * span + _JUMP_SLACK
-        jump = np.abs(state.q - prev.q)
         if (jump > allowed).any():
             i = int(np.argmax(jump - allowed))
             self.backend.hold()
@@ -452,9 +458,6 @@ class Supervisor:
                 f"J{i + 1} reading jumped {math.degrees(jump[i]):.1f}° in {span:.3f} s "
                 f"(at most {math.degrees(allowed[i]):.1f}° is possible)",
             )
-
-    def _jacobian(self, q: Array) -> Array:
-        return space_jacobian(self.model, q)
 
     def _reference(self, tau: float, speed: float) -> tuple[Reference, bool]:
         """The reference at phase time ``tau`` played at ``speed``; and whether the phase's

@@ -34,7 +34,7 @@ from myarm_hil.kinematics.arm import (
     joint_transforms,
 )
 from myarm_hil.kinematics.lie import Array, all_finite
-from myarm_hil.supervisor.scene import box_distance, cube_points, in_box, in_channel
+from myarm_hil.supervisor.scene import Mask, box_distance, cube_points, in_box, in_channel
 
 
 class Limit(enum.Enum):
@@ -93,6 +93,11 @@ class SafetyContext:
         """Where :func:`body_points` samples the arm (fixed per model, built on first use)."""
         return _body_layout(self)
 
+    @functools.cached_property
+    def limits(self) -> _Limits:
+        """The geometric check's constants (built on first use)."""
+        return _limits(self)
+
 
 def _hold(q: Array, reasons: list[Limit], code: str, message: str) -> SafetyResult:
     return SafetyResult(np.zeros_like(q), q.copy(), tuple(reasons), Violation(code, message), 0.0)
@@ -149,7 +154,7 @@ def limit_command(
         reasons.append(Limit.ACCELERATION)
 
     # 5. joint position bounds, with the margin
-    lo, hi = model.q_min + cfg.joint_margin, model.q_max - cfg.joint_margin
+    lo, hi = ctx.limits.q_lo, ctx.limits.q_hi
     q_next = q + dq * dt
     allowed_lo = np.minimum(lo, q)  # a joint already in the band may not go further out
     allowed_hi = np.maximum(hi, q)
@@ -175,48 +180,100 @@ def check_geometry(
     T_ee_cube: Array | None,
     allow_channel: bool,
 ) -> tuple[Limit, str] | None:
-    """(limit, message) for the first geometric violation of the pose with partial products P."""
+    """(limit, message) for the first geometric violation of the pose with partial products P.
+
+    Checked in this order: links and tool above the table, outside the box (or in the hole's
+    channel when allowed), tool inside the workspace; then the held cube: above the table,
+    inside the workspace, outside the box. The arm's and the cube's points go through the box
+    test together, and that test is skipped when every point is farther from the box centre
+    than its half-diagonal plus the largest inflation (most of a task).
+    """
     model, scene, cfg = ctx.model, ctx.scene, ctx.cfg
+    lim = ctx.limits
     T_ee = P[-1] @ model.M
-    tcp = T_ee[:3, 3]
     P_arr, r_arr, labels = body_points(ctx, P)
-    low = P_arr[:, 2] - r_arr < scene.table_z + cfg.clearance
-    if low.any():
-        i = int(np.argmax(low))
+    bottom = P_arr[:, 2] - r_arr
+    if float(bottom.min()) < scene.table_z + cfg.clearance:
+        i = int(np.argmin(bottom))
         return (
             Limit.TABLE,
-            f"{labels[i]} {P_arr[i, 2] - r_arr[i]:.3f} m above the table (clearance {cfg.clearance} m)",
+            f"{labels[i]} {bottom[i]:.3f} m above the table (clearance {cfg.clearance} m)",
         )
-    inside = in_box(scene.T_s_box, scene.box_size, P_arr, r_arr + cfg.clearance)
-    if allow_channel and inside.any():
-        inside &= ~in_channel(scene, P_arr, r_arr)
-    if inside.any():
-        i = int(np.argmax(inside))
-        return Limit.KEEP_OUT, f"{labels[i]} at {np.round(P_arr[i], 3).tolist()} inside the box"
-    wmin, wmax = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
-    if (tcp < wmin).any() or (tcp > wmax).any():
-        return (
-            Limit.WORKSPACE,
-            f"tool at {np.round(tcp, 3).tolist()} outside the workspace {wmin.tolist()}…{wmax.tolist()}",
-        )
-    if T_ee_cube is not None and ctx.cube_local is not None:
+    k = len(P_arr)
+    holding = T_ee_cube is not None and ctx.cube_local is not None
+    cp = P_arr[:0]
+    if holding:
+        assert T_ee_cube is not None and ctx.cube_local is not None
         T_cube = T_ee @ T_ee_cube
         cp = ctx.cube_local @ T_cube[:3, :3].T + T_cube[:3, 3]
+        pts = np.concatenate((P_arr, cp))
+    else:
+        pts = P_arr
+    inflate, channel_r = lim.holding if holding else lim.free
+    inside: Mask | None = None
+    c = pts - scene.T_s_box[:3, 3]
+    if float(np.einsum("ij,ij->i", c, c).min()) < lim.box_reach2:
+        inside = in_box(scene.T_s_box, scene.box_size, pts, inflate)
+        if allow_channel and inside.any():
+            inside &= ~in_channel(scene, pts, channel_r)
+    if inside is not None and inside[:k].any():
+        i = int(np.argmax(inside[:k]))
+        return Limit.KEEP_OUT, f"{labels[i]} at {np.round(P_arr[i], 3).tolist()} inside the box"
+    wmin, wmax = lim.workspace_min, lim.workspace_max
+    tcp = T_ee[:3, 3].tolist()
+    if any(x < a or x > b for x, a, b in zip(tcp, wmin, wmax, strict=True)):
+        return (
+            Limit.WORKSPACE,
+            f"tool at {np.round(tcp, 3).tolist()} outside the workspace {list(wmin)}…{list(wmax)}",
+        )
+    if holding:
+        lo, hi = cp.min(axis=0).tolist(), cp.max(axis=0).tolist()
         # The cube rests on the table at the grasp: allow contact, not penetration (1 mm).
-        if np.min(cp[:, 2]) < scene.table_z - 1e-3:
-            return (
-                Limit.TABLE,
-                f"held cube {np.min(cp[:, 2]) - scene.table_z:.4f} m below the table",
-            )
-        if (cp < wmin - 1e-3).any() or (cp > wmax + 1e-3).any():  # resting on the table is inside
-            return Limit.WORKSPACE, f"held cube outside the workspace {wmin.tolist()}…{wmax.tolist()}"
-        inside_c = in_box(scene.T_s_box, scene.box_size, cp, cfg.clearance)
-        if allow_channel and inside_c.any():
-            inside_c &= ~in_channel(scene, cp, 0.0)
-        if inside_c.any():
-            i = int(np.argmax(inside_c))
+        if lo[2] < scene.table_z - 1e-3:
+            return Limit.TABLE, f"held cube {lo[2] - scene.table_z:.4f} m below the table"
+        # resting on the table is inside the workspace
+        if any(x < a - 1e-3 for x, a in zip(lo, wmin, strict=True)) or any(
+            x > b + 1e-3 for x, b in zip(hi, wmax, strict=True)
+        ):
+            return Limit.WORKSPACE, f"held cube outside the workspace {list(wmin)}…{list(wmax)}"
+        if inside is not None and inside[k:].any():
+            i = int(np.argmax(inside[k:]))
             return Limit.KEEP_OUT, f"held cube point {np.round(cp[i], 3).tolist()} inside the box"
     return None
+
+
+@dataclass(frozen=True, eq=False)
+class _Limits:
+    """Per-context constants of :func:`limit_command` and :func:`check_geometry`."""
+
+    workspace_min: tuple[float, float, float]
+    workspace_max: tuple[float, float, float]
+    free: tuple[Array, Array]  # (box inflation, channel radius) per body point
+    holding: tuple[Array, Array]  # the same for the body points and then the cube's
+    box_reach2: float  # (half-diagonal of the box + largest inflation)², for the quick reject
+    q_lo: Array  # joint limits less the margin [rad]
+    q_hi: Array
+
+
+def _limits(ctx: SafetyContext) -> _Limits:
+    cfg, radii = ctx.cfg, ctx.body_layout.radii
+    n_cube = 0 if ctx.cube_local is None else len(ctx.cube_local)
+    free = (radii + cfg.clearance, radii)
+    holding = (
+        np.concatenate((radii + cfg.clearance, np.full(n_cube, cfg.clearance))),
+        np.concatenate((radii, np.zeros(n_cube))),
+    )
+    reach = 0.5 * float(np.linalg.norm(ctx.scene.box_size)) + float(np.max(holding[0])) + 1e-6
+    model = ctx.model
+    return _Limits(
+        cfg.workspace_min,
+        cfg.workspace_max,
+        free,
+        holding,
+        reach * reach,
+        model.q_min + cfg.joint_margin,
+        model.q_max - cfg.joint_margin,
+    )
 
 
 @dataclass(frozen=True, eq=False)

@@ -114,23 +114,22 @@ def cube_points(size: float, per_edge: int = 3) -> Array:
 def box_distance(T_s_box: Array, size: Array, pts: Array) -> Array:
     """Distance [m] from each point (k, 3) to the box (0 inside)."""
     outside = np.maximum(abs((pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]) - 0.5 * size, 0.0)
-    d: Array = np.sqrt((outside * outside).sum(axis=1))
+    d: Array = np.sqrt(np.einsum("ij,ij->i", outside, outside))
     return d
 
 
 def in_box(T_s_box: Array, size: Array, pts: Array, inflate: Array | float) -> Mask:
     """Mask of points (k, 3) closer than ``inflate`` [m] (one value, or one per point) to the
-    box, or inside it: balls of that radius that touch the box."""
-    depth = abs((pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]) - 0.5 * size  # < 0 inside, per axis
-    outside = np.maximum(depth, 0.0)
-    inside = (depth < 0.0).all(axis=1)
-    return np.asarray(inside | (np.sqrt((outside * outside).sum(axis=1)) < np.asarray(inflate)))
+    box, or inside it or on its surface: balls of that radius that touch the box."""
+    d = box_distance(T_s_box, size, pts)
+    return np.asarray((d < inflate) | (d <= 0.0))
 
 
 def in_channel(scene: SceneConfig, pts: Array, radius: Array | float, tol: float = 1e-3) -> Mask:
     """Mask of points whose ball of ``radius`` fits in the hole's square channel (± tol)."""
     local = (pts - scene.T_s_hole[:3, 3]) @ scene.T_s_hole[:3, :3]
-    across = local - np.outer(local @ scene.hole_axis, scene.hole_axis)
+    a = scene.hole_axis
+    across = local - (local @ a)[:, None] * a
     # The channel is a square prism along the axis: |x| and |z| (hole frame) within half the size.
-    lim = 0.5 * scene.hole_size + tol - np.asarray(radius)
-    return np.asarray(np.all(np.abs(across) <= np.expand_dims(lim, -1) + 1e-12, axis=1))
+    lim = (0.5 * scene.hole_size + tol + 1e-12) - np.asarray(radius)
+    return np.asarray(abs(across).max(axis=1) <= lim)

@@ -10,6 +10,7 @@ computed once.
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -205,7 +206,7 @@ class Trajectory:
 
     def locate(self, t: float) -> tuple[int, float]:
         """(index of the segment playing at t, its local time)."""
-        i = int(np.searchsorted(self._starts, t, side="right")) - 1
+        i = bisect.bisect_right(self._starts, t) - 1
         i = max(0, min(i, len(self.segments) - 1))
         return i, t - self._starts[i]
 
