@@ -621,3 +621,20 @@ def test_held_cube_outside_the_workspace_is_caught(
     res = _send(c, q, np.zeros(7), T_ee_cube=T_ee_cube)
     assert res.violation is not None
     assert res.violation.code == "workspace"
+
+
+def test_keep_out_equals_in_box_less_in_channel(scene: SceneConfig) -> None:
+    from myarm_hil.supervisor.scene import KeepOut, in_box
+
+    keep_out = KeepOut.build(scene)
+    rng = np.random.default_rng(11)
+    hole = scene.T_s_hole[:3, 3]
+    # Points around the hole and the box, some in the channel, some in the walls, some outside.
+    pts = hole + rng.normal(scale=0.04, size=(4000, 3))
+    radii = rng.uniform(0.0, 0.02, 4000)
+    inflate = radii + 0.005
+    expected_box = in_box(scene.T_s_box, scene.box_size, pts, inflate)
+    expected = expected_box & ~in_channel(scene, pts, radii)
+    assert 100 < int(expected.sum()) < int(expected_box.sum()) < 3900  # every case is exercised
+    np.testing.assert_array_equal(keep_out.inside(pts, inflate, radii), expected)
+    np.testing.assert_array_equal(keep_out.inside(pts, inflate, None), expected_box)

@@ -34,7 +34,7 @@ from myarm_hil.kinematics.arm import (
     joint_transforms,
 )
 from myarm_hil.kinematics.lie import Array, all_finite
-from myarm_hil.supervisor.scene import Mask, box_distance, cube_points, in_box, in_channel
+from myarm_hil.supervisor.scene import KeepOut, Mask, box_distance, cube_points
 
 
 class Limit(enum.Enum):
@@ -94,6 +94,11 @@ class SafetyContext:
         return _body_layout(self)
 
     @functools.cached_property
+    def keep_out(self) -> KeepOut:
+        """The box and hole test with its constants (built on first use)."""
+        return KeepOut.build(self.scene)
+
+    @functools.cached_property
     def limits(self) -> _Limits:
         """The geometric check's constants (built on first use)."""
         return _limits(self)
@@ -123,8 +128,9 @@ def limit_command(
     scale = 1.0
 
     # 2. singularity (cond at the predicted pose tells approaching from leaving)
-    P_next = joint_transforms(model, q + dq * dt)
+    P_next: Array | None = None
     if cond_now >= cfg.cond_slow:
+        P_next = joint_transforms(model, q + dq * dt)
         cond_next = condition_number(jacobian_from_transforms(model, P_next))
         if cond_next > cond_now:
             s = singular_speed_scale(cond_now, cfg)
@@ -140,7 +146,7 @@ def limit_command(
             reasons.append(Limit.SINGULARITY_SLOW)
 
     # 3. velocity: one common scale keeps the direction
-    ratio = float((abs(dq) / model.dq_max).max())
+    ratio = max((abs(dq) / model.dq_max).tolist())
     if ratio > 1.0:
         dq /= ratio
         scale /= ratio
@@ -148,7 +154,7 @@ def limit_command(
 
     # 4. acceleration
     delta = dq - dq_previous
-    worst = float(abs(delta).max()) / (cfg.ddq_max * dt)
+    worst = max(map(abs, delta.tolist())) / (cfg.ddq_max * dt)
     if worst > 1.0:
         dq = dq_previous + delta / worst
         reasons.append(Limit.ACCELERATION)
@@ -165,7 +171,7 @@ def limit_command(
         reasons.append(Limit.JOINT_BOUND)
 
     # 6. geometry of the predicted next pose
-    if reasons:
+    if reasons or P_next is None:
         P_next = joint_transforms(model, q_next)
     problem = check_geometry(ctx, P_next, T_ee_cube, allow_channel)
     if problem is not None:
@@ -213,9 +219,8 @@ def check_geometry(
     inside: Mask | None = None
     c = pts - scene.T_s_box[:3, 3]
     if float(np.einsum("ij,ij->i", c, c).min()) < lim.box_reach2:
-        inside = in_box(scene.T_s_box, scene.box_size, pts, inflate)
-        if allow_channel and inside.any():
-            inside &= ~in_channel(scene, pts, channel_r)
+        # = in_box(…, inflate) & ~in_channel(…, channel_r) when inserting
+        inside = ctx.keep_out.inside(pts, inflate, channel_r if allow_channel else None)
     if inside is not None and inside[:k].any():
         i = int(np.argmax(inside[:k]))
         return Limit.KEEP_OUT, f"{labels[i]} at {np.round(P_arr[i], 3).tolist()} inside the box"

@@ -133,3 +133,37 @@ def in_channel(scene: SceneConfig, pts: Array, radius: Array | float, tol: float
     # The channel is a square prism along the axis: |x| and |z| (hole frame) within half the size.
     lim = (0.5 * scene.hole_size + tol + 1e-12) - np.asarray(radius)
     return np.asarray(abs(across).max(axis=1) <= lim)
+
+
+@dataclass(frozen=True, eq=False)
+class KeepOut:
+    """:func:`in_box` and :func:`in_channel` for one scene with their constants precomputed, for
+    the safety layer's per-tick check: one product takes the points into the box frame and the
+    hole frame at once. tests/test_safety.py checks it against the two functions."""
+
+    R: Array  # (3, 6): [R_s_box | R_s_hole], points (k, 3) @ R − offset → box- and hole-frame coordinates
+    offset: Array  # (6,)
+    half_box: Array  # (3,)
+    axis: Array  # the hole's insertion axis, hole frame
+    channel_half: float  # half the hole size plus the tolerance
+
+    @staticmethod
+    def build(scene: SceneConfig, tol: float = 1e-3) -> KeepOut:
+        R = np.concatenate((scene.T_s_box[:3, :3], scene.T_s_hole[:3, :3]), axis=1)
+        offset = np.concatenate(
+            (scene.T_s_box[:3, 3] @ scene.T_s_box[:3, :3], scene.T_s_hole[:3, 3] @ scene.T_s_hole[:3, :3])
+        )
+        return KeepOut(R, offset, 0.5 * scene.box_size, scene.hole_axis, 0.5 * scene.hole_size + tol + 1e-12)
+
+    def inside(self, pts: Array, inflate: Array | float, channel_radius: Array | float | None) -> Mask:
+        """in_box(pts, inflate), less the points in the channel (in_channel with ``channel_radius``)
+        when that is given."""
+        local = pts @ self.R - self.offset
+        outside = np.maximum(abs(local[:, :3]) - self.half_box, 0.0)
+        d = np.sqrt(np.einsum("ij,ij->i", outside, outside))
+        mask = (d < inflate) | (d <= 0.0)
+        if channel_radius is None or not mask.any():
+            return np.asarray(mask)
+        h = local[:, 3:]
+        across = h - (h @ self.axis)[:, None] * self.axis
+        return np.asarray(mask & (abs(across).max(axis=1) > self.channel_half - np.asarray(channel_radius)))

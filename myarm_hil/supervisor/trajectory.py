@@ -138,9 +138,9 @@ class Segment:
         m = self.pieces
         T_d = self.poses[j] @ exp6(self._screws[j] * u)
         V_d = self._twists[j] * (sd * m)
-        qa, qb = self.q_path[j], self.q_path[j + 1]
-        q_nom = qa + (qb - qa) * u
-        dq_nom = (qb - qa) * (sd * m)
+        step = self.q_path[j + 1] - self.q_path[j]
+        q_nom = self.q_path[j] + step * u
+        dq_nom = step * (sd * m)
         return Reference(T_d, V_d, q_nom, dq_nom, self.name, s, sd, sdd)
 
     def twist(self, t: float) -> Array:
