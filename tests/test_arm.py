@@ -553,16 +553,7 @@ def test_a_prismatic_joint_takes_the_plain_path_and_agrees_with_modern_robotics(
 
     S = report.screw_axes.copy()
     S[:, 2] = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # J3 slides along z
-    slider = ArmModel(
-        name="slider",
-        screw_axes=S,
-        M=report.M.copy(),
-        q_min=report.q_min,
-        q_max=report.q_max,
-        dq_max=report.dq_max,
-        home_q=report.home_q,
-        joint_names=report.joint_names,
-    )
+    slider = dataclasses.replace(report, name="slider", screw_axes=S, chain=())
     for q in _random_qs(slider, 10):
         T, J = fk_jacobian(slider, q)
         np.testing.assert_allclose(T, mr.FKinSpace(slider.M, S, q), atol=1e-12)

@@ -5,16 +5,16 @@ bounds (tracking ≤ 1 mm / 10 mrad, cube ≤ 1 mm from its goal) with no target
 limits or the workspace; across the cycles neither memory (tracemalloc) nor the thread count
 grows. CI runs a few cycles (each plans for about 5 s; an emulator cycle runs 30 s of real
 time); the issue's 200 on sim:// and 20 on emulator:// run with
-``MYARM_SOAK_SIM=200 MYARM_SOAK_EMULATOR=20 pytest tests/test_soak.py --log-cli-level=INFO``.
+``MYARM_SOAK_SIM=200 MYARM_SOAK_EMULATOR=20 MYARM_SOAK_PROGRESS=1 pytest -s tests/test_soak.py``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import gc
-import logging
 import math
 import os
+import sys
 import threading
 import time
 import tracemalloc
@@ -37,7 +37,9 @@ N_EMULATOR = int(os.environ.get("MYARM_SOAK_EMULATOR", "1"))
 SHIFT = 0.005  # cube displacement, each of x and y, at most [m]
 TURN = math.radians(5.0)  # and about z
 LINES: list[str] = []  # one per cycle, shown in the terminal summary (conftest.py)
-log = logging.getLogger(__name__)  # a long soak shows its progress with --log-cli-level=INFO
+# With pytest -s, one line per cycle on stderr. (Not through logging: pytest's log capture keeps
+# every record for the report, which a tracemalloc soak then counts as growth.)
+PROGRESS = bool(os.environ.get("MYARM_SOAK_PROGRESS"))
 
 
 def displaced(scene: SceneConfig, rng: np.random.Generator) -> SceneConfig:
@@ -74,7 +76,8 @@ def soak(kind: str, cycles: int, model: ArmModel, scene: SceneConfig, cfg: Super
                 f"{result.peak_rotation_error * 1000:.2f} mrad, "
                 f"cube {summary['cube_position_error_m'] * 1000:.4f} mm, planned in {t_plan:.1f} s"
             )
-            log.info(lines[-1])
+            if PROGRESS:
+                sys.stderr.write(lines[-1] + "\n")
             assert result.result == "done", (cycle, result.fault)
             # The final error within the P1 bound; on the simulator the tracking too (the
             # emulated servos' own trapezoid profiles lag by a millimetre or two on the way).

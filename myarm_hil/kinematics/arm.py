@@ -7,6 +7,7 @@ All functions are pure: they take an :class:`ArmModel` (immutable) and joint pos
 from __future__ import annotations
 
 import enum
+import functools
 import itertools
 import math
 from collections.abc import Callable, Iterable, Sequence
@@ -61,7 +62,7 @@ class ArmModel:
     source: str = "<memory>"
     _exp_cache: dict[str, object] = field(default_factory=dict, init=False, repr=False, compare=False)
 
-    @property
+    @functools.cached_property
     def n(self) -> int:
         """Number of joints."""
         return int(self.screw_axes.shape[1])
