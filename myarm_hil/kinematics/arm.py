@@ -143,6 +143,16 @@ def joint_transforms_plain(model: ArmModel, q: Array) -> list[Array]:
     return out
 
 
+def _exponentials(tab: _Tables, qT: Array) -> Array:
+    """The [R | t] blocks (n, m, 3, 4) of e^[S_i]q for the joint-major angles qT (n, m)."""
+    n, m = qT.shape
+    coef = np.empty((n, m, 3))
+    coef[:, :, 0] = np.sin(qT)
+    coef[:, :, 1] = np.cos(qT)
+    coef[:, :, 2] = qT
+    return (coef @ tab.rodrigues).reshape(n, m, 3, 4) + tab.constant[:, None]
+
+
 def _chain(model: ArmModel, q: Array) -> Array:
     """(n + 2, 4, 4): P_0 = I, the partial products P_1 … P_n, and T_s_ee = P_n M last."""
     q = _check_q(model, q)
@@ -151,13 +161,9 @@ def _chain(model: ArmModel, q: Array) -> Array:
         plain = joint_transforms_plain(model, q)
         return np.array([*plain, plain[-1] @ model.M])
     n = model.n
-    coef = np.empty((n, 1, 3))
-    coef[:, 0, 0] = np.sin(q)
-    coef[:, 0, 1] = np.cos(q)
-    coef[:, 0, 2] = q
     P = tab.base.copy()
     X = P[1:]  # the factors e^[S_1]q_1 … e^[S_n]q_n, M
-    X[:n, :3, :] = (coef @ tab.rodrigues).reshape(n, 3, 4) + tab.constant
+    X[:n, :3, :] = _exponentials(tab, q[:, None]).reshape(n, 3, 4)
     # Prefix products in log2(n + 1) batched steps (Hillis–Steele): after the step with stride
     # d, X_i holds the product of the factors i − 2d + 1 … i. The right side is evaluated first.
     d = 1
@@ -222,17 +228,13 @@ def fk_batch(model: ArmModel, Q: Array) -> Array:
     Q = np.asarray(Q, dtype=np.float64)
     if Q.ndim != 2 or Q.shape[1] != model.n:
         raise KinematicsError(f"Q must have shape (m, {model.n}), got {Q.shape}")
-    if not math.isfinite(Q.sum()):
+    if not np.isfinite(Q).all():
         raise KinematicsError("Q is not finite")
     tab = _tables(model)
     if tab is None:
         return np.array([fk_plain(model, q) for q in Q]).reshape(-1, 4, 4)
     m, n = Q.shape
-    coef = np.empty((n, m, 3))  # joint-major: one (m, 3) @ (3, 12) product per joint
-    coef[:, :, 0] = np.sin(Q.T)
-    coef[:, :, 1] = np.cos(Q.T)
-    coef[:, :, 2] = Q.T
-    blocks = (coef @ tab.rodrigues).reshape(n, m, 3, 4) + tab.constant[:, None]
+    blocks = _exponentials(tab, Q.T)  # joint-major: one (m, 3) @ (3, 12) product per joint
     R = blocks[0, :, :, :3]
     p = blocks[0, :, :, 3]
     for i in range(1, n):
@@ -276,7 +278,9 @@ def condition_number(J: Array) -> float:
 
 def dls_solve(J: Array, V: Array, lam: float) -> Array:
     """J⁺_DLS V with J⁺_DLS = Jᵀ (J Jᵀ + λ² I)⁻¹."""
-    return np.asarray(J.T @ np.linalg.solve(J @ J.T + lam * lam * np.eye(J.shape[0]), V))
+    A = J @ J.T
+    A.flat[:: A.shape[0] + 1] += lam * lam  # + λ² I, without building I (IK calls this per step)
+    return np.asarray(J.T @ np.linalg.solve(A, V))
 
 
 # ----------------------------------------------------------------------------------------- IK
@@ -363,7 +367,7 @@ def ik(
         raise KinematicsError("T_target must be a finite 4×4 transform")
     R = T_target[:3, :3]
     if (
-        float(abs(R.T @ R - _I3).max()) > 1e-6
+        float(abs(R.T @ R - np.eye(3)).max()) > 1e-6
         or np.linalg.det(R) < 0.0
         or T_target[3].tolist() != [0.0, 0.0, 0.0, 1.0]
     ):
@@ -443,8 +447,6 @@ def _worst_joint(model: ArmModel, q: Array) -> str:
     return f"J{i + 1} at {math.degrees(q[i]):.1f}°"
 
 
-_I3 = np.eye(3)
-_DLS_DAMPING2 = 1e-8 * np.eye(6)  # λ = 1e-4: only regularises; Newton needs the full step
 # A Newton run whose error has not improved by 0.1 % in this many steps is stuck (pressed
 # against a joint limit, or circling a local minimum): the next seed does better than more steps.
 _STALL_STEPS = 10
@@ -476,7 +478,7 @@ def _newton(
             stalled += 1
             if stalled >= _STALL_STEPS:
                 return q, it + 1, False
-        dq = J.T @ np.linalg.solve(J @ J.T + _DLS_DAMPING2, V)
+        dq = dls_solve(J, V, 1e-4)  # λ only regularises: Newton needs the full step
         step = float(abs(dq).max())
         if step > 0.5:
             dq *= 0.5 / step

@@ -111,28 +111,42 @@ def cube_points(size: float, per_edge: int = 3) -> Array:
     return np.array(pts)
 
 
-def box_distance(T_s_box: Array, size: Array, pts: Array) -> Array:
-    """Distance [m] from each point (k, 3) to the box (0 inside)."""
-    outside = np.maximum(abs((pts - T_s_box[:3, 3]) @ T_s_box[:3, :3]) - 0.5 * size, 0.0)
+def _gap(local: Array, half: Array) -> Array:
+    """Distance [m] of points in a box's frame (k, 3) to the box of half-extents ``half``."""
+    outside = np.maximum(abs(local) - half, 0.0)
     d: Array = np.sqrt(np.einsum("ij,ij->i", outside, outside))
     return d
+
+
+def _touches(d: Array, inflate: Array | float) -> Mask:
+    """Balls of radius ``inflate`` at distance d that touch the box (inside or on it included)."""
+    return np.asarray((d < inflate) | (d <= 0.0))
+
+
+def _off_axis(local: Array, axis: Array) -> Array:
+    """Largest coordinate across the channel axis of points in the hole's frame (k, 3)."""
+    across = local - (local @ axis)[:, None] * axis
+    off: Array = abs(across).max(axis=1)
+    return off
+
+
+def box_distance(T_s_box: Array, size: Array, pts: Array) -> Array:
+    """Distance [m] from each point (k, 3) to the box (0 inside)."""
+    return _gap((pts - T_s_box[:3, 3]) @ T_s_box[:3, :3], 0.5 * size)
 
 
 def in_box(T_s_box: Array, size: Array, pts: Array, inflate: Array | float) -> Mask:
     """Mask of points (k, 3) closer than ``inflate`` [m] (one value, or one per point) to the
     box, or inside it or on its surface: balls of that radius that touch the box."""
-    d = box_distance(T_s_box, size, pts)
-    return np.asarray((d < inflate) | (d <= 0.0))
+    return _touches(box_distance(T_s_box, size, pts), inflate)
 
 
 def in_channel(scene: SceneConfig, pts: Array, radius: Array | float, tol: float = 1e-3) -> Mask:
     """Mask of points whose ball of ``radius`` fits in the hole's square channel (± tol)."""
     local = (pts - scene.T_s_hole[:3, 3]) @ scene.T_s_hole[:3, :3]
-    a = scene.hole_axis
-    across = local - (local @ a)[:, None] * a
     # The channel is a square prism along the axis: |x| and |z| (hole frame) within half the size.
     lim = (0.5 * scene.hole_size + tol + 1e-12) - np.asarray(radius)
-    return np.asarray(abs(across).max(axis=1) <= lim)
+    return np.asarray(_off_axis(local, scene.hole_axis) <= lim)
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,11 +173,8 @@ class KeepOut:
         """in_box(pts, inflate), less the points in the channel (in_channel with ``channel_radius``)
         when that is given."""
         local = pts @ self.R - self.offset
-        outside = np.maximum(abs(local[:, :3]) - self.half_box, 0.0)
-        d = np.sqrt(np.einsum("ij,ij->i", outside, outside))
-        mask = (d < inflate) | (d <= 0.0)
+        mask = _touches(_gap(local[:, :3], self.half_box), inflate)
         if channel_radius is None or not mask.any():
-            return np.asarray(mask)
-        h = local[:, 3:]
-        across = h - (h @ self.axis)[:, None] * self.axis
-        return np.asarray(mask & (abs(across).max(axis=1) > self.channel_half - np.asarray(channel_radius)))
+            return mask
+        in_channel = _off_axis(local[:, 3:], self.axis) <= self.channel_half - np.asarray(channel_radius)
+        return np.asarray(mask & ~in_channel)
