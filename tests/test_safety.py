@@ -23,7 +23,9 @@ from myarm_hil.supervisor.safety import (
     SafetyContext,
     SafetyResult,
     body_clearance,
+    body_points,
     check_geometry,
+    first_violation,
     limit_command,
     singular_speed_scale,
 )
@@ -638,3 +640,54 @@ def test_keep_out_equals_in_box_less_in_channel(scene: SceneConfig) -> None:
     assert 100 < int(expected.sum()) < int(expected_box.sum()) < 3900  # every case is exercised
     np.testing.assert_array_equal(keep_out.inside(pts, inflate, radii), expected)
     np.testing.assert_array_equal(keep_out.inside(pts, inflate, None), expected_box)
+
+
+# ------------------------------------------------------------------------- quick check
+
+
+def test_point_map_gives_the_body_and_cube_points(
+    ctx: SafetyContext, model: ArmModel, scene: SceneConfig, place: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> None:
+    q, _, T_ee_cube = place
+    P = joint_transforms(model, q)
+    for held in (None, T_ee_cube):
+        pm = ctx.point_map(held)
+        xyz = (pm.W @ P.reshape(-1) - pm.offset).reshape(3, -1, 3)
+        pts = body_points(ctx, P)[0]
+        if held is not None:
+            pts = np.concatenate((pts, _cube_world(model, scene, q, held)))
+        np.testing.assert_allclose(xyz[0], pts, atol=1e-15)
+        np.testing.assert_allclose(xyz[1], (pts - scene.T_s_box[:3, 3]) @ scene.T_s_box[:3, :3], atol=1e-15)
+        np.testing.assert_allclose(xyz[2], (pts - scene.T_s_hole[:3, 3]) @ scene.T_s_hole[:3, :3], atol=1e-15)
+    assert ctx.point_map(T_ee_cube.copy()) is ctx.point_map(T_ee_cube)  # one map per grasp
+
+
+def test_quick_geometry_check_agrees_with_first_violation(
+    ctx: SafetyContext, model: ArmModel, place: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> None:
+    """The loop's check accepts a pose only where the one-test-at-a-time reference does, and
+    names the same violation otherwise: near the box, the hole, the table and the workspace
+    bounds, holding the cube and not."""
+    q_place, q_shift, T_ee_cube = place
+    rng = np.random.default_rng(5)
+    tp = task_poses(ctx.scene, 0.0, 0.0, 0.01)
+    seeds = [q_place, q_shift, model.home_q, _ik(model, tp.tool["grasp"]), _ik(model, tp.tool["semi_final"])]
+    # and one whose workspace is a few cm around the home tool position
+    tcp = fk(model, model.home_q)[:3, 3]
+    lo, hi = (tuple((tcp + d).tolist()) for d in (-0.03, 0.03))
+    tight = SafetyContext.build(
+        model, ctx.scene, dataclasses.replace(ctx.cfg, workspace_min=lo, workspace_max=hi)
+    )
+    outcomes: set[tuple[bool, str | None]] = set()
+    for c, seed in [(ctx, s) for s in seeds] + [(tight, model.home_q)]:
+        for scale in (0.002, 0.01, 0.05, 0.3):
+            for dq in rng.normal(scale=scale, size=(40, model.n)):
+                P = joint_transforms(model, np.clip(seed + dq, model.q_min, model.q_max))
+                for held in (None, T_ee_cube):
+                    for allow in (False, True):
+                        got = check_geometry(c, P, held, allow)
+                        assert got == first_violation(c, P, held, allow)
+                        outcomes.add((held is not None, None if got is None else got[0].value))
+    # both outcomes and every kind of violation, with the cube and without
+    for held in (False, True):
+        assert {(held, None), (held, "table"), (held, "keep_out"), (held, "workspace")} <= outcomes

@@ -153,6 +153,27 @@ def _exponentials(tab: _Tables, qT: Array) -> Array:
     return (coef @ tab.rodrigues).reshape(n, m, 3, 4) + tab.constant[:, None]
 
 
+def _chains(model: ArmModel, Q: Array) -> Array:
+    """(n + 2, m, 4, 4) for the m configurations Q (m, n): per configuration, P_0 = I, the partial
+    products P_1 … P_n, and T_s_ee = P_n M last. Joint-major, so that the prefix products slice
+    the leading axis: m chains cost about the numpy calls of one."""
+    tab = _tables(model)
+    if tab is None:
+        plains = [joint_transforms_plain(model, q) for q in Q]
+        return np.array([[*plain, plain[-1] @ model.M] for plain in plains]).transpose(1, 0, 2, 3)
+    m, n = Q.shape
+    P = np.repeat(tab.base[:, None], m, axis=1)
+    X = P[1:]  # the factors e^[S_1]q_1 … e^[S_n]q_n, M
+    X[:n, :, :3, :] = _exponentials(tab, Q.T)
+    # Prefix products in log2(n + 1) batched steps (Hillis–Steele): after the step with stride
+    # d, X_i holds the product of the factors i − 2d + 1 … i. The right side is evaluated first.
+    d = 1
+    while d < n + 1:
+        X[d:] = X[:-d] @ X[d:]
+        d *= 2
+    return P
+
+
 def _chain(model: ArmModel, q: Array) -> Array:
     """(n + 2, 4, 4): P_0 = I, the partial products P_1 … P_n, and T_s_ee = P_n M last."""
     q = _check_q(model, q)
@@ -162,11 +183,9 @@ def _chain(model: ArmModel, q: Array) -> Array:
         return np.array([*plain, plain[-1] @ model.M])
     n = model.n
     P = tab.base.copy()
-    X = P[1:]  # the factors e^[S_1]q_1 … e^[S_n]q_n, M
+    X = P[1:]
     X[:n, :3, :] = _exponentials(tab, q[:, None]).reshape(n, 3, 4)
-    # Prefix products in log2(n + 1) batched steps (Hillis–Steele): after the step with stride
-    # d, X_i holds the product of the factors i − 2d + 1 … i. The right side is evaluated first.
-    d = 1
+    d = 1  # as in _chains
     while d < n + 1:
         X[d:] = X[:-d] @ X[d:]
         d *= 2
@@ -214,10 +233,15 @@ def space_jacobian(model: ArmModel, q: Array) -> Array:
     return jacobian_from_transforms(model, joint_transforms(model, q))
 
 
-def fk_jacobian(model: ArmModel, q: Array) -> tuple[Array, Array]:
-    """(T_s_ee, J_s) in one pass: the control loop needs both every tick."""
-    P = _chain(model, q)
-    return P[-1], jacobian_from_transforms(model, P)
+def fk_jacobian(model: ArmModel, q: Array, q_jacobian: Array | None = None) -> tuple[Array, Array]:
+    """(T_s_ee(q), J_s) in one pass: the control loop needs both every tick. J_s is taken at
+    ``q_jacobian`` when given (the loop's midpoint law: the pose measured, J half a step ahead);
+    both chains then come out of one batched evaluation."""
+    if q_jacobian is None:
+        P = _chain(model, q)
+        return P[-1], jacobian_from_transforms(model, P)
+    C = _chains(model, np.stack((_check_q(model, q), _check_q(model, q_jacobian))))
+    return C[-1, 0], jacobian_from_transforms(model, C[:, 1])
 
 
 def fk_batch(model: ArmModel, Q: Array) -> Array:

@@ -226,19 +226,21 @@ class KinematicSim(BackendBase):
     def read(self) -> JointState:
         self._need()
         self._advance(self.clock.now())
-        if self._take("drop") is not None:
-            raise LinkTimeout(f"{self.url}: no reading (injected drop)")
-        stale = self._take("stale") if self._last_state is not None else None
-        if stale is not None and self._last_state is not None:
-            return self._last_state
         q = self._q.copy()
-        glitch = self._take("glitch")
-        if glitch is not None:
-            q[int(glitch["joint"])] += glitch["offset"]
-        nan = self._take("nan")
-        if nan is not None:
-            q[int(nan["joint"])] = math.nan
-        faults = ("power_off",) if "power_loss" in self._faults else ()
+        faults: tuple[str, ...] = ()
+        if self._faults:  # injected faults, in the order a real link would show them
+            if self._take("drop") is not None:
+                raise LinkTimeout(f"{self.url}: no reading (injected drop)")
+            stale = self._take("stale") if self._last_state is not None else None
+            if stale is not None and self._last_state is not None:
+                return self._last_state
+            glitch = self._take("glitch")
+            if glitch is not None:
+                q[int(glitch["joint"])] += glitch["offset"]
+            nan = self._take("nan")
+            if nan is not None:
+                q[int(nan["joint"])] = math.nan
+            faults = ("power_off",) if "power_loss" in self._faults else ()
         state = JointState(q, self._dq.copy(), self._gripper, self._t, faults)
         self._last_state = state
         return state

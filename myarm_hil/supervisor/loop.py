@@ -24,7 +24,7 @@ import numpy as np
 from myarm_hil.backend import Backend, Clock, JointCommand, JointState
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
-from myarm_hil.kinematics.arm import ArmModel, fk, space_jacobian
+from myarm_hil.kinematics.arm import ArmModel, fk_jacobian
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import MOTION_STATES, Event, State, TaskFSM, Transition
@@ -156,9 +156,13 @@ class _Stats:
     interventions: dict[str, int] = field(default_factory=dict)
     segments: dict[str, dict[str, float]] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        self._q_min = self.model.q_min.tolist()
+        self._q_max = self.model.q_max.tolist()
+        self._dq_max = self.model.dq_max.tolist()
+
     def add(self, rec: TickRecord) -> None:
         # Python's min/max over tolist(): for 7 numbers, cheaper than numpy's reductions.
-        model = self.model
         self.peak_position = max(self.peak_position, rec.position_error)
         self.peak_rotation = max(self.peak_rotation, rec.rotation_error)
         self.min_margin = min(self.min_margin, min(rec.margin.tolist()))
@@ -174,13 +178,16 @@ class _Stats:
                 "speed_share": 0.0,
                 "interventions": 0.0,
             }
-        q_sent = rec.sent.q_target
         st["position_error"] = max(st["position_error"], rec.position_error)
         st["rotation_error"] = max(st["rotation_error"], rec.rotation_error)
+        q_sent = rec.sent.q_target.tolist()
         st["min_margin"] = min(
-            st["min_margin"], min(np.minimum(q_sent - model.q_min, model.q_max - q_sent).tolist())
+            st["min_margin"],
+            min(q - lo for q, lo in zip(q_sent, self._q_min, strict=True)),
+            min(hi - q for q, hi in zip(q_sent, self._q_max, strict=True)),
         )
-        st["speed_share"] = max(st["speed_share"], max((abs(rec.control.dq) / model.dq_max).tolist()))
+        share = max(abs(v) / m for v, m in zip(rec.control.dq.tolist(), self._dq_max, strict=True))
+        st["speed_share"] = max(st["speed_share"], share)
         st["interventions"] += float(bool(rec.sent.reasons))
 
 
@@ -358,7 +365,12 @@ class Supervisor:
         if self.clock.now() - state.t > _STALE_PERIODS * dt:
             raise BackendError(f"stale joint state: {self.clock.now() - state.t:.3f} s old")
         self._check_reading(state)
-        T = fk(self.model, state.q)
+        midpoint = self.cfg.discretization == "midpoint"
+        # The law at the step's midpoint: J there, V_d there. The arm moves at the command sent
+        # last, which predicts the midpoint (one SVD per tick; cond and σ_min are then those of
+        # the midpoint, half a period ahead of the measured pose). Both chains in one pass.
+        q_J = state.q + self._dq_prev * (0.5 * dt) if midpoint else None
+        T, J = fk_jacobian(self.model, state.q, q_J)
         if self.T_ee_cube is not None:
             self.T_s_cube = T @ self.T_ee_cube
         fsm_state = self.fsm.state
@@ -367,15 +379,11 @@ class Supervisor:
         if not (all_finite(ref.T_d) and all_finite(ref.V_d) and all_finite(ref.q_nom)):
             self.backend.hold()
             raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref.segment!r}")
-        if self.cfg.discretization == "midpoint":
-            # The law at the step's midpoint: J there, V_d there. The arm moves at the command
-            # sent last, which predicts the midpoint (one SVD per tick; cond and σ_min are then
-            # those of the midpoint, half a period ahead of the measured pose).
-            J_mid = space_jacobian(self.model, state.q + self._dq_prev * (0.5 * dt))
+        if midpoint:
             ff = self._feedforward(tau + 0.5 * speed * dt, speed)
-            ctrl = control(state.q, T, J_mid, ref, self.gains, feedforward=ff)
+            ctrl = control(state.q, T, J, ref, self.gains, feedforward=ff)
         else:
-            ctrl = control(state.q, T, space_jacobian(self.model, state.q), ref, self.gains)
+            ctrl = control(state.q, T, J, ref, self.gains)
         sent = limit_command(
             self.safety,
             state.q,

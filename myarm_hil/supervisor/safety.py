@@ -22,7 +22,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -83,6 +83,7 @@ class SafetyContext:
     cfg: SupervisorConfig
     tool_radius: float = 0.01
     cube_local: Array | None = None
+    _maps: dict[bytes | None, _PointMap] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @staticmethod
     def build(model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> SafetyContext:
@@ -102,6 +103,18 @@ class SafetyContext:
     def limits(self) -> _Limits:
         """The geometric check's constants (built on first use)."""
         return _limits(self)
+
+    def point_map(self, T_ee_cube: Array | None) -> _PointMap:
+        """The quick geometric check's map for the arm alone or holding the cube at T_ee_cube
+        (built once per grasp: the map of the last few grasps is kept)."""
+        holding = T_ee_cube is not None and self.cube_local is not None
+        key = np.asarray(T_ee_cube).tobytes() if holding else None
+        pm = self._maps.get(key)
+        if pm is None:
+            if len(self._maps) > 4:
+                self._maps.clear()
+            pm = self._maps[key] = _point_map(self, T_ee_cube if holding else None)
+        return pm
 
 
 def _hold(q: Array, reasons: list[Limit], code: str, message: str) -> SafetyResult:
@@ -160,15 +173,17 @@ def limit_command(
         reasons.append(Limit.ACCELERATION)
 
     # 5. joint position bounds, with the margin
-    lo, hi = ctx.limits.q_lo, ctx.limits.q_hi
+    lim = ctx.limits
     q_next = q + dq * dt
-    allowed_lo = np.minimum(lo, q)  # a joint already in the band may not go further out
-    allowed_hi = np.maximum(hi, q)
-    clipped = np.minimum(np.maximum(q_next, allowed_lo), allowed_hi)
-    if (clipped != q_next).any():
-        dq = (clipped - q) / dt
-        q_next = clipped
-        reasons.append(Limit.JOINT_BOUND)
+    # The common case, every joint inside the band, in plain floats (7 numbers).
+    if not all(a <= x <= b for x, a, b in zip(q_next.tolist(), lim.q_lo_list, lim.q_hi_list, strict=True)):
+        allowed_lo = np.minimum(lim.q_lo, q)  # a joint already in the band may not go further out
+        allowed_hi = np.maximum(lim.q_hi, q)
+        clipped = np.minimum(np.maximum(q_next, allowed_lo), allowed_hi)
+        if (clipped != q_next).any():
+            dq = (clipped - q) / dt
+            q_next = clipped
+            reasons.append(Limit.JOINT_BOUND)
 
     # 6. geometry of the predicted next pose
     if reasons or P_next is None:
@@ -190,10 +205,49 @@ def check_geometry(
 
     Checked in this order: links and tool above the table, outside the box (or in the hole's
     channel when allowed), tool inside the workspace; then the held cube: above the table,
-    inside the workspace, outside the box. The arm's and the cube's points go through the box
-    test together, and that test is skipped when every point is farther from the box centre
-    than its half-diagonal plus the largest inflation (most of a task).
+    inside the workspace, outside the box.
+
+    Every tick the loop asks this of the predicted pose, and almost always the answer is "none":
+    all the points (arm and cube) come out of one product with the partial products and go
+    through every test at once, with a nanometre to spare. Only a pose that fails that goes
+    through :func:`first_violation`, which names the violation (and has the last word).
     """
+    pm = ctx.point_map(T_ee_cube)
+    P = np.asarray(P)
+    if P.shape[0] != pm.chain:
+        P = P[: pm.chain]
+    # World, box-frame and hole-frame coordinates of every point, (3, k, 3), in one product.
+    xyz = (pm.W @ P.reshape(-1) - pm.offset).reshape(3, -1, 3)
+    world = xyz[0]
+    # table and workspace: lo ≤ x ≤ hi per point and axis
+    if float(np.maximum(pm.lo - world, world - pm.hi).max()) >= -_EPS:
+        return first_violation(ctx, P, T_ee_cube, allow_channel)
+    gap = np.maximum(abs(xyz[1]) - pm.half_box, 0.0)
+    touching = np.einsum("ij,ij->i", gap, gap) <= pm.inflate2  # balls that touch the box
+    if touching.any():
+        if not allow_channel:
+            return first_violation(ctx, P, T_ee_cube, allow_channel)
+        hole = xyz[2]
+        across = abs(hole - (hole @ pm.axis)[:, None] * pm.axis).max(axis=1)
+        if (touching & (across >= pm.channel_free)).any():
+            return first_violation(ctx, P, T_ee_cube, allow_channel)
+    return None
+
+
+# The quick check's margin [m]: its points and the named check's differ by rounding only.
+_EPS = 1e-9
+
+
+def first_violation(
+    ctx: SafetyContext,
+    P: Array,
+    T_ee_cube: Array | None,
+    allow_channel: bool,
+) -> tuple[Limit, str] | None:
+    """:func:`check_geometry` one test at a time, in its order, naming what fails: the reference
+    the quick check is tested against. The arm's and the cube's points go through the box test
+    together, and that test is skipped when every point is farther from the box centre than its
+    half-diagonal plus the largest inflation."""
     model, scene, cfg = ctx.model, ctx.scene, ctx.cfg
     lim = ctx.limits
     T_ee = P[-1] @ model.M
@@ -258,6 +312,8 @@ class _Limits:
     box_reach2: float  # (half-diagonal of the box + largest inflation)², for the quick reject
     q_lo: Array  # joint limits less the margin [rad]
     q_hi: Array
+    q_lo_list: list[float]
+    q_hi_list: list[float]
 
 
 def _limits(ctx: SafetyContext) -> _Limits:
@@ -278,6 +334,80 @@ def _limits(ctx: SafetyContext) -> _Limits:
         reach * reach,
         model.q_min + cfg.joint_margin,
         model.q_max - cfg.joint_margin,
+        (model.q_min + cfg.joint_margin).tolist(),
+        (model.q_max - cfg.joint_margin).tolist(),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _PointMap:
+    """The quick check's points as one affine map of the partial products, with their bounds.
+
+    Every body sample is a fixed blend of chain points, each a fixed point of one partial
+    product's frame, and every held-cube point a fixed point of P_n's frame; the box's and the
+    hole's frames are fixed. So the points' world, box-frame and hole-frame coordinates are all
+    (W @ P.ravel() − offset).reshape(3, k, 3) for P (n + 1, 4, 4).
+    """
+
+    W: Array  # (9k, 16 (n + 1))
+    offset: Array  # (9k,)
+    chain: int  # n + 1: the partial products W takes
+    lo: Array  # (k, 3): table and workspace bounds per point, world frame (±inf: none)
+    hi: Array
+    half_box: Array  # (3,)
+    inflate2: Array  # (k,): (box inflation + margin)² per point
+    axis: Array  # the hole's insertion axis, hole frame
+    channel_free: Array  # (k,): a point is in the channel when it is this much off the axis, less the margin
+
+
+def _point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> _PointMap:
+    model, scene, cfg, layout, lim = ctx.model, ctx.scene, ctx.cfg, ctx.body_layout, ctx.limits
+    n1 = model.n + 1
+    locals_ = layout.local[:, :, 0]  # the anchors, homogeneous, in their frames
+    cube: Array = np.zeros((0, 3))
+    if T_ee_cube is not None and ctx.cube_local is not None:
+        # cube point = P_n M T_ee_cube [c, 1]: a fixed point of P_n's frame
+        G = model.M @ T_ee_cube
+        cube = (np.c_[ctx.cube_local, np.ones(len(ctx.cube_local))] @ G.T)[:, :3]
+    k_body = len(layout.blend)
+    k = k_body + len(cube)
+    Wp: Array = np.zeros((k, 3, n1, 4, 4))  # world coordinates
+    for i, row in enumerate(layout.blend):
+        for a, (j, w) in enumerate(zip(layout.joints.tolist(), row.tolist(), strict=True)):
+            if w != 0.0:
+                for r in range(3):
+                    Wp[i, r, j, r, :] += w * locals_[a]
+    for i, c in enumerate(cube):
+        for r in range(3):
+            Wp[k_body + i, r, model.n, r, :] = [*c, 1.0]
+    Wp = Wp.reshape(k, 3, 16 * n1)
+    frames = [
+        (np.eye(3), np.zeros(3)),
+        (scene.T_s_box[:3, :3], scene.T_s_box[:3, 3]),
+        (scene.T_s_hole[:3, :3], scene.T_s_hole[:3, 3]),
+    ]
+    # local = (p − c) R: rows of W combined by R's columns, offset c R
+    W = np.stack([np.einsum("krc,rj->kjc", Wp, R) for R, _ in frames])
+    offset = np.stack([np.broadcast_to(c @ R, (k, 3)) for R, c in frames])
+    floor = np.concatenate((layout.radii + cfg.clearance, np.full(len(cube), -1e-3)))
+    lo = np.full((k, 3), -np.inf)
+    hi = np.full((k, 3), np.inf)
+    lo[k_body - 1], hi[k_body - 1] = cfg.workspace_min, cfg.workspace_max  # the TCP, last body point
+    lo[k_body:] = np.asarray(cfg.workspace_min) - 1e-3
+    hi[k_body:] = np.asarray(cfg.workspace_max) + 1e-3
+    lo[:, 2] = np.maximum(lo[:, 2], scene.table_z + floor)
+    inflate, channel_r = lim.holding if len(cube) else lim.free
+    keep_out = ctx.keep_out
+    return _PointMap(
+        W.reshape(9 * k, 16 * n1),
+        offset.reshape(9 * k),
+        n1,
+        lo,
+        hi,
+        keep_out.half_box,
+        (inflate + _EPS) ** 2,
+        keep_out.axis,
+        keep_out.channel_half - channel_r - _EPS,
     )
 
 
