@@ -26,7 +26,14 @@ from myarm_hil.kinematics import (
     link_points,
     space_jacobian,
 )
-from myarm_hil.kinematics.arm import dls_solve, joint_transforms, reach_check
+from myarm_hil.kinematics.arm import (
+    dls_solve,
+    fk_plain,
+    joint_transforms,
+    joint_transforms_plain,
+    reach_check,
+    space_jacobian_plain,
+)
 from myarm_hil.kinematics.lie import adjoint, exp6, inv_T, log6, make_T, pose_error, rot_x
 
 SEED = 7
@@ -193,6 +200,21 @@ def test_fk_jacobian_equals_fk_and_space_jacobian(model: ArmModel) -> None:
         T, J = fk_jacobian(model, q)
         np.testing.assert_array_equal(T, fk(model, q))
         np.testing.assert_array_equal(J, space_jacobian(model, q))
+
+
+def test_fk_jacobian_at_a_second_configuration_is_one_batched_pass_of_both(model: ArmModel) -> None:
+    """The loop's pair: T at the measured q, J half a step ahead, from one batched chain."""
+    qs = [*_random_qs(model, 10), model.home_q, np.zeros(7)]
+    for q, q_J in zip(qs, qs[1:] + qs[:1], strict=True):
+        T, J = fk_jacobian(model, q, q_J)
+        np.testing.assert_allclose(T, fk_plain(model, q), atol=1e-14)
+        np.testing.assert_allclose(
+            J, space_jacobian_plain(model, joint_transforms_plain(model, q_J)), atol=1e-14
+        )
+    with pytest.raises(KinematicsError, match="shape"):
+        fk_jacobian(model, model.home_q, np.zeros(6))
+    with pytest.raises(KinematicsError, match="finite"):
+        fk_jacobian(model, model.home_q, np.full(7, np.nan))
 
 
 def test_condition_number(report: ArmModel) -> None:
@@ -510,7 +532,6 @@ def test_fk_of_a_rotated_copy_is_consistent(report: ArmModel) -> None:
 
 
 def test_fast_fk_and_jacobian_equal_the_textbook_products(model: ArmModel) -> None:
-    from myarm_hil.kinematics.arm import fk_plain, joint_transforms_plain, space_jacobian_plain
 
     for q in [*_random_qs(model, 50), np.zeros(model.n), model.q_min, model.q_max]:
         P_plain = joint_transforms_plain(model, q)
@@ -559,6 +580,9 @@ def test_a_prismatic_joint_takes_the_plain_path_and_agrees_with_modern_robotics(
         np.testing.assert_allclose(T, mr.FKinSpace(slider.M, S, q), atol=1e-12)
         np.testing.assert_allclose(J, mr.JacobianSpace(S, q), atol=1e-12)
         np.testing.assert_allclose(fk_batch(slider, q[None])[0], T, atol=1e-12)
+        T2, J2 = fk_jacobian(slider, q, -q)
+        np.testing.assert_allclose(T2, T, atol=1e-12)
+        np.testing.assert_allclose(J2, mr.JacobianSpace(S, -q), atol=1e-12)
 
 
 def test_newton_gives_up_a_stuck_seed_and_ik_still_solves_from_another(report: ArmModel) -> None:
