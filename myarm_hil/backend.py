@@ -155,6 +155,7 @@ BACKENDS: dict[str, tuple[str, str]] = {
     "serial": ("myarm_hil.driver.backend", "MyArmBackend"),
     "emulator": ("myarm_hil.sim_backend.emulated", "EmulatedArmBackend"),
     "pymycobot": ("myarm_hil.driver.vendor", "PymycobotBackend"),
+    "can": ("myarm_hil.driver.can_backend", "CanArmBackend"),
 }
 
 
@@ -164,6 +165,17 @@ def parse_url(url: str) -> tuple[str, str, dict[str, str]]:
     if not parts.scheme:
         raise ConfigError("--backend", "url", url, "must look like scheme://..., e.g. sim://")
     return parts.scheme, parts.netloc + parts.path, dict(parse_qsl(parts.query, keep_blank_values=True))
+
+
+def in_process(url: str) -> bool:
+    """Whether everything behind ``url`` lives in this process and follows the clock it is given
+    (``sim://``, and ``can://virtual/...`` with its motor emulator): such a run may use
+    simulated time. Anything with hardware, a pty or another process behind it runs in wall time."""
+    scheme, path, query = parse_url(url)
+    if scheme == "sim":
+        return True
+    emulated = query.get("emulator", "1") not in ("0", "false", "no")
+    return scheme == "can" and path.startswith("virtual/") and emulated
 
 
 def open_backend(url: str, **kwargs: Any) -> Backend:

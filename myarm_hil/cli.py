@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from myarm_hil import __version__
-from myarm_hil.backend import Clock, SimClock, WallClock, open_backend, parse_url
+from myarm_hil.backend import Clock, SimClock, WallClock, in_process, open_backend, parse_url
 from myarm_hil.config import (
     DEFAULT_ROBOT,
     DEFAULT_SCENE,
@@ -373,8 +373,7 @@ def _plan_json(plan: Plan, model: ArmModel) -> dict[str, object]:
 
 
 def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> int:
-    scheme, _, _ = parse_url(args.backend)
-    clock: Clock = WallClock() if (args.realtime or scheme != "sim") else SimClock()
+    clock: Clock = WallClock() if (args.realtime or not in_process(args.backend)) else SimClock()
     # With --json, stdout carries only the JSON line: progress goes to stderr.
     out = sys.stderr if args.json else sys.stdout
     backend = open_backend(args.backend, model=model, clock=clock)

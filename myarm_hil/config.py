@@ -203,6 +203,7 @@ def load_robot(path: str | Path = DEFAULT_ROBOT) -> ArmModel:
         c.finish()
     links.finish()
     r.finish()
+    top.raw("can", None)  # a CAN arm's motor table: read by load_can_arm
     top.finish()
     return ArmModel(
         name=name,
@@ -217,6 +218,151 @@ def load_robot(path: str | Path = DEFAULT_ROBOT) -> ArmModel:
         link_radius=radius,
         source=file,
     )
+
+
+# ------------------------------------------------------------------------------- CAN motors
+
+
+@dataclass(frozen=True)
+class CanMotor:
+    """One joint's motor on the bus: ids, Damiao model, mounting and gains.
+
+    motor angle = direction · joint angle + zero_offset [rad]; q_min / q_max: the joint's limits
+    on this arm [rad], the model's where the table has none (the narrower of the two is used).
+    """
+
+    joint: str
+    can_id: int
+    master_id: int
+    model: str
+    direction: int
+    zero_offset: float
+    q_min: float
+    q_max: float
+    kp: float
+    kd: float
+
+
+@dataclass(frozen=True)
+class CanGripper:
+    """The gripper's motor: its angle at opening 0 (closed) and 1 (open) [rad]."""
+
+    can_id: int
+    master_id: int
+    model: str
+    closed: float
+    open: float
+    kp: float
+    kd: float
+
+
+@dataclass(frozen=True)
+class CanArmConfig:
+    """The ``[can]`` table of a robot file: the motor table and the bus settings."""
+
+    motors: tuple[CanMotor, ...]
+    gripper: CanGripper | None
+    bitrate: int
+    timeout: float  # how long a read waits for every motor's feedback [s]
+    retries: int  # refresh requests re-sent to a motor that has not answered, within one read
+    refresh: str  # "cc": Damiao's 0xCC status request; "resend": the last command again
+    source: str
+
+
+def load_can_arm(path: str | Path, model: ArmModel) -> CanArmConfig:
+    """Read the ``[can]`` motor table of a robot file, checked against ``model`` (one motor per
+    joint, in joint order; ids unique; limits within the model's and the motor's range)."""
+    from myarm_hil.driver.damiao import MODELS, PARAM_ID
+
+    file, data = _read(path)
+    top = _Table(file, data)
+    if "can" not in data:
+        raise ConfigError(file, "can", "<missing>", "a CAN arm needs a [can] table with its motors")
+    c = top.table("can")
+    bitrate = c.number("bitrate", 1_000_000, lo=10_000, hi=1_000_000, unit="bit/s")
+    timeout = c.number("timeout", 0.01, lo=0.0, hi=1.0, lo_open=True, unit="s")
+    retries = c.number("retries", 1, lo=0, hi=10)
+    if retries != int(retries):
+        raise c.fail("retries", retries, "must be a whole number 0..10")
+    refresh = c.string("refresh", "cc", choices=("cc", "resend"))
+    items = c.raw("motors")
+    if not isinstance(items, list) or len(items) != model.n:
+        raise c.fail(
+            "motors", items, f"must be a list of {model.n} motor tables, one per joint of {model.name}"
+        )
+    seen: dict[int, str] = {}
+
+    def ids(t: _Table, what: str) -> tuple[int, int]:
+        out = []
+        for key in ("can_id", "master_id"):
+            v = t.number(key, lo=0, hi=PARAM_ID - 1)
+            if v != int(v):
+                raise t.fail(key, v, "must be a whole number (an 11-bit CAN id, 0x7FF is reserved)")
+            if int(v) in seen:
+                raise t.fail(key, int(v), f"is already used by {seen[int(v)]}")
+            seen[int(v)] = what
+            out.append(int(v))
+        return out[0], out[1]
+
+    def motor_model(t: _Table) -> str:
+        return t.string("model", choices=tuple(MODELS))
+
+    motors = []
+    for i, item in enumerate(items):
+        if not isinstance(item, dict):
+            raise c.fail(f"motors[{i}]", item, "must be a table {joint, can_id, master_id, model, ...}")
+        t = _Table(file, item, f"{c.key('motors')}[{i}].")
+        joint = t.raw("joint", model.joint_names[i])
+        if joint != model.joint_names[i]:
+            raise t.fail(
+                "joint", joint, f"must be {model.joint_names[i]!r}: motors are listed in joint order"
+            )
+        can_id, master_id = ids(t, f"motors[{i}]")
+        name = motor_model(t)
+        direction = t.number("direction", 1)
+        if direction not in (1, -1):
+            raise t.fail("direction", direction, "must be 1 or -1")
+        zero = math.radians(t.number("zero_offset_deg", 0.0, lo=-720.0, hi=720.0, unit="deg"))
+        lo_deg = math.degrees(float(model.q_min[i]))
+        hi_deg = math.degrees(float(model.q_max[i]))
+        q_lo = math.radians(
+            t.number("q_min_deg", lo_deg, lo=lo_deg, hi=hi_deg, unit="deg (within the robot's)")
+        )
+        q_hi = math.radians(
+            t.number("q_max_deg", hi_deg, lo=lo_deg, hi=hi_deg, unit="deg (within the robot's)")
+        )
+        if q_lo >= q_hi:
+            raise t.fail("q_max_deg", math.degrees(q_hi), f"must be above q_min_deg = {math.degrees(q_lo):g}")
+        pmax = MODELS[name].pmax
+        ends = [direction * q + zero for q in (q_lo, q_hi)]
+        if max(abs(x) for x in ends) > pmax:
+            raise t.fail(
+                "zero_offset_deg",
+                math.degrees(zero),
+                f"puts the joint's range outside the {name}'s ±{pmax} rad position range",
+            )
+        kp = t.number("kp", lo=0.0, hi=500.0, lo_open=True, unit="N·m/rad")
+        kd = t.number("kd", lo=0.0, hi=5.0, unit="N·m·s/rad")
+        t.finish()
+        motors.append(CanMotor(joint, can_id, master_id, name, int(direction), zero, q_lo, q_hi, kp, kd))
+    gripper = None
+    if "gripper" in c.data:
+        g = c.table("gripper")
+        can_id, master_id = ids(g, "the gripper")
+        name = motor_model(g)
+        pmax = MODELS[name].pmax
+        closed = g.number("closed_rad", lo=-pmax, hi=pmax, unit="rad")
+        opened = g.number("open_rad", lo=-pmax, hi=pmax, unit="rad")
+        if closed == opened:
+            raise g.fail("open_rad", opened, "must differ from closed_rad")
+        kp = g.number("kp", lo=0.0, hi=500.0, lo_open=True, unit="N·m/rad")
+        kd = g.number("kd", lo=0.0, hi=5.0, unit="N·m·s/rad")
+        g.finish()
+        gripper = CanGripper(can_id, master_id, name, closed, opened, kp, kd)
+    c.finish()
+    top.raw("robot", None)
+    top.finish()
+    return CanArmConfig(tuple(motors), gripper, int(bitrate), timeout, int(retries), refresh, file)
 
 
 # ------------------------------------------------------------------------------------ scene

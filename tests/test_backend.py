@@ -74,7 +74,7 @@ def test_backend_table_names_importable_classes() -> None:
         assert cls.isidentifier(), scheme
 
 
-@pytest.mark.parametrize("url", ["nope://", "nope:///dev/ttyUSB0?baud=9600", "can://vcan0"])
+@pytest.mark.parametrize("url", ["nope://", "nope:///dev/ttyUSB0?baud=9600", "lin://bus0"])
 def test_unknown_scheme_raises_backend_not_found(model: ArmModel, url: str) -> None:
     with pytest.raises(BackendNotFound) as info:
         open_backend(url, model=model)
@@ -548,3 +548,21 @@ def test_sim_runs_on_a_wall_clock(model: ArmModel) -> None:
     moved = (s.q - q0) / DQ
     assert np.all(moved >= 0.045) and np.all(moved < 0.5)
     np.testing.assert_allclose(moved, moved[0], rtol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("url", "inside"),
+    [
+        ("sim://", True),
+        ("sim://?lag=0.02", True),
+        ("can://virtual/arm0", True),
+        ("can://virtual/arm0?emulator=0", False),
+        ("can://socketcan/can0", False),
+        ("emulator://", False),
+        ("serial:///dev/ttyAMA0", False),
+    ],
+)
+def test_in_process_tells_which_urls_may_run_on_simulated_time(url: str, inside: bool) -> None:
+    from myarm_hil.backend import in_process
+
+    assert in_process(url) is inside

@@ -250,9 +250,12 @@ class KinematicSim(BackendBase):
         now = self.clock.now()
         self._advance(now)
         dq = np.asarray(command.dq, dtype=np.float64)
+        q_target = np.asarray(command.q, dtype=np.float64)
         if dq.shape != (self.n_joints,) or not all_finite(dq):
             raise BackendError(f"{self.url}: command dq must be {self.n_joints} finite numbers")
-        q_target = np.asarray(command.q, dtype=np.float64)
+        # The target is not integrated here, but a command with a broken one is broken.
+        if q_target.shape != (self.n_joints,) or not all_finite(q_target):
+            raise BackendError(f"{self.url}: command q must be {self.n_joints} finite numbers")
         self.targets.append((now, q_target.copy(), dq.copy()))
         if ((q_target < self._q_lo) | (q_target > self._q_hi)).any():
             self.out_of_limit_targets += 1

@@ -1,0 +1,486 @@
+"""CanArmBackend: the Backend protocol over a CAN bus of Damiao DM-J motors in MIT mode (``can://``).
+
+URL: ``can://<interface>/<channel>?bitrate=1000000&timeout=0.01&retries=1&refresh=cc&motors=<file>``,
+e.g. ``can://socketcan/can0``, ``can://slcan//dev/ttyACM0``, ``can://virtual/arm0``. The interface
+is any of python-can's; the motor table is the ``[can]`` table of the robot file (``--robot``), or
+of ``motors=<file>``; the query overrides its bus settings. ``can://virtual/<channel>`` is
+python-can's in-process virtual bus, with the DM motor emulator
+(:mod:`myarm_hil.sim_backend.dm_emulator`) answering on it unless ``emulator=0``.
+
+Start-up: every motor (and the gripper's) is switched to MIT mode and the mode read back,
+enabled, and must answer with the enabled state; then each is told to hold where it is.
+``read`` asks every motor for its state (Damiao's 0xCC request, or the last command again where a
+model ignores it: ``refresh=resend``) and waits ``timeout`` for one feedback frame each, re-asking
+the silent ones ``retries`` times within that read: a motor that still has not answered makes the
+read raise :class:`~myarm_hil.errors.LinkTimeout` naming it, never an old value. A motor whose
+state is not "enabled" (an error code, or disabled behind our back) is a fault of the reading.
+``write`` sends one MIT frame per joint: the position target (where the commanded velocity leads
+in one period, clipped to the table's limits: nothing outside them reaches the bus), the velocity
+as feed-forward, and the table's kp / kd. A position target cannot run away: if the stream stops,
+each motor stops at its last target. ``hold`` sends targets at the last measured position with
+zero velocity; ``close`` disables every motor (they go limp: park the arm first).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, WallClock, parse_url
+from myarm_hil.config import CanArmConfig, CanGripper, CanMotor, load_can_arm
+from myarm_hil.driver import damiao
+from myarm_hil.driver.damiao import MitCommand, ParamOp, Rid, Special
+from myarm_hil.errors import ArmError, BackendError, ConfigError, ConnectionFailed, LinkTimeout, NotConnected
+from myarm_hil.kinematics.arm import ArmModel
+from myarm_hil.kinematics.lie import Array
+
+if TYPE_CHECKING:
+    import can
+
+    from myarm_hil.sim_backend.dm_emulator import DmBusEmulator
+
+log = logging.getLogger(__name__)
+
+CAN_ERR_BUSOFF = 0x40  # error class bit of a SocketCAN error frame (linux/can/error.h)
+_OPTIONS = ("bitrate", "timeout", "retries", "refresh", "motors", "emulator")
+
+
+class _Motor:
+    """One motor on the bus, as the backend uses it (a joint's, or the gripper's)."""
+
+    def __init__(self, name: str, can_id: int, master_id: int, model: str, kp: float, kd: float) -> None:
+        self.name = name
+        self.can_id = can_id
+        self.master_id = master_id
+        self.model = damiao.MODELS[model]
+        self.kp = kp
+        self.kd = kd
+        self.last_frame: bytes | None = None  # the last MIT command sent (for refresh=resend)
+        self.feedback: damiao.Feedback | None = None  # from the latest read
+        # half of one step of the wire's position and velocity [rad, rad/s]
+        self.half_q = self.model.pmax / ((1 << 16) - 1)
+        self.half_v = self.model.vmax / ((1 << 12) - 1)
+        self.kp_wire = kp + 0.5 * damiao.KP_MAX / ((1 << 12) - 1)  # the gains rounded the same way
+        self.kd_wire = kd + 0.5 * damiao.KD_MAX / ((1 << 12) - 1)
+
+    @property
+    def label(self) -> str:
+        return f"{self.name} (CAN id 0x{self.can_id:02X})"
+
+
+def _joint_motor(m: CanMotor) -> _Motor:
+    return _Motor(m.joint, m.can_id, m.master_id, m.model, m.kp, m.kd)
+
+
+def _gripper_motor(g: CanGripper) -> _Motor:
+    return _Motor("gripper", g.can_id, g.master_id, g.model, g.kp, g.kd)
+
+
+class CanArmBackend(BackendBase):
+    """A 6–7-joint arm of CAN servo motors behind the Backend seam."""
+
+    def __init__(
+        self,
+        model: ArmModel,
+        arm: CanArmConfig,
+        *,
+        interface: str,
+        channel: str,
+        clock: Clock | None = None,
+        url: str = "",
+        emulator: DmBusEmulator | None = None,
+    ) -> None:
+        self.url = url or f"can://{interface}/{channel}"
+        self.interface = interface
+        self.channel = channel
+        self.model = model
+        self.arm = arm
+        self.n_joints = model.n
+        self.clock: Clock = clock if clock is not None else WallClock()
+        self.emulator = emulator
+        self.motors = [_joint_motor(m) for m in arm.motors]
+        self.gripper = _gripper_motor(arm.gripper) if arm.gripper is not None else None
+        self._all = [*self.motors, *([self.gripper] if self.gripper is not None else [])]
+        self._by_master = {m.master_id: m for m in self._all}
+        self.direction = np.array([m.direction for m in arm.motors], dtype=np.float64)
+        self.zero = np.array([m.zero_offset for m in arm.motors])
+        # The narrower of the robot's and the table's limits (the table's are within the robot's).
+        self.q_min = np.array([m.q_min for m in arm.motors])
+        self.q_max = np.array([m.q_max for m in arm.motors])
+        self._bus: can.BusABC | None = None
+        self._connected = False
+        self._q_motor: Array | None = None  # last measured motor angles [rad]
+        self._gripper_angle: float | None = None
+        self.stats = {"frames_sent": 0, "frames_received": 0, "refresh_retries": 0, "foreign_frames": 0}
+
+    # -- construction from a URL
+    @classmethod
+    def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> CanArmBackend:
+        import can
+
+        clock = clock if clock is not None else WallClock()  # the emulator's too
+        _, path, query = parse_url(url)
+        interface, _, channel = path.partition("/")
+        for key in query:
+            if key not in _OPTIONS:
+                raise ConfigError(
+                    "--backend", key, query[key], f"unknown can:// option; allowed: {sorted(_OPTIONS)}"
+                )
+        if interface not in can.VALID_INTERFACES:
+            raise ConfigError(
+                "--backend",
+                "interface",
+                interface,
+                f"is not a python-can interface; known: {', '.join(sorted(can.VALID_INTERFACES))}",
+            )
+        if not channel:
+            raise ConfigError("--backend", "channel", url, "needs a channel, e.g. can://socketcan/can0")
+        source = query.get("motors", model.source)
+        if not Path(source).is_file():
+            raise ConfigError(
+                "--backend", "motors", source, "no such motor table file (the robot file by default)"
+            )
+        arm = load_can_arm(source, model)
+        arm = _override(arm, query)
+        emulator = None
+        if interface == "virtual" and query.get("emulator", "1") not in ("0", "false", "no"):
+            from myarm_hil.sim_backend.dm_emulator import DmBusEmulator
+
+            emulator = DmBusEmulator(model, arm, channel=channel, clock=clock)
+        elif "emulator" in query and interface != "virtual":
+            raise ConfigError(
+                "--backend", "emulator", query["emulator"], "only a virtual bus has the emulator"
+            )
+        return cls(model, arm, interface=interface, channel=channel, clock=clock, url=url, emulator=emulator)
+
+    @property
+    def simulated(self) -> bool:
+        """True when the whole bus is this process's (the emulator on a virtual bus): it then
+        follows whatever clock it is given, simulated time included."""
+        return self.emulator is not None
+
+    # -- lifecycle
+    def connect(self) -> None:
+        import can
+
+        if self._connected:
+            return
+        if self.emulator is not None:
+            self.emulator.start()
+        try:
+            kwargs: dict[str, Any] = {"interface": self.interface, "channel": self.channel}
+            if self.interface != "virtual":
+                kwargs["bitrate"] = self.arm.bitrate
+            self._bus = can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError) as exc:
+            self._stop_emulator()
+            raise ConnectionFailed(f"{self.url}: cannot open the bus: {exc}") from exc
+        try:
+            self._start_motors()
+        except BaseException:
+            self._shutdown_bus()
+            self._stop_emulator()
+            raise
+        self._connected = True
+
+    def _start_motors(self) -> None:
+        mode = damiao.MIT_MODE
+        replies = self._roundtrip(
+            "switching to MIT mode",
+            lambda m: self._send(
+                damiao.PARAM_ID, damiao.param_frame(m.can_id, ParamOp.WRITE, Rid.CONTROL_MODE, mode)
+            ),
+            self._all,
+            params=True,
+        )
+        for m in self._all:
+            r = replies[m.master_id]
+            if not (r.rid == Rid.CONTROL_MODE and r.value == mode):
+                raise BackendError(
+                    f"{self.url}: {m.label} reads back control mode {r.value:g}, not MIT ({mode})"
+                )
+        self._roundtrip("enabling", lambda m: self._send(m.can_id, damiao.special(Special.ENABLE)), self._all)
+        not_enabled = [m for m in self._all if m.feedback is not None and not m.feedback.ok]
+        if not_enabled:
+            raise BackendError(
+                f"{self.url}: not enabled: "
+                + ", ".join(
+                    f"{m.label}: {damiao.state_name(m.feedback.state)}" for m in not_enabled if m.feedback
+                )
+            )
+        self._store_positions()
+        self.hold()
+
+    def close(self) -> None:
+        if self._bus is not None:
+            with contextlib.suppress(ArmError):
+                self._roundtrip(
+                    "disabling",
+                    lambda m: self._send(m.can_id, damiao.special(Special.DISABLE)),
+                    self._all,
+                    strict=False,
+                )
+        self._connected = False
+        self._shutdown_bus()
+        self._stop_emulator()
+
+    def _shutdown_bus(self) -> None:
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def _stop_emulator(self) -> None:
+        if self.emulator is not None:
+            self.emulator.close()
+
+    def _need(self) -> None:
+        if not self._connected or self._bus is None:
+            raise NotConnected(f"{self.url}: not connected (call connect() first)")
+
+    def report(self) -> dict[str, object]:
+        """Bus counters and the last feedback of each motor (temperatures, torque)."""
+        return {
+            **self.stats,
+            "motors": {
+                m.name: None
+                if m.feedback is None
+                else {"state": damiao.state_name(m.feedback.state), "tau_Nm": m.feedback.tau,
+                      "t_mos_C": m.feedback.t_mos, "t_rotor_C": m.feedback.t_rotor}
+                for m in self._all
+            },
+            **({} if self.emulator is None
+               else {f"emulator_{k}": v for k, v in self.emulator.report().items()}),
+        }  # fmt: skip
+
+    def set_zero(self) -> None:
+        """Make every motor's present position its zero (at bring-up; the table's zero offsets
+        then describe the new zeros). The motors are disabled for it and enabled again."""
+        self._need()
+        for kind in (Special.DISABLE, Special.SET_ZERO, Special.ENABLE):
+            frame = damiao.special(kind)
+
+            def send(m: _Motor, frame: bytes = frame) -> None:
+                self._send(m.can_id, frame)
+
+            self._roundtrip(kind.name.lower(), send, self._all)
+        self._store_positions()
+        self.hold()
+
+    # -- the Backend protocol
+    def read(self) -> JointState:
+        self._need()
+        self._roundtrip("reading", self._request_state, self._all, retries=self.arm.retries)
+        t = self.clock.now()
+        faults = tuple(
+            f"{m.label}: {damiao.state_name(m.feedback.state)} (state 0x{m.feedback.state:X})"
+            for m in self._all
+            if m.feedback is not None and not m.feedback.ok
+        )
+        self._store_positions()
+        assert self._q_motor is not None
+        q = self.direction * (self._q_motor - self.zero)
+        dq = self.direction * np.array([m.feedback.dq if m.feedback else 0.0 for m in self.motors])
+        gripper = 1.0
+        if self.arm.gripper is not None and self._gripper_angle is not None:
+            g = self.arm.gripper
+            gripper = min(1.0, max(0.0, (self._gripper_angle - g.closed) / (g.open - g.closed)))
+        return JointState(q, dq, gripper, t, faults)
+
+    def write(self, command: JointCommand) -> None:
+        self._need()
+        q = np.asarray(command.q, dtype=np.float64)
+        dq = np.asarray(command.dq, dtype=np.float64)
+        if (
+            q.shape != (self.n_joints,)
+            or dq.shape != (self.n_joints,)
+            or not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq)))
+        ):
+            raise BackendError(f"{self.url}: command must be {self.n_joints} finite targets and velocities")
+        # The last line of defence: the bus never carries a target outside the limits.
+        target = np.clip(q, self.q_min, self.q_max)
+        p_motor = dict(zip(self.motors, (self.direction * target + self.zero).tolist(), strict=True))
+        v_motor = dict(zip(self.motors, (self.direction * dq).tolist(), strict=True))
+        # Each motor answers its command: a motor that did not hear it is a fault now.
+        self._roundtrip("commanding", lambda m: self._command(m, p_motor[m], v_motor[m]), self.motors)
+
+    def hold(self) -> None:
+        """Every joint's motor told to stay at its last measured position (a silent motor does
+        not keep the others from being held)."""
+        self._need_bus()
+        if self._q_motor is None:
+            return
+        p_motor = dict(zip(self.motors, self._q_motor.tolist(), strict=True))
+        held = [m for m in self.motors if math.isfinite(p_motor[m])]
+        self._roundtrip("holding", lambda m: self._command(m, p_motor[m], 0.0), held, strict=False)
+
+    def set_gripper(self, opening: float) -> None:
+        self._need()
+        if not (math.isfinite(opening) and 0.0 <= opening <= 1.0):
+            raise BackendError(f"{self.url}: gripper opening must be in [0, 1], got {opening}")
+        gm, g = self.gripper, self.arm.gripper
+        if gm is None or g is None:
+            raise BackendError(f"{self.url}: the motor table has no gripper ([can.gripper])")
+        p = g.closed + opening * (g.open - g.closed)
+        self._roundtrip("moving the gripper", lambda m: self._command(m, p, 0.0), [gm])
+
+    # -- frames
+    def _need_bus(self) -> None:
+        if self._bus is None:
+            raise NotConnected(f"{self.url}: not connected (call connect() first)")
+
+    def _command(self, m: _Motor, p: float, v: float) -> None:
+        # The codec truncates to the step below, as Damiao's does: half a step first rounds to
+        # the nearest instead (a truncated target would sit up to one step short, every tick).
+        frame = damiao.encode_mit(MitCommand(p + m.half_q, v + m.half_v, m.kp_wire, m.kd_wire), m.model)
+        m.last_frame = frame
+        self._send(m.can_id, frame)
+
+    def _send(self, arbitration_id: int, data: bytes) -> None:
+        import can
+
+        self._need_bus()
+        assert self._bus is not None
+        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        try:
+            self._bus.send(msg, timeout=self.arm.timeout)
+        except can.CanError as exc:
+            raise BackendError(f"{self.url}: cannot send to 0x{arbitration_id:03X}: {exc}") from exc
+        self.stats["frames_sent"] += 1
+
+    def _request_state(self, m: _Motor) -> None:
+        if self.arm.refresh == "resend" and m.last_frame is not None:
+            self._send(m.can_id, m.last_frame)
+        else:
+            self._send(damiao.PARAM_ID, damiao.param_frame(m.can_id, ParamOp.REFRESH))
+
+    def _roundtrip(
+        self,
+        what: str,
+        send: Callable[[_Motor], None],
+        motors: list[_Motor],
+        *,
+        params: bool = False,
+        retries: int = 0,
+        strict: bool = True,
+    ) -> dict[int, Any]:
+        """Send one frame to each motor and take one answer from each (a feedback frame into
+        ``m.feedback``, or a parameter answer), ``timeout`` per attempt, re-sending to the silent
+        ones ``retries`` times. Missing answers raise LinkTimeout naming the motors when ``strict``.
+        What was waiting before is drained first: an answer is never older than its request."""
+        assert self._bus is not None
+        self._drain()
+        for m in motors:
+            m.feedback = None
+        wanted = {m.master_id for m in motors}
+        got: dict[int, Any] = {}
+        for attempt in range(1 + retries):
+            for m in motors:
+                if m.master_id not in got:
+                    if attempt:
+                        self.stats["refresh_retries"] += 1
+                    send(m)
+            deadline = time.monotonic() + self.arm.timeout
+            while wanted - got.keys():
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    break
+                msg = self._bus.recv(timeout=left)
+                if msg is None:
+                    break
+                reply = self._accept(msg, params)
+                if reply is not None and reply[0] in wanted and reply[0] not in got:
+                    got[reply[0]] = reply[1]
+                    if not params:
+                        self._by_master[reply[0]].feedback = reply[1]
+            if not wanted - got.keys():
+                break
+        missing = [m for m in motors if m.master_id not in got]
+        if missing and strict:
+            if not params:
+                self._store_positions()  # the freshest positions of the others, for hold()
+            raise LinkTimeout(
+                f"{self.url}: no answer from {', '.join(m.label for m in missing)} while {what} "
+                f"({self.arm.timeout * 1000:.0f} ms{f', {retries} re-requests' if retries else ''})"
+            )
+        return got
+
+    def _accept(self, msg: can.Message, params: bool) -> tuple[int, Any] | None:
+        """(master id, decoded frame) for a frame of ours of the kind wanted; raises on bus off."""
+        if msg.is_error_frame:
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                raise BackendError(
+                    f"{self.url}: the CAN controller is bus-off (error frame 0x{msg.arbitration_id:X})"
+                )
+            log.warning("%s: CAN error frame 0x%X", self.url, msg.arbitration_id)
+            return None
+        self.stats["frames_received"] += 1
+        m = self._by_master.get(msg.arbitration_id)
+        if m is None or msg.dlc != 8:
+            self.stats["foreign_frames"] += 1
+            return None
+        data = bytes(msg.data)
+        # A parameter answer starts with the motor's id and an operation code; feedback with
+        # state << 4 | id & F.
+        is_param = (
+            data[0] == m.can_id & 0xFF
+            and data[1] == m.can_id >> 8
+            and data[2] in (ParamOp.READ, ParamOp.WRITE)
+        )
+        if params:
+            return (m.master_id, damiao.decode_param(data)) if is_param else None
+        if is_param:
+            return None
+        fb = damiao.decode_feedback(data, m.model)
+        if fb.motor != m.can_id & 0xF:
+            self.stats["foreign_frames"] += 1
+            return None
+        return m.master_id, fb
+
+    def _drain(self) -> None:
+        """Take what is waiting (the answers to the last commands): a bus-off is noticed here."""
+        assert self._bus is not None
+        while (msg := self._bus.recv(timeout=0.0)) is not None:
+            self._accept(msg, params=False)
+
+    def _store_positions(self) -> None:
+        """The motor angles of this exchange's feedback (a motor that did not answer keeps its last)."""
+        q = [m.feedback.q if m.feedback else math.nan for m in self.motors]
+        if self._q_motor is not None:
+            q = [x if math.isfinite(x) else last for x, last in zip(q, self._q_motor.tolist(), strict=True)]
+        self._q_motor = np.array(q)
+        if self.gripper is not None and self.gripper.feedback is not None:
+            self._gripper_angle = self.gripper.feedback.q
+
+
+def _override(arm: CanArmConfig, query: dict[str, str]) -> CanArmConfig:
+    """The motor table's bus settings, with the URL's query on top."""
+    import dataclasses
+
+    def number(key: str, lo: float, hi: float) -> float:
+        try:
+            x = float(query[key])
+        except ValueError:
+            raise ConfigError("--backend", key, query[key], "must be a number") from None
+        if not (math.isfinite(x) and lo <= x <= hi):
+            raise ConfigError("--backend", key, x, f"must be in [{lo}, {hi}]")
+        return x
+
+    changes: dict[str, Any] = {}
+    if "bitrate" in query:
+        changes["bitrate"] = int(number("bitrate", 10_000, 1_000_000))
+    if "timeout" in query:
+        changes["timeout"] = number("timeout", 1e-4, 1.0)
+    if "retries" in query:
+        changes["retries"] = int(number("retries", 0, 10))
+    if "refresh" in query:
+        if query["refresh"] not in ("cc", "resend"):
+            raise ConfigError("--backend", "refresh", query["refresh"], "must be cc or resend")
+        changes["refresh"] = query["refresh"]
+    return dataclasses.replace(arm, **changes) if changes else arm

@@ -1,0 +1,410 @@
+"""The can:// backend (myarm_hil.driver.can_backend) against the DM motor emulator
+(myarm_hil.sim_backend.dm_emulator) on python-can's virtual bus: real frames through a real
+python-can bus, the emulator answering from its own thread. Time is a SimClock shared by the
+test, the backend and the emulator's simulator, so every motion below is exact arithmetic of the
+integrator; the bus timeouts are wall time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from myarm_hil.backend import JointCommand, SimClock, in_process, open_backend
+from myarm_hil.config import CONFIG_DIR, CanArmConfig, load_can_arm, load_robot, load_scene, load_supervisor
+from myarm_hil.driver.can_backend import CanArmBackend
+from myarm_hil.errors import BackendError, ConfigError, LinkTimeout, NotConnected
+from myarm_hil.kinematics.arm import ArmModel
+from myarm_hil.sim_backend.dm_emulator import DmBusEmulator
+from myarm_hil.supervisor.loop import Supervisor, TickRecord
+from myarm_hil.supervisor.planner import make_plan
+
+ROOT = Path(__file__).resolve().parent.parent
+CAN_ROBOT = CONFIG_DIR / "robot-can-arm.toml"
+DT = 0.05
+CLI = (sys.executable, "-m", "myarm_hil.cli")
+LAST_MOTOR = (
+    '{ joint = "joint7_to_joint6", can_id = 0x07, master_id = 0x17, '
+    'model = "DM4310", kp = 20.0, kd = 0.8 },\n'
+)
+STEP = 25.0 / 65535  # one position step of the wire [rad] (PMAX 12.5)
+
+
+@pytest.fixture(scope="module")
+def can_model() -> ArmModel:
+    return load_robot(CAN_ROBOT)
+
+
+@pytest.fixture(scope="module")
+def table(can_model: ArmModel) -> CanArmConfig:
+    return load_can_arm(CAN_ROBOT, can_model)
+
+
+def _url(**query: str) -> str:
+    q = "&".join(f"{k}={v}" for k, v in query.items())
+    return f"can://virtual/test-{uuid.uuid4().hex[:8]}" + (f"?{q}" if q else "")
+
+
+@pytest.fixture
+def clock() -> SimClock:
+    return SimClock()
+
+
+@pytest.fixture
+def arm(can_model: ArmModel, clock: SimClock) -> Iterator[CanArmBackend]:
+    backend = open_backend(_url(), model=can_model, clock=clock)
+    assert isinstance(backend, CanArmBackend)
+    with backend:
+        yield backend
+
+
+def _em(backend: CanArmBackend) -> DmBusEmulator:
+    assert backend.emulator is not None
+    return backend.emulator
+
+
+def _stream(backend: CanArmBackend, clock: SimClock, dq: np.ndarray, seconds: float) -> None:
+    """The supervisor's pattern: read, then the target one period ahead, every period."""
+    for _ in range(round(seconds / DT)):
+        s = backend.read()
+        backend.write(JointCommand(s.q + dq * DT, dq, 2 * DT, clock.now()))
+        clock.sleep_until(clock.now() + DT)
+
+
+# ------------------------------------------------------------------------------ start-up
+
+
+def test_connect_switches_to_mit_enables_and_reads_home(arm: CanArmBackend, can_model: ArmModel) -> None:
+    em = _em(arm)
+    for m in em.motors:
+        assert m.mode == 1 and m.params is not None and m.params[10] == 1.0
+        assert m.state == 1  # enabled
+    s = arm.read()
+    assert s.healthy
+    np.testing.assert_allclose(s.q, can_model.home_q, atol=STEP)
+    assert s.gripper == pytest.approx(1.0, abs=1e-3)
+    assert in_process(arm.url) and arm.simulated
+
+
+def test_a_silent_motor_at_start_up_is_named(
+    can_model: ArmModel, clock: SimClock, table: CanArmConfig
+) -> None:
+    url = _url(emulator="0")
+    em = DmBusEmulator(can_model, table, channel=url.split("/")[-1].split("?")[0], clock=clock)
+    em.inject("silent", joint=2)
+    with em:
+        backend = open_backend(url, model=can_model, clock=clock)
+        with pytest.raises(LinkTimeout, match=r"joint3_to_joint2 \(CAN id 0x03\).*switching to MIT mode"):
+            backend.connect()
+        with pytest.raises(NotConnected):
+            backend.read()
+
+
+# ------------------------------------------------------------------------------ motion
+
+
+def test_streamed_targets_move_every_joint_the_commanded_way(
+    arm: CanArmBackend, clock: SimClock, can_model: ArmModel
+) -> None:
+    dq = np.array([0.2, -0.15, 0.1, 0.25, -0.2, 0.3, -0.1])
+    q0 = arm.read().q
+    _stream(arm, clock, dq, 2.0)
+    s = arm.read()
+    # the motors' direction and zero offsets are undone: the joints move as commanded
+    np.testing.assert_allclose(s.q - q0, dq * 2.0, atol=0.01)
+    np.testing.assert_allclose(s.dq, dq, atol=0.03)
+    truth = _em(arm).joint_state()[0]
+    np.testing.assert_allclose(s.q, truth, atol=STEP)
+    # what reached the motors: joint-space targets one period ahead, with the table's gains
+    targets = _em(arm).targets
+    assert {t.joint for t in targets} == set(range(7))
+    assert sorted(t.joint for t in targets[-7:]) == list(range(7))
+    for t in targets[-7:]:
+        m = arm.arm.motors[t.joint]
+        assert t.kp == pytest.approx(m.kp, abs=0.5 * 500 / 4095)  # the nearest step of the wire
+        assert t.kd == pytest.approx(m.kd, abs=0.5 * 5 / 4095)
+
+
+def test_a_stream_that_stops_leaves_each_joint_at_its_last_target(
+    arm: CanArmBackend, clock: SimClock
+) -> None:
+    dq = np.full(7, 0.3)
+    _stream(arm, clock, dq, 0.5)
+    last = {t.joint: t.q for t in _em(arm).targets}
+    clock.sleep_until(clock.now() + 2.0)  # nothing more is sent
+    q = arm.read().q
+    np.testing.assert_allclose(q, [last[i] for i in range(7)], atol=2 * STEP)
+    clock.sleep_until(clock.now() + 1.0)
+    np.testing.assert_allclose(arm.read().q, q, atol=STEP)
+
+
+def test_hold_stops_where_the_arm_is(arm: CanArmBackend, clock: SimClock) -> None:
+    _stream(arm, clock, np.full(7, -0.2), 0.5)
+    q = arm.read().q
+    arm.hold()
+    clock.sleep_until(clock.now() + 1.0)
+    np.testing.assert_allclose(arm.read().q, q, atol=2 * STEP)
+    assert all(t.dq == pytest.approx(0.0, abs=0.02) for t in _em(arm).targets[-7:])
+
+
+def test_no_target_outside_the_tables_limits_reaches_the_bus(
+    tmp_path: Path, can_model: ArmModel, clock: SimClock
+) -> None:
+    # J1 narrowed to ±10° by the motor table (the robot allows ±160°)
+    text = CAN_ROBOT.read_text().replace(
+        'model = "DM4340", kp = 80.0, kd = 2.0 },',
+        'model = "DM4340", q_min_deg = -10, q_max_deg = 10, kp = 80.0, kd = 2.0 },',
+        1,
+    )
+    robot = tmp_path / "narrow.toml"
+    robot.write_text(text)
+    model = load_robot(robot)
+    backend = open_backend(_url(), model=model, clock=clock)
+    assert isinstance(backend, CanArmBackend)
+    assert backend.q_max[0] == pytest.approx(math.radians(10.0))
+    with backend:
+        _stream(backend, clock, np.array([1.0, 0, 0, 0, 0, 0, 0]), 1.0)
+        q1 = [t.q for t in _em(backend).targets if t.joint == 0]
+        assert max(q1) <= math.radians(10.0) + STEP
+        assert _em(backend).out_of_limit_targets == 0
+        assert backend.read().q[0] == pytest.approx(math.radians(10.0), abs=2 * STEP)
+
+
+def test_gripper(arm: CanArmBackend, clock: SimClock) -> None:
+    arm.set_gripper(0.0)
+    clock.sleep_until(clock.now() + 0.25)
+    assert 0.3 < arm.read().gripper < 0.7  # half-way through its stroke
+    clock.sleep_until(clock.now() + 1.0)
+    assert arm.read().gripper == pytest.approx(0.0, abs=1e-3)
+    for bad in (1.5, -0.1, math.nan):
+        with pytest.raises(BackendError, match=r"\[0, 1\]"):
+            arm.set_gripper(bad)
+
+
+def test_bad_commands_raise_and_send_nothing(arm: CanArmBackend, clock: SimClock) -> None:
+    before = len(_em(arm).targets)
+    q = arm.read().q
+    for cmd in (
+        JointCommand(q, np.full(7, math.nan), DT, clock.now()),
+        JointCommand(q[:6], np.zeros(6), DT, clock.now()),
+        JointCommand(np.full(7, math.inf), np.zeros(7), DT, clock.now()),
+    ):
+        with pytest.raises(BackendError, match="finite"):
+            arm.write(cmd)
+    assert len(_em(arm).targets) == before
+
+
+def test_close_disables_every_motor(can_model: ArmModel, clock: SimClock) -> None:
+    backend = open_backend(_url(), model=can_model, clock=clock)
+    assert isinstance(backend, CanArmBackend)
+    em = _em(backend)
+    with backend:
+        assert all(m.state == 1 for m in em.motors)
+    assert all(m.state == 0 for m in em.motors)
+    assert em.gripper is not None and em.gripper.state == 0
+    with pytest.raises(NotConnected):
+        backend.read()
+    backend.close()  # twice is fine
+
+
+def test_refresh_by_resending_the_last_command(can_model: ArmModel, clock: SimClock) -> None:
+    backend = open_backend(_url(refresh="resend"), model=can_model, clock=clock)
+    assert isinstance(backend, CanArmBackend)
+    with backend:
+        frames = dict(_em(backend).frames)
+        backend.read()
+        assert all(_em(backend).frames[m.can_id] == frames[m.can_id] + 1 for m in backend.motors)
+        _stream(backend, clock, np.full(7, 0.1), 0.5)
+        assert backend.read().q == pytest.approx(can_model.home_q + 0.05, abs=0.01)
+
+
+def test_set_zero_makes_the_present_position_each_motors_zero(arm: CanArmBackend) -> None:
+    arm.set_zero()
+    for m in arm.motors:
+        assert m.feedback is not None
+        assert m.feedback.q == pytest.approx(0.0, abs=STEP)
+    q = arm.read().q
+    # with the table's offsets unchanged, joint = direction · (0 − zero_offset)
+    np.testing.assert_allclose(q, -arm.direction * arm.zero, atol=STEP)
+
+
+# ------------------------------------------------------------------------------ faults
+
+
+def test_a_silent_motor_fails_the_read_that_misses_it_and_the_others_are_held(
+    arm: CanArmBackend, clock: SimClock
+) -> None:
+    em = _em(arm)
+    _stream(arm, clock, np.full(7, 0.2), 0.5)
+    em.inject("silent", joint=2)
+    with pytest.raises(LinkTimeout, match=r"joint3_to_joint2 \(CAN id 0x03\)"):
+        arm.read()
+    heard = dict(em.frames)
+    arm.hold()  # does not raise for the silent one, and reaches the others
+    assert em.frames[3] == heard[3]
+    assert all(em.frames[i] == heard[i] + 1 for i in (1, 2, 4, 5, 6, 7))
+    q = em.joint_state()[0]
+    clock.sleep_until(clock.now() + 1.0)
+    moved = np.abs(em.joint_state()[0] - q)
+    assert all(moved[i] <= 2 * STEP for i in (0, 1, 3, 4, 5, 6))
+
+
+def test_one_lost_answer_is_asked_again_two_are_a_timeout(arm: CanArmBackend) -> None:
+    em = _em(arm)
+    em.inject("drop", joint=4, count=1)
+    assert arm.read().healthy
+    assert arm.stats["refresh_retries"] == 1
+    em.inject("drop", joint=4, count=2)  # the table allows one re-request
+    with pytest.raises(LinkTimeout, match=r"joint5_to_joint4 \(CAN id 0x05\).*1 re-requests"):
+        arm.read()
+
+
+def test_a_motor_error_state_is_a_fault_of_the_reading(arm: CanArmBackend, clock: SimClock) -> None:
+    em = _em(arm)
+    em.inject("error", joint=4, code=0xB)
+    s = arm.read()
+    assert s.faults == ("joint5_to_joint4 (CAN id 0x05): MOS over-temperature (state 0xB)",)
+    # a motor in its error state does not follow targets
+    q5 = em.joint_state()[0][4]
+    _stream(arm, clock, np.full(7, 0.2), 0.5)
+    assert em.joint_state()[0][4] == q5
+
+
+def test_bus_off_is_a_backend_error(arm: CanArmBackend) -> None:
+    _em(arm).inject("bus_off")
+    with pytest.raises(BackendError, match="bus-off"):
+        arm.read()
+
+
+def test_emulator_fault_arguments(can_model: ArmModel, table: CanArmConfig) -> None:
+    em = DmBusEmulator(can_model, table, channel="unused")
+    for kind, kw in [
+        ("nope", {}),
+        ("silent", {}),
+        ("silent", {"joint": 7}),
+        ("drop", {"joint": 0, "count": 0}),
+    ]:
+        with pytest.raises(ConfigError):
+            em.inject(kind, **kw)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="error state code"):
+        em.inject("error", joint=0, code=1)
+
+
+# ------------------------------------------------------------------------------ the task
+
+
+@pytest.mark.timeout(120)
+def test_a_silent_motor_during_the_task_faults_within_one_tick_and_holds_the_others(
+    can_model: ArmModel, clock: SimClock
+) -> None:
+    scene, cfg = load_scene(), load_supervisor()
+    backend = open_backend(_url(), model=can_model, clock=clock)
+    assert isinstance(backend, CanArmBackend)
+    em = _em(backend)
+    ticks: list[TickRecord] = []
+    k_fault = 40
+
+    def sink(rec: TickRecord) -> None:
+        ticks.append(rec)
+        if rec.k == k_fault:
+            em.inject("silent", joint=2)
+
+    with backend:
+        plan = make_plan(can_model, scene, cfg, backend.read().q)
+        result = Supervisor(backend, can_model, scene, cfg, plan, clock=clock, sinks=[sink]).run()
+        assert result.result == "fault"
+        assert result.fault is not None and result.fault.code == "backend"
+        assert "joint3_to_joint2 (CAN id 0x03)" in result.fault.message
+        assert result.ticks == k_fault + 1  # the very next read
+        q = em.joint_state()[0]
+        clock.sleep_until(clock.now() + 1.0)
+        moved = np.abs(em.joint_state()[0] - q)
+        assert all(moved[i] <= 2 * STEP for i in (0, 1, 3, 4, 5, 6))  # the others are held
+        assert em.out_of_limit_targets == 0
+
+
+@pytest.mark.timeout(120)
+def test_the_task_runs_on_the_virtual_can_bus_from_the_command_line() -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [*CLI, "run", "--backend", "can://virtual/test", "--robot", str(CAN_ROBOT), "--json"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=110,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["result"] == "done", summary["fault"]
+    assert summary["cube_position_error_m"] <= 2e-3  # the wire's 0.38 mrad position step
+    assert summary["min_joint_margin_rad"] > 0
+    report = summary["backend_report"]
+    assert report["emulator_out_of_limit_targets"] == 0
+    assert report["emulator_targets"] > 7 * 500
+    assert report["refresh_retries"] == 0 and report["foreign_frames"] == 0
+
+
+# ------------------------------------------------------------------------------ URLs and tables
+
+
+@pytest.mark.parametrize(
+    ("url", "match"),
+    [
+        ("can://virtual/x?speed=1", "unknown can:// option"),
+        ("can://nosuchbus/x", "not a python-can interface"),
+        ("can://virtual", "needs a channel"),
+        ("can://virtual/x?timeout=zero", "must be a number"),
+        ("can://virtual/x?timeout=5", r"must be in \[0.0001, 1.0\]"),
+        ("can://virtual/x?refresh=poll", "cc or resend"),
+        ("can://socketcan/can0?emulator=1", "only a virtual bus"),
+        ("can://virtual/x?motors=/nonexistent.toml", "no such motor table"),
+    ],
+)
+def test_bad_urls(can_model: ArmModel, url: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        open_backend(url, model=can_model)
+
+
+def test_a_robot_file_without_a_motor_table(model: ArmModel) -> None:
+    with pytest.raises(ConfigError, match=r"can = '<missing>'.*\[can\] table"):
+        open_backend("can://virtual/x", model=model)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "match"),
+    [
+        (
+            LAST_MOTOR,
+            "",
+            "list of 7 motor tables",
+        ),
+        ("can_id = 0x07,", "can_id = 0x01,", "already used by motors"),
+        ('model = "DM4310", kp = 20.0', 'model = "DM9999", kp = 20.0', "must be one of"),
+        ("direction = -1, kp = 80.0", "direction = 2, kp = 80.0", "1 or -1"),
+        ("zero_offset_deg = 10.0", "zero_offset_deg = 700.0", "position range"),
+        ('joint = "joint7_to_joint6"', 'joint = "wrist"', "joint order"),
+        ("kp = 20.0, kd = 0.8", "kp = 0.0, kd = 0.8", r"kp = 0.0: must be a finite number in \(0.0, 500.0\]"),
+        ("master_id = 0x18", "master_id = 0x7FF", "must be a finite number"),
+        ("open_rad = -1.2", "open_rad = 0.0", "must differ from closed_rad"),
+        ("retries = 1 ", "retries = 1.5 ", "whole number"),
+        ("bitrate = 1000000", "bitrate = 1000000\nlisten_only = true", "unknown key"),
+    ],
+)
+def test_bad_motor_tables(tmp_path: Path, can_model: ArmModel, old: str, new: str, match: str) -> None:
+    text = CAN_ROBOT.read_text()
+    assert old in text
+    bad = tmp_path / "robot.toml"
+    bad.write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError, match=match):
+        load_can_arm(bad, load_robot(bad) if "joint order" not in match else can_model)
