@@ -15,10 +15,11 @@ the silent ones ``retries`` times within that read: a motor that still has not a
 read raise :class:`~myarm_hil.errors.LinkTimeout` naming it, never an old value. A motor whose
 state is not "enabled" (an error code, or disabled behind our back) is a fault of the reading.
 ``write`` sends one MIT frame per joint: the position target (where the commanded velocity leads
-in one period, clipped to the table's limits: nothing outside them reaches the bus), the velocity
-as feed-forward, and the table's kp / kd. A position target cannot run away: if the stream stops,
-each motor stops at its last target. ``hold`` sends targets at the last measured position with
-zero velocity; ``close`` disables every motor (they go limp: park the arm first).
+one period from now: moved on by the time since the reading, clipped to the table's limits:
+nothing outside them reaches the bus), the velocity as feed-forward, and the table's kp / kd.
+A position target cannot run away: if the stream stops, each motor stops at its last target.
+``hold`` sends targets at the last measured position with zero velocity; ``close`` disables
+every motor (they go limp: park the arm first).
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 CAN_ERR_BUSOFF = 0x40  # error class bit of a SocketCAN error frame (linux/can/error.h)
+_MAX_LEAD = 0.1  # [s]: a command computed longer ago than this is not moved on further
 _OPTIONS = ("bitrate", "timeout", "retries", "refresh", "motors", "emulator")
 
 
@@ -118,6 +120,7 @@ class CanArmBackend(BackendBase):
         self._connected = False
         self._q_motor: Array | None = None  # last measured motor angles [rad]
         self._gripper_angle: float | None = None
+        self._t_read: float | None = None  # when the last reading was taken [s]
         self.stats = {"frames_sent": 0, "frames_received": 0, "refresh_retries": 0, "foreign_frames": 0}
 
     # -- construction from a URL
@@ -277,7 +280,7 @@ class CanArmBackend(BackendBase):
     def read(self) -> JointState:
         self._need()
         self._roundtrip("reading", self._request_state, self._all, retries=self.arm.retries)
-        t = self.clock.now()
+        t = self._t_read = self.clock.now()
         faults = tuple(
             f"{m.label}: {damiao.state_name(m.feedback.state)} (state 0x{m.feedback.state:X})"
             for m in self._all
@@ -303,8 +306,14 @@ class CanArmBackend(BackendBase):
             or not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq)))
         ):
             raise BackendError(f"{self.url}: command must be {self.n_joints} finite targets and velocities")
+        # The target leads one period from the reading it was computed from; the motors start
+        # toward it only now: moved on by the time since that reading (the bus round trip and
+        # the supervisor's computation), it leads one period from now. Without this, the arm
+        # runs that share of every period late (measured on the emulator in wall time: 27 mrad
+        # of rotation error behind a 1.1 rad/s wrist, 3 ms late per 50 ms).
+        lead = min(max(self.clock.now() - self._t_read, 0.0), _MAX_LEAD) if self._t_read is not None else 0.0
         # The last line of defence: the bus never carries a target outside the limits.
-        target = np.clip(q, self.q_min, self.q_max)
+        target = np.clip(q + dq * lead, self.q_min, self.q_max)
         p_motor = dict(zip(self.motors, (self.direction * target + self.zero).tolist(), strict=True))
         v_motor = dict(zip(self.motors, (self.direction * dq).tolist(), strict=True))
         # Each motor answers its command: a motor that did not hear it is a fault now.
