@@ -134,6 +134,17 @@ def test_streamed_targets_move_every_joint_the_commanded_way(
         assert t.kd == pytest.approx(m.kd, abs=0.5 * 5 / 4095)
 
 
+def test_a_command_sent_late_leads_from_when_it_is_sent(arm: CanArmBackend, clock: SimClock) -> None:
+    """Computed from a reading 20 ms old, the target is moved on by those 20 ms (at most 0.1 s)."""
+    dq = np.full(7, 0.2)
+    for late, lead in ((0.02, 0.02), (0.3, 0.1)):
+        s = arm.read()
+        clock.sleep_until(clock.now() + late)
+        arm.write(JointCommand(s.q + dq * DT, dq, 2 * DT, clock.now()))
+        got = np.array([t.q for t in _em(arm).targets[-7:]])
+        np.testing.assert_allclose(got, s.q + dq * (DT + lead), atol=STEP)
+
+
 def test_a_stream_that_stops_leaves_each_joint_at_its_last_target(
     arm: CanArmBackend, clock: SimClock
 ) -> None:
