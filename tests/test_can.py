@@ -109,6 +109,21 @@ def test_a_silent_motor_at_start_up_is_named(
             backend.read()
 
 
+def test_a_motor_in_an_error_state_is_not_enabled_and_connect_says_which(
+    can_model: ArmModel, clock: SimClock, table: CanArmConfig
+) -> None:
+    url = _url(emulator="0")
+    em = DmBusEmulator(can_model, table, channel=url.split("/")[-1].split("?")[0], clock=clock)
+    em.inject("error", joint=5, code=0xA)
+    with em:
+        backend = open_backend(url, model=can_model, clock=clock)
+        with pytest.raises(
+            BackendError, match=r"not enabled: joint6_to_joint5 \(CAN id 0x06\): over-current"
+        ):
+            backend.connect()
+        assert em.motor_state(5) == 0xA
+
+
 # ------------------------------------------------------------------------------ motion
 
 

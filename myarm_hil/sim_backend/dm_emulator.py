@@ -97,6 +97,7 @@ class DmBusEmulator:
         self.channel = channel
         self.clock: Clock = clock if clock is not None else SimClock()
         self.sim = KinematicSim(model, clock=self.clock, q0=q0, gripper_time=gripper_time)
+        self.sim.connect()  # the motors' arm is there whether or not the bus is (faults may come first)
         self.motors = [
             _EmulatedMotor(
                 i, m.can_id, m.master_id, damiao.MODELS[m.model], float(m.direction), m.zero_offset
@@ -131,7 +132,6 @@ class DmBusEmulator:
         """Join the virtual channel and answer from a thread (idempotent)."""
         if self._thread is not None:
             return
-        self.sim.connect()
         self._bus = can.Bus(interface="virtual", channel=self.channel)
         self._stop.clear()
         self._thread = threading.Thread(target=self._serve, name=f"dm-emulator-{self.channel}", daemon=True)
@@ -146,7 +146,6 @@ class DmBusEmulator:
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
-        self.sim.close()
 
     def __enter__(self) -> Self:
         self.start()
