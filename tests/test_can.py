@@ -329,32 +329,45 @@ def test_emulator_fault_arguments(can_model: ArmModel, table: CanArmConfig) -> N
 
 
 @pytest.mark.timeout(120)
-def test_a_silent_motor_during_the_task_faults_within_one_tick_and_holds_the_others(
-    can_model: ArmModel, clock: SimClock
+@pytest.mark.parametrize(
+    ("fault", "params", "code", "says"),
+    [
+        ("silent", {"joint": 2}, "backend", "no answer from joint3_to_joint2 (CAN id 0x03)"),
+        (
+            "error",
+            {"joint": 4, "code": 0xC},
+            "backend",
+            "joint5_to_joint4 (CAN id 0x05): rotor over-temperature",
+        ),
+        ("bus_off", {}, "backend", "bus-off"),
+    ],
+)
+def test_a_bus_fault_during_the_task_faults_on_the_next_tick_and_the_arm_is_held(
+    can_model: ArmModel, clock: SimClock, fault: str, params: dict[str, int], code: str, says: str
 ) -> None:
+    """The README's CAN fault table: 2 s into the approach (the arm moving), one fault; detected
+    on the very next tick, and the motors that still listen are held where they are."""
     scene, cfg = load_scene(), load_supervisor()
     backend = open_backend(_url(), model=can_model, clock=clock)
     assert isinstance(backend, CanArmBackend)
     em = _em(backend)
-    ticks: list[TickRecord] = []
     k_fault = 40
 
     def sink(rec: TickRecord) -> None:
-        ticks.append(rec)
         if rec.k == k_fault:
-            em.inject("silent", joint=2)
+            em.inject(fault, **params)  # type: ignore[arg-type]
 
     with backend:
         plan = make_plan(can_model, scene, cfg, backend.read().q)
         result = Supervisor(backend, can_model, scene, cfg, plan, clock=clock, sinks=[sink]).run()
         assert result.result == "fault"
-        assert result.fault is not None and result.fault.code == "backend"
-        assert "joint3_to_joint2 (CAN id 0x03)" in result.fault.message
+        assert result.fault is not None and result.fault.code == code
+        assert says in result.fault.message
         assert result.ticks == k_fault + 1  # the very next read
+        em.clear()  # the bus back, to look at the arm: every joint at rest where it was held
         q = em.joint_state()[0]
         clock.sleep_until(clock.now() + 1.0)
-        moved = np.abs(em.joint_state()[0] - q)
-        assert all(moved[i] <= 2 * STEP for i in (0, 1, 3, 4, 5, 6))  # the others are held
+        np.testing.assert_allclose(em.joint_state()[0], q, atol=2 * STEP)
         assert em.out_of_limit_targets == 0
 
 
