@@ -277,7 +277,12 @@ def load_can_arm(path: str | Path, model: ArmModel) -> CanArmConfig:
     file, data = _read(path)
     top = _Table(file, data)
     if "can" not in data:
-        raise ConfigError(file, "can", "<missing>", "a CAN arm needs a [can] table with its motors")
+        raise ConfigError(
+            file,
+            "can",
+            "<missing>",
+            "a CAN arm needs a [can] table with its motors (an example: --robot config/robot-can-arm.toml)",
+        )
     c = top.table("can")
     bitrate = c.number("bitrate", 1_000_000, lo=10_000, hi=1_000_000, unit="bit/s")
     timeout = c.number("timeout", 0.01, lo=0.0, hi=1.0, lo_open=True, unit="s")
