@@ -241,6 +241,9 @@ class CanMotor:
     q_max: float
     kp: float
     kd: float
+    pmax: float  # the MIT ranges: position ±pmax [rad], velocity ±vmax [rad/s], torque ±tmax [N·m]
+    vmax: float
+    tmax: float
 
 
 @dataclass(frozen=True)
@@ -254,6 +257,9 @@ class CanGripper:
     open: float
     kp: float
     kd: float
+    pmax: float
+    vmax: float
+    tmax: float
 
 
 @dataclass(frozen=True)
@@ -312,6 +318,15 @@ def load_can_arm(path: str | Path, model: ArmModel) -> CanArmConfig:
     def motor_model(t: _Table) -> str:
         return t.string("model", choices=tuple(MODELS))
 
+    def ranges(t: _Table, name: str) -> tuple[float, float, float]:
+        # The MIT ranges are motor registers: the model's as shipped, or the table's.
+        m = MODELS[name]
+        return (
+            t.number("pmax", m.pmax, lo=0.1, hi=100.0, unit="rad"),
+            t.number("vmax", m.vmax, lo=0.1, hi=500.0, unit="rad/s"),
+            t.number("tmax", m.tmax, lo=0.1, hi=500.0, unit="N·m"),
+        )
+
     motors = []
     for i, item in enumerate(items):
         if not isinstance(item, dict):
@@ -338,24 +353,29 @@ def load_can_arm(path: str | Path, model: ArmModel) -> CanArmConfig:
         )
         if q_lo >= q_hi:
             raise t.fail("q_max_deg", math.degrees(q_hi), f"must be above q_min_deg = {math.degrees(q_lo):g}")
-        pmax = MODELS[name].pmax
+        pmax, vmax, tmax = ranges(t, name)
         ends = [direction * q + zero for q in (q_lo, q_hi)]
         if max(abs(x) for x in ends) > pmax:
             raise t.fail(
-                "zero_offset_deg",
-                math.degrees(zero),
-                f"puts the joint's range outside the {name}'s ±{pmax} rad position range",
+                "zero_offset_deg" if "pmax" not in t.data else "pmax",
+                math.degrees(zero) if "pmax" not in t.data else pmax,
+                f"the joint's range {np.round(np.degrees([q_lo, q_hi]), 1).tolist()}° needs motor angles "
+                f"{np.round(ends, 3).tolist()} rad: outside the ±{pmax} rad position range",
             )
         kp = t.number("kp", lo=0.0, hi=500.0, lo_open=True, unit="N·m/rad")
         kd = t.number("kd", lo=0.0, hi=5.0, unit="N·m·s/rad")
         t.finish()
-        motors.append(CanMotor(joint, can_id, master_id, name, int(direction), zero, q_lo, q_hi, kp, kd))
+        motors.append(
+            CanMotor(
+                joint, can_id, master_id, name, int(direction), zero, q_lo, q_hi, kp, kd, pmax, vmax, tmax
+            )
+        )
     gripper = None
     if "gripper" in c.data:
         g = c.table("gripper")
         can_id, master_id = ids(g, "the gripper")
         name = motor_model(g)
-        pmax = MODELS[name].pmax
+        pmax, vmax, tmax = ranges(g, name)
         closed = g.number("closed_rad", lo=-pmax, hi=pmax, unit="rad")
         opened = g.number("open_rad", lo=-pmax, hi=pmax, unit="rad")
         if closed == opened:
@@ -363,7 +383,7 @@ def load_can_arm(path: str | Path, model: ArmModel) -> CanArmConfig:
         kp = g.number("kp", lo=0.0, hi=500.0, lo_open=True, unit="N·m/rad")
         kd = g.number("kd", lo=0.0, hi=5.0, unit="N·m·s/rad")
         g.finish()
-        gripper = CanGripper(can_id, master_id, name, closed, opened, kp, kd)
+        gripper = CanGripper(can_id, master_id, name, closed, opened, kp, kd, pmax, vmax, tmax)
     c.finish()
     top.raw("robot", None)
     top.finish()

@@ -21,6 +21,7 @@ import pytest
 
 from myarm_hil.backend import JointCommand, SimClock, in_process, open_backend
 from myarm_hil.config import CONFIG_DIR, CanArmConfig, load_can_arm, load_robot, load_scene, load_supervisor
+from myarm_hil.driver import damiao
 from myarm_hil.driver.can_backend import CanArmBackend
 from myarm_hil.errors import BackendError, ConfigError, LinkTimeout, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
@@ -34,9 +35,9 @@ DT = 0.05
 CLI = (sys.executable, "-m", "myarm_hil.cli")
 LAST_MOTOR = (
     '{ joint = "joint7_to_joint6", can_id = 0x07, master_id = 0x17, '
-    'model = "DM4310", kp = 20.0, kd = 0.8 },\n'
+    'model = "DM4310", pmax = 4.0, kp = 20.0, kd = 0.8 },\n'
 )
-STEP = 25.0 / 65535  # one position step of the wire [rad] (PMAX 12.5)
+STEP = 8.0 / 65535  # one position step of the wire [rad] (the table's PMAX 4)
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +84,15 @@ def _stream(backend: CanArmBackend, clock: SimClock, dq: np.ndarray, seconds: fl
 # ------------------------------------------------------------------------------ start-up
 
 
-def test_connect_switches_to_mit_enables_and_reads_home(arm: CanArmBackend, can_model: ArmModel) -> None:
+def test_connect_switches_to_mit_sets_the_ranges_enables_and_reads_home(
+    arm: CanArmBackend, can_model: ArmModel
+) -> None:
     em = _em(arm)
     for m in em.motors:
         assert m.mode == 1 and m.params is not None and m.params[10] == 1.0
+        # the table's PMAX, the model's VMAX and TMAX, now the motor's own ranges
+        assert (m.model.pmax, m.params[21]) == (4.0, 4.0)
+        assert m.model.vmax == damiao.MODELS[m.model.name].vmax
         assert m.state == 1  # enabled
     s = arm.read()
     assert s.healthy
@@ -103,7 +109,7 @@ def test_a_silent_motor_at_start_up_is_named(
     em.inject("silent", joint=2)
     with em:
         backend = open_backend(url, model=can_model, clock=clock)
-        with pytest.raises(LinkTimeout, match=r"joint3_to_joint2 \(CAN id 0x03\).*switching to MIT mode"):
+        with pytest.raises(LinkTimeout, match=r"joint3_to_joint2 \(CAN id 0x03\).*writing CONTROL_MODE"):
             backend.connect()
         with pytest.raises(NotConnected):
             backend.read()
@@ -187,8 +193,8 @@ def test_no_target_outside_the_tables_limits_reaches_the_bus(
 ) -> None:
     # J1 narrowed to ±10° by the motor table (the robot allows ±160°)
     text = CAN_ROBOT.read_text().replace(
-        'model = "DM4340", kp = 80.0, kd = 2.0 },',
-        'model = "DM4340", q_min_deg = -10, q_max_deg = 10, kp = 80.0, kd = 2.0 },',
+        'model = "DM4340", pmax = 4.0, kp = 80.0, kd = 2.0 },',
+        'model = "DM4340", q_min_deg = -10, q_max_deg = 10, pmax = 4.0, kp = 80.0, kd = 2.0 },',
         1,
     )
     robot = tmp_path / "narrow.toml"
@@ -429,8 +435,18 @@ def test_a_robot_file_without_a_motor_table(model: ArmModel) -> None:
             "list of 7 motor tables",
         ),
         ("can_id = 0x07,", "can_id = 0x01,", "already used by motors"),
-        ('model = "DM4310", kp = 20.0', 'model = "DM9999", kp = 20.0', "must be one of"),
-        ("direction = -1, kp = 80.0", "direction = 2, kp = 80.0", "1 or -1"),
+        ('model = "DM4310", pmax', 'model = "DM9999", pmax', "must be one of"),
+        ("direction = -1, pmax", "direction = 2, pmax", "1 or -1"),
+        (
+            'model = "DM4310", pmax = 4.0, kp = 20.0',
+            'model = "DM4310", pmax = 2.0, kp = 20.0',
+            "outside the ±2.0 rad",
+        ),
+        (
+            "pmax = 4.0, kp = 20.0",
+            "pmax = 0.0, kp = 20.0",
+            r"pmax = 0.0: must be a finite number in \[0.1, 100.0\]",
+        ),
         ("zero_offset_deg = 10.0", "zero_offset_deg = 700.0", "position range"),
         ('joint = "joint7_to_joint6"', 'joint = "wrist"', "joint order"),
         ("kp = 20.0, kd = 0.8", "kp = 0.0, kd = 0.8", r"kp = 0.0: must be a finite number in \(0.0, 500.0\]"),

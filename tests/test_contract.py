@@ -67,8 +67,8 @@ def _make(kind: str) -> Rig:
     model = load_robot(CONFIG_DIR / "robot-can-arm.toml")
     clock = SimClock()
     b = open_backend(f"can://virtual/contract-{uuid.uuid4().hex[:8]}", model=model, clock=clock)
-    # the wire's position step is 25 rad / 65535
-    return Rig(kind, b, clock, model, lambda: b.emulator.joint_state()[0], 25 / 65535, 0.05)  # type: ignore[attr-defined]
+    # the wire's position step at the table's PMAX of 4 rad is 8 rad / 65535
+    return Rig(kind, b, clock, model, lambda: b.emulator.joint_state()[0], 8 / 65535, 0.05)  # type: ignore[attr-defined]
 
 
 @pytest.fixture(params=KINDS)

@@ -57,11 +57,13 @@ _OPTIONS = ("bitrate", "timeout", "retries", "refresh", "motors", "emulator")
 class _Motor:
     """One motor on the bus, as the backend uses it (a joint's, or the gripper's)."""
 
-    def __init__(self, name: str, can_id: int, master_id: int, model: str, kp: float, kd: float) -> None:
+    def __init__(
+        self, name: str, can_id: int, master_id: int, model: damiao.MotorModel, kp: float, kd: float
+    ) -> None:
         self.name = name
         self.can_id = can_id
         self.master_id = master_id
-        self.model = damiao.MODELS[model]
+        self.model = model  # with the table's ranges
         self.kp = kp
         self.kd = kd
         self.last_frame: bytes | None = None  # the last MIT command sent (for refresh=resend)
@@ -78,11 +80,15 @@ class _Motor:
 
 
 def _joint_motor(m: CanMotor) -> _Motor:
-    return _Motor(m.joint, m.can_id, m.master_id, m.model, m.kp, m.kd)
+    return _Motor(
+        m.joint, m.can_id, m.master_id, damiao.MotorModel(m.model, m.pmax, m.vmax, m.tmax), m.kp, m.kd
+    )
 
 
 def _gripper_motor(g: CanGripper) -> _Motor:
-    return _Motor("gripper", g.can_id, g.master_id, g.model, g.kp, g.kd)
+    return _Motor(
+        "gripper", g.can_id, g.master_id, damiao.MotorModel(g.model, g.pmax, g.vmax, g.tmax), g.kp, g.kd
+    )
 
 
 class CanArmBackend(BackendBase):
@@ -194,21 +200,15 @@ class CanArmBackend(BackendBase):
         self._connected = True
 
     def _start_motors(self) -> None:
-        mode = damiao.MIT_MODE
-        replies = self._roundtrip(
-            "switching to MIT mode",
-            lambda m: self._send(
-                damiao.PARAM_ID, damiao.param_frame(m.can_id, ParamOp.WRITE, Rid.CONTROL_MODE, mode)
-            ),
-            self._all,
-            params=True,
-        )
-        for m in self._all:
-            r = replies[m.master_id]
-            if not (r.rid == Rid.CONTROL_MODE and r.value == mode):
-                raise BackendError(
-                    f"{self.url}: {m.label} reads back control mode {r.value:g}, not MIT ({mode})"
-                )
+        # MIT mode and the table's ranges, each written and its answer checked: a motor whose
+        # PMAX differs from ours would be commanded to other angles than we mean.
+        for rid, value_of in (
+            (Rid.CONTROL_MODE, lambda m: float(damiao.MIT_MODE)),
+            (Rid.PMAX, lambda m: m.model.pmax),
+            (Rid.VMAX, lambda m: m.model.vmax),
+            (Rid.TMAX, lambda m: m.model.tmax),
+        ):
+            self._write_register(rid, value_of)
         self._roundtrip("enabling", lambda m: self._send(m.can_id, damiao.special(Special.ENABLE)), self._all)
         not_enabled = [m for m in self._all if m.feedback is not None and not m.feedback.ok]
         if not_enabled:
@@ -220,6 +220,19 @@ class CanArmBackend(BackendBase):
             )
         self._store_positions()
         self.hold()
+
+    def _write_register(self, rid: Rid, value_of: Callable[[_Motor], float]) -> None:
+        def send(m: _Motor) -> None:
+            self._send(damiao.PARAM_ID, damiao.param_frame(m.can_id, ParamOp.WRITE, rid, value_of(m)))
+
+        replies = self._roundtrip(f"writing {rid.name}", send, self._all, params=True)
+        for m in self._all:
+            r = replies[m.master_id]
+            # float32 on the wire
+            if not (r.rid == rid and abs(r.value - value_of(m)) <= 1e-6 * max(1.0, abs(value_of(m)))):
+                raise BackendError(
+                    f"{self.url}: {m.label} reads back {rid.name} = {r.value:g}, not {value_of(m):g}"
+                )
 
     def close(self) -> None:
         if self._bus is not None:
@@ -279,8 +292,11 @@ class CanArmBackend(BackendBase):
     # -- the Backend protocol
     def read(self) -> JointState:
         self._need()
+        # The motors sample their state as the request reaches them: the reading's time is the
+        # request's, not the last answer's (8 answers take a millisecond or more on a real bus).
+        t = self.clock.now()
         self._roundtrip("reading", self._request_state, self._all, retries=self.arm.retries)
-        t = self._t_read = self.clock.now()
+        self._t_read = t
         faults = tuple(
             f"{m.label}: {damiao.state_name(m.feedback.state)} (state 0x{m.feedback.state:X})"
             for m in self._all

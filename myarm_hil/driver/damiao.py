@@ -83,6 +83,9 @@ class Rid(enum.IntEnum):
 
     TIMEOUT = 9  # CAN command timeout, in 50 µs units (0: off)
     CONTROL_MODE = 10  # 1 MIT, 2 position-velocity, 3 velocity, 4 force-position
+    PMAX = 21  # the MIT ranges (float32): position ±PMAX [rad], velocity ±VMAX, torque ±TMAX
+    VMAX = 22
+    TMAX = 23
 
 
 MIT_MODE = 1

@@ -4,7 +4,9 @@
 A :class:`DmBusEmulator` opens its own ``virtual`` bus on a channel and answers, from a thread,
 what real motors answer: the enable / disable / set-zero / clear-error frames and every MIT
 command with a feedback frame to the motor's master id; 0x7FF requests (status refresh,
-parameter read and write: the control mode) with a feedback frame or the parameter's value.
+parameter read and write: the control mode and the PMAX/VMAX/TMAX ranges, which then scale its
+frames) with a feedback frame or the parameter's value. A motor starts with its model's ranges
+as shipped.
 
 Motor model: an enabled motor in MIT mode with kp > 0 is a stiff position servo: it moves to
 each target over the time since the target before (the stream's period, within 1 ms … 0.5 s;
@@ -47,6 +49,7 @@ from myarm_hil.sim_backend.kinematic import KinematicSim
 log = logging.getLogger(__name__)
 
 FAULT_KINDS = ("silent", "drop", "error", "bus_off")
+_RANGES = frozenset({Rid.PMAX, Rid.VMAX, Rid.TMAX})  # the registers that scale the frames
 RECORD_LIMIT = 100_000
 T_MOS = 38  # °C reported
 T_ROTOR = 33
@@ -233,11 +236,26 @@ class DmBusEmulator:
             if req.op == ParamOp.REFRESH:
                 return self._answer(m)
             if m.params is None:
-                m.params = {Rid.CONTROL_MODE: float(m.mode), Rid.TIMEOUT: 0.0}
+                m.params = {
+                    Rid.CONTROL_MODE: float(m.mode),
+                    Rid.TIMEOUT: 0.0,
+                    Rid.PMAX: m.model.pmax,
+                    Rid.VMAX: m.model.vmax,
+                    Rid.TMAX: m.model.tmax,
+                }
             if req.op == ParamOp.WRITE:
                 m.params[req.rid] = req.value
                 if req.rid == Rid.CONTROL_MODE:
                     m.mode = int(req.value)
+                elif req.rid in _RANGES and req.value > 0.0:
+                    pmax, vmax, tmax = m.model.pmax, m.model.vmax, m.model.tmax
+                    if req.rid == Rid.PMAX:
+                        pmax = req.value
+                    elif req.rid == Rid.VMAX:
+                        vmax = req.value
+                    else:
+                        tmax = req.value
+                    m.model = damiao.MotorModel(m.model.name, pmax, vmax, tmax)
             if req.op in (ParamOp.READ, ParamOp.WRITE):
                 value = m.params.get(req.rid, 0.0)
                 return self._reply(m, damiao.param_reply(m.can_id, req.op, req.rid, value))
