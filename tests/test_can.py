@@ -89,7 +89,7 @@ def test_connect_switches_to_mit_sets_the_ranges_enables_and_reads_home(
 ) -> None:
     em = _em(arm)
     for m in em.motors:
-        assert m.mode == 1 and m.params is not None and m.params[10] == 1.0
+        assert m.mode == 1 and m.params[10] == 1.0
         # the table's PMAX, the model's VMAX and TMAX, now the motor's own ranges
         assert (m.model.pmax, m.params[21]) == (4.0, 4.0)
         assert m.model.vmax == damiao.MODELS[m.model.name].vmax

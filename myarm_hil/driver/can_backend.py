@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, WallClock, parse_url
+from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, WallClock, in_process, parse_url
 from myarm_hil.config import CanArmConfig, CanGripper, CanMotor, load_can_arm
 from myarm_hil.driver import damiao
 from myarm_hil.driver.damiao import MitCommand, ParamOp, Rid, Special
@@ -159,7 +159,7 @@ class CanArmBackend(BackendBase):
         arm = load_can_arm(source, model)
         arm = _override(arm, query)
         emulator = None
-        if interface == "virtual" and query.get("emulator", "1") not in ("0", "false", "no"):
+        if in_process(url):
             from myarm_hil.sim_backend.dm_emulator import DmBusEmulator
 
             emulator = DmBusEmulator(model, arm, channel=channel, clock=clock)

@@ -165,13 +165,18 @@ def _chains(model: ArmModel, Q: Array) -> Array:
     P = np.repeat(tab.base[:, None], m, axis=1)
     X = P[1:]  # the factors e^[S_1]q_1 … e^[S_n]q_n, M
     X[:n, :, :3, :] = _exponentials(tab, Q.T)
-    # Prefix products in log2(n + 1) batched steps (Hillis–Steele): after the step with stride
-    # d, X_i holds the product of the factors i − 2d + 1 … i. The right side is evaluated first.
+    _prefix_products(X)
+    return P
+
+
+def _prefix_products(X: Array) -> None:
+    """X_i ← X_0 ··· X_i in place along the leading axis, in log2(len) batched steps
+    (Hillis–Steele): after the step with stride d, X_i holds the product of the factors
+    i − 2d + 1 … i. The right side is evaluated first, so the overlap is safe."""
     d = 1
-    while d < n + 1:
+    while d < len(X):
         X[d:] = X[:-d] @ X[d:]
         d *= 2
-    return P
 
 
 def _chain(model: ArmModel, q: Array) -> Array:
@@ -185,10 +190,7 @@ def _chain(model: ArmModel, q: Array) -> Array:
     P = tab.base.copy()
     X = P[1:]
     X[:n, :3, :] = _exponentials(tab, q[:, None]).reshape(n, 3, 4)
-    d = 1  # as in _chains
-    while d < n + 1:
-        X[d:] = X[:-d] @ X[d:]
-        d *= 2
+    _prefix_products(X)
     return P
 
 

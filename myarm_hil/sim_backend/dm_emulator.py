@@ -31,7 +31,7 @@ import logging
 import math
 import threading
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Self
 
 import can
@@ -79,7 +79,16 @@ class _EmulatedMotor:
     mode: int = damiao.MIT_MODE
     silent: bool = False
     drop: int = 0
-    params: dict[int, float] | None = None
+    params: dict[int, float] = field(default_factory=dict)  # the registers
+
+    def __post_init__(self) -> None:
+        self.params = {
+            Rid.CONTROL_MODE: float(self.mode),
+            Rid.TIMEOUT: 0.0,
+            Rid.PMAX: self.model.pmax,
+            Rid.VMAX: self.model.vmax,
+            Rid.TMAX: self.model.tmax,
+        }
 
 
 class DmBusEmulator:
@@ -235,14 +244,6 @@ class DmBusEmulator:
             self.frames[m.can_id] += 1
             if req.op == ParamOp.REFRESH:
                 return self._answer(m)
-            if m.params is None:
-                m.params = {
-                    Rid.CONTROL_MODE: float(m.mode),
-                    Rid.TIMEOUT: 0.0,
-                    Rid.PMAX: m.model.pmax,
-                    Rid.VMAX: m.model.vmax,
-                    Rid.TMAX: m.model.tmax,
-                }
             if req.op == ParamOp.WRITE:
                 m.params[req.rid] = req.value
                 if req.rid == Rid.CONTROL_MODE:

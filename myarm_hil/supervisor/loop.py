@@ -24,7 +24,7 @@ import numpy as np
 from myarm_hil.backend import Backend, Clock, JointCommand, JointState
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
-from myarm_hil.kinematics.arm import ArmModel, fk_jacobian
+from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import MOTION_STATES, Event, State, TaskFSM, Transition
@@ -424,7 +424,7 @@ class Supervisor:
             er,
             self.T_s_cube.copy(),
             self.T_ee_cube is not None,
-            np.minimum(state.q - self.model.q_min, self.model.q_max - state.q),  # = joint_margin
+            joint_margin(self.model, state.q),
             speed,
             self._pause_requested,
         )
