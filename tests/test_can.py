@@ -12,6 +12,8 @@ import math
 import os
 import subprocess
 import sys
+import threading
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from myarm_hil.backend import JointCommand, SimClock, in_process, open_backend
+from myarm_hil.backend import JointCommand, JointState, SimClock, in_process, open_backend
 from myarm_hil.config import CONFIG_DIR, CanArmConfig, load_can_arm, load_robot, load_scene, load_supervisor
 from myarm_hil.driver import damiao
 from myarm_hil.driver.can_backend import CanArmBackend
@@ -104,7 +106,8 @@ def test_connect_switches_to_mit_sets_the_ranges_enables_and_reads_home(
 def test_a_silent_motor_at_start_up_is_named(
     can_model: ArmModel, clock: SimClock, table: CanArmConfig
 ) -> None:
-    url = _url(emulator="0")
+    # A bus of one's own (emulator=0), on bus timeouts: long enough for a loaded machine.
+    url = _url(emulator="0", timeout="0.2")
     em = DmBusEmulator(can_model, table, channel=url.split("/")[-1].split("?")[0], clock=clock)
     em.inject("silent", joint=2)
     with em:
@@ -116,18 +119,15 @@ def test_a_silent_motor_at_start_up_is_named(
 
 
 def test_a_motor_in_an_error_state_is_not_enabled_and_connect_says_which(
-    can_model: ArmModel, clock: SimClock, table: CanArmConfig
+    can_model: ArmModel, clock: SimClock
 ) -> None:
-    url = _url(emulator="0")
-    em = DmBusEmulator(can_model, table, channel=url.split("/")[-1].split("?")[0], clock=clock)
-    em.inject("error", joint=5, code=0xA)
-    with em:
-        backend = open_backend(url, model=can_model, clock=clock)
-        with pytest.raises(
-            BackendError, match=r"not enabled: joint6_to_joint5 \(CAN id 0x06\): over-current"
-        ):
-            backend.connect()
-        assert em.motor_state(5) == 0xA
+    backend = open_backend(_url(), model=can_model, clock=clock)
+    assert isinstance(backend, CanArmBackend)
+    em = _em(backend)
+    em.inject("error", joint=5, code=0xA)  # before the bus is up: the motor starts in it
+    with pytest.raises(BackendError, match=r"not enabled: joint6_to_joint5 \(CAN id 0x06\): over-current"):
+        backend.connect()
+    assert em.motor_state(5) == 0xA
 
 
 # ------------------------------------------------------------------------------ motion
@@ -288,6 +288,20 @@ def test_a_silent_motor_fails_the_read_that_misses_it_and_the_others_are_held(
     clock.sleep_until(clock.now() + 1.0)
     moved = np.abs(em.joint_state()[0] - q)
     assert all(moved[i] <= 2 * STEP for i in (0, 1, 3, 4, 5, 6))
+
+
+def test_an_emulator_thread_slower_than_the_bus_timeout_is_waited_for(arm: CanArmBackend) -> None:
+    """The CI failure this guards: on a loaded machine the emulator's thread was not scheduled
+    within the 10 ms bus timeout, and healthy motors were reported silent."""
+    em = _em(arm)
+    reading: list[JointState] = []
+    reader = threading.Thread(target=lambda: reading.append(arm.read()))
+    with em._lock:  # the emulator's thread cannot answer while this is held: a 150 ms stall
+        reader.start()
+        time.sleep(0.15)
+    reader.join(timeout=5.0)
+    assert reading and reading[0].healthy
+    assert arm.stats["refresh_retries"] == 0
 
 
 def test_one_lost_answer_is_asked_again_two_are_a_timeout(arm: CanArmBackend) -> None:

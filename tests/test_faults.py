@@ -304,6 +304,35 @@ def test_a_motion_into_the_table_or_the_box_is_refused_by_the_plan(
     assert "inside the box" in str(info.value)
 
 
+def test_from_inside_the_clearance_the_way_home_is_planned_and_runs(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig
+) -> None:
+    """A stop from speed can leave the arm inside the clearance of the table (the emulator's
+    servos coast on a loaded machine): home must still be planned and driven from there."""
+    from myarm_hil.errors import PlanError
+    from myarm_hil.kinematics import ik
+    from myarm_hil.kinematics.arm import joint_transforms
+    from myarm_hil.kinematics.lie import make_T
+    from myarm_hil.supervisor.safety import SafetyContext, body_clearance
+
+    ctx = SafetyContext.build(model, scene, cfg)
+    r = ik(model, make_T(np.diag([1.0, -1.0, -1.0]), np.array([0.15, 0.0, 0.011])), [model.home_q])
+    assert r.ok
+    q_in = r.q
+    assert -cfg.clearance < body_clearance(ctx, joint_transforms(model, q_in)) < 0.0  # 2 mm of 3
+    plan = make_move_plan(model, scene, cfg, q_in, model.home_q, dry_run=False)
+    clock = SimClock()
+    with KinematicSim(model, clock=clock, q0=q_in) as sim:
+        result = Supervisor(sim, model, scene, cfg, plan, clock=clock).run()
+        assert result.result == "done", result.fault
+        assert float(np.max(np.abs(sim.truth()[0] - model.home_q))) < 1e-3
+    # A path that goes deeper from there is refused, one degree in.
+    deeper = q_in.copy()
+    deeper[1] += 0.05  # J2 forward: the tool down
+    with pytest.raises(PlanError, match=r"at 33 %: tool -?0.00\d m above the table"):
+        make_move_plan(model, scene, cfg, q_in, deeper, name="home", dry_run=False)
+
+
 def test_a_scene_with_the_box_over_the_cube_is_refused_by_the_plan(
     model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig
 ) -> None:

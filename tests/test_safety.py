@@ -26,6 +26,7 @@ from myarm_hil.supervisor.safety import (
     body_points,
     check_geometry,
     first_violation,
+    leaves_clearance,
     limit_command,
     singular_speed_scale,
 )
@@ -494,6 +495,43 @@ def test_moving_into_the_table_is_held_before_contact(ctx: SafetyContext, model:
     up = _send(ctx, q_a, -dq, -dq)
     assert up.violation is None
     np.testing.assert_array_equal(up.dq, -dq)
+
+
+def _tool_at(model: ArmModel, z: float) -> np.ndarray:
+    return _ik(model, make_T(TOOL_DOWN, np.array([0.15, 0.0, z])))
+
+
+def test_an_arm_inside_the_clearance_may_move_out_and_nowhere_else(
+    ctx: SafetyContext, model: ArmModel
+) -> None:
+    # Tool 2 mm above the table with a 3 mm clearance: where a stop from speed can leave it.
+    q_in = _tool_at(model, 0.011)
+    assert -ctx.cfg.clearance < body_clearance(ctx, joint_transforms(model, q_in)) < 0.0
+    q_up = _tool_at(model, 0.012)  # 1 mm up: still inside the clearance, but farther out
+    q_down = _tool_at(model, 0.0105)
+    up = (q_up - q_in) / DT
+    res = _send(ctx, q_in, up, up)
+    assert res.violation is None
+    assert res.reasons == (Limit.LEAVING_CLEARANCE,)
+    np.testing.assert_array_equal(res.dq, up)
+    down = (q_down - q_in) / DT
+    res = _send(ctx, q_in, down, down)
+    assert res.violation is not None and res.violation.code == "table"
+    # Standing still there is a violation still: the rule lets the arm out, it does not keep it in.
+    assert _send(ctx, q_in, np.zeros(7)).violation is not None
+    # Holding the cube, the rule does not apply (the cube rests on the table at the grasp).
+    T_ee_cube = make_T(np.eye(3), np.array([0.0, 0.0, 0.0]))
+    assert _send(ctx, q_in, up, up, T_ee_cube=T_ee_cube).violation is not None
+
+
+def test_contact_is_no_clearance_band(ctx: SafetyContext, model: ArmModel) -> None:
+    # A link 2 cm under the table: moving "out" of it is no recovery the layer can vouch for.
+    q = Q_LINK_BELOW_TABLE.copy()
+    assert body_clearance(ctx, joint_transforms(model, q)) < -ctx.cfg.clearance
+    dq = np.zeros(7)
+    dq[1] = -0.2  # J2 lifts the arm
+    assert not leaves_clearance(ctx, joint_transforms(model, q), joint_transforms(model, q + dq * DT))
+    assert _send(ctx, q, dq, dq).violation is not None
 
 
 def test_workspace_bound(model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> None:

@@ -5,7 +5,9 @@ e.g. ``can://socketcan/can0``, ``can://slcan//dev/ttyACM0``, ``can://virtual/arm
 is any of python-can's; the motor table is the ``[can]`` table of the robot file (``--robot``), or
 of ``motors=<file>``; the query overrides its bus settings. ``can://virtual/<channel>`` is
 python-can's in-process virtual bus, with the DM motor emulator
-(:mod:`myarm_hil.sim_backend.dm_emulator`) answering on it unless ``emulator=0``.
+(:mod:`myarm_hil.sim_backend.dm_emulator`) answering on it unless ``emulator=0``; with the emulator
+in this process, a request waits until the emulator's thread has heard it rather than ``timeout``,
+so a loaded machine never makes a motor look silent.
 
 Start-up: every motor (and the gripper's) is switched to MIT mode and the mode read back,
 enabled, and must answer with the enabled state; then each is told to hold where it is.
@@ -51,6 +53,7 @@ log = logging.getLogger(__name__)
 
 CAN_ERR_BUSOFF = 0x40  # error class bit of a SocketCAN error frame (linux/can/error.h)
 _MAX_LEAD = 0.1  # [s]: a command computed longer ago than this is not moved on further
+_SETTLE = 5.0  # [s, wall]: how long an in-process emulator's thread may take to hear a frame
 _OPTIONS = ("bitrate", "timeout", "retries", "refresh", "motors", "emulator")
 
 
@@ -127,6 +130,7 @@ class CanArmBackend(BackendBase):
         self._q_motor: Array | None = None  # last measured motor angles [rad]
         self._gripper_angle: float | None = None
         self._t_read: float | None = None  # when the last reading was taken [s]
+        self._sent = 0  # frames sent since the bus was opened (the in-process emulator's count)
         self.stats = {"frames_sent": 0, "frames_received": 0, "refresh_retries": 0, "foreign_frames": 0}
 
     # -- construction from a URL
@@ -188,6 +192,7 @@ class CanArmBackend(BackendBase):
             if self.interface != "virtual":
                 kwargs["bitrate"] = self.arm.bitrate
             self._bus = can.Bus(**kwargs)
+            self._sent = 0
         except (can.CanError, OSError, ValueError) as exc:
             self._stop_emulator()
             raise ConnectionFailed(f"{self.url}: cannot open the bus: {exc}") from exc
@@ -378,6 +383,7 @@ class CanArmBackend(BackendBase):
         except can.CanError as exc:
             raise BackendError(f"{self.url}: cannot send to 0x{arbitration_id:03X}: {exc}") from exc
         self.stats["frames_sent"] += 1
+        self._sent += 1
 
     def _request_state(self, m: _Motor) -> None:
         if self.arm.refresh == "resend" and m.last_frame is not None:
@@ -411,10 +417,13 @@ class CanArmBackend(BackendBase):
                     if attempt:
                         self.stats["refresh_retries"] += 1
                     send(m)
+            # With the emulator in this process, every answer it will give is on the bus once
+            # its thread has heard the frames: what is missing then is missing, on any machine.
+            settled = self.emulator is not None and self.emulator.wait_heard(self._sent, _SETTLE)
             deadline = time.monotonic() + self.arm.timeout
             while wanted - got.keys():
-                left = deadline - time.monotonic()
-                if left <= 0.0:
+                left = 0.0 if settled else deadline - time.monotonic()
+                if left <= 0.0 and not settled:
                     break
                 msg = self._bus.recv(timeout=left)
                 if msg is None:

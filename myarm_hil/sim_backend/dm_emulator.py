@@ -134,6 +134,8 @@ class DmBusEmulator:
         self._bus: can.BusABC | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._heard = 0  # frames taken off the bus and dealt with, since start()
+        self._heard_cv = threading.Condition()
 
     @property
     def _all(self) -> list[_EmulatedMotor]:
@@ -146,6 +148,7 @@ class DmBusEmulator:
             return
         self._bus = can.Bus(interface="virtual", channel=self.channel)
         self._stop.clear()
+        self._heard = 0
         self._thread = threading.Thread(target=self._serve, name=f"dm-emulator-{self.channel}", daemon=True)
         self._thread.start()
 
@@ -227,11 +230,23 @@ class DmBusEmulator:
                 msg = bus.recv(timeout=0.05)
             except can.CanError:  # the bus was shut down under us
                 return
-            if msg is None or msg.is_error_frame or msg.dlc != 8:
+            if msg is None:
                 continue
-            with self._lock:
-                for reply in self._handle(msg.arbitration_id, bytes(msg.data)):
-                    bus.send(reply)
+            if not msg.is_error_frame and msg.dlc == 8:
+                with self._lock:
+                    for reply in self._handle(msg.arbitration_id, bytes(msg.data)):
+                        bus.send(reply)
+            with self._heard_cv:
+                self._heard += 1
+                self._heard_cv.notify_all()
+
+    def wait_heard(self, count: int, timeout: float) -> bool:
+        """Wait until ``count`` frames since :meth:`start` have been dealt with, each answer (if
+        any) already sent; False after ``timeout`` [s, wall]. A backend sharing this process waits
+        on this instead of a bus timeout: how long this thread takes to be scheduled says nothing
+        about the motors, and on a loaded machine it can exceed any timeout a real bus needs."""
+        with self._heard_cv:
+            return self._heard_cv.wait_for(lambda: self._heard >= count, timeout=timeout)
 
     def _handle(self, arbitration_id: int, data: bytes) -> list[can.Message]:
         if self.bus_off:

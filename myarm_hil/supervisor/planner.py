@@ -43,7 +43,13 @@ from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import RunResult, Supervisor
 from myarm_hil.supervisor.plan import Plan, Waypoint
-from myarm_hil.supervisor.safety import SafetyContext, body_clearance, check_geometry
+from myarm_hil.supervisor.safety import (
+    Limit,
+    SafetyContext,
+    body_clearance,
+    check_geometry,
+    leaves_clearance,
+)
 from myarm_hil.supervisor.scene import WAYPOINTS, TaskPoses, centred_depth, task_poses
 from myarm_hil.supervisor.trajectory import Segment, Trajectory, peak_rate
 
@@ -429,11 +435,17 @@ def make_move_plan(
     if travel < 1e-6:
         raise PlanError(name, "already there (no joint moves more than 1 µrad)")
     steps = max(1, math.ceil(math.degrees(travel)))
+    # A start inside the clearance (where a stop from speed can leave the arm) is allowed if
+    # the path leaves it at once, as the safety layer allows: never closer, degree by degree.
+    P_prev = None
     for k in range(steps + 1):
         q = q_start + (q_goal - q_start) * (k / steps)
-        problem = check_geometry(ctx, joint_transforms(model, q), None, False)
-        if problem is not None:
+        P = joint_transforms(model, q)
+        problem = check_geometry(ctx, P, None, False)
+        leaving = P_prev is not None and problem is not None and leaves_clearance(ctx, P_prev, P)
+        if problem is not None and not leaving and (k > 0 or problem[0] is Limit.WORKSPACE):
             raise PlanError(name, f"the joint path to {name} at {100.0 * k / steps:.0f} %: {problem[1]}")
+        P_prev = P if problem is not None else None
     dur = _nominal_duration(model, cfg, q_start, q_goal, scene.durations.get(name, scene.durations["home"]))
     segments = {name: _joint_path_segment(model, name, q_start, q_goal, 8, dur, cfg.time_scaling)}
     goal = _waypoint(model, name, fk(model, q_goal), q_goal.copy())

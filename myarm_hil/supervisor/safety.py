@@ -14,7 +14,11 @@ Order of the limits, each on the output of the one before:
 6. workspace on the predicted next pose: link points, tool and held cube above the table and
    outside the box (except, while inserting, through the hole channel), tool inside the
    workspace box. A predicted violation cannot be fixed by scaling: the arm is held and the
-   result carries a violation, which the loop latches as a fault.
+   result carries a violation, which the loop latches as a fault. The one exception is the
+   counterpart of 5's "only inward": an arm (not holding the cube) that is already inside the
+   clearance of the table or the box, without touching, as a stop from speed can leave it, may
+   move when the predicted pose is farther from both and its tool inside the workspace
+   (:func:`leaves_clearance`); otherwise nothing could take it away, not even the way home.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ class Limit(enum.Enum):
     TABLE = "table"
     KEEP_OUT = "keep_out"
     WORKSPACE = "workspace"
+    LEAVING_CLEARANCE = "leaving_clearance"
 
 
 @dataclass(frozen=True)
@@ -191,8 +196,26 @@ def limit_command(
     problem = check_geometry(ctx, P_next, T_ee_cube, allow_channel)
     if problem is not None:
         limit, message = problem
+        if (
+            T_ee_cube is None
+            and limit in (Limit.TABLE, Limit.KEEP_OUT)
+            and leaves_clearance(ctx, joint_transforms(model, q), P_next)
+        ):
+            return SafetyResult(dq, q_next, (*reasons, Limit.LEAVING_CLEARANCE), None, scale)
         return _hold(q, [*reasons, limit], limit.value, message)
     return SafetyResult(dq, q_next, tuple(reasons), None, scale)
+
+
+def leaves_clearance(ctx: SafetyContext, P_now: Array, P_next: Array) -> bool:
+    """True when the arm at P_now is inside the clearance of the table or the box without
+    touching either, and at P_next farther from both, with the tool inside the workspace: the
+    motion is on its way out. Standing still there, or any contact, is not."""
+    now = body_clearance(ctx, P_now)
+    if not -ctx.cfg.clearance <= now < 0.0 or body_clearance(ctx, P_next) <= now:
+        return False
+    tcp = (P_next[-1] @ ctx.model.M)[:3, 3].tolist()
+    lim = ctx.limits
+    return all(a <= x <= b for x, a, b in zip(tcp, lim.workspace_min, lim.workspace_max, strict=True))
 
 
 def check_geometry(
