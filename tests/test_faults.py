@@ -326,6 +326,11 @@ def test_from_inside_the_clearance_the_way_home_is_planned_and_runs(
         result = Supervisor(sim, model, scene, cfg, plan, clock=clock).run()
         assert result.result == "done", result.fault
         assert float(np.max(np.abs(sim.truth()[0] - model.home_q))) < 1e-3
+    # A start touching the table is no stop inside the clearance: refused where it starts.
+    r = ik(model, make_T(np.diag([1.0, -1.0, -1.0]), np.array([0.15, 0.0, 0.005])), [q_in])
+    assert r.ok and body_clearance(ctx, joint_transforms(model, r.q)) < -cfg.clearance
+    with pytest.raises(PlanError, match=r"at 0 %: tool -0.005 m above the table"):
+        make_move_plan(model, scene, cfg, r.q, model.home_q, dry_run=False)
     # A path that goes deeper from there is refused, one degree in.
     deeper = q_in.copy()
     deeper[1] += 0.05  # J2 forward: the tool down

@@ -435,17 +435,22 @@ def make_move_plan(
     if travel < 1e-6:
         raise PlanError(name, "already there (no joint moves more than 1 µrad)")
     steps = max(1, math.ceil(math.degrees(travel)))
-    # A start inside the clearance (where a stop from speed can leave the arm) is allowed if
-    # the path leaves it at once, as the safety layer allows: never closer, degree by degree.
-    P_prev = None
+    # A start inside the clearance of the table or the box, not touching (where a stop from
+    # speed can leave the arm), is allowed if the path leaves it as the safety layer lets it:
+    # farther out at every degree until it is clear.
+    P_in = None  # the sample before, while the path is still inside the clearance
     for k in range(steps + 1):
         q = q_start + (q_goal - q_start) * (k / steps)
         P = joint_transforms(model, q)
         problem = check_geometry(ctx, P, None, False)
-        leaving = P_prev is not None and problem is not None and leaves_clearance(ctx, P_prev, P)
-        if problem is not None and not leaving and (k > 0 or problem[0] is Limit.WORKSPACE):
-            raise PlanError(name, f"the joint path to {name} at {100.0 * k / steps:.0f} %: {problem[1]}")
-        P_prev = P if problem is not None else None
+        if problem is not None:
+            if k == 0:
+                allowed = problem[0] is not Limit.WORKSPACE and body_clearance(ctx, P) >= -cfg.clearance
+            else:
+                allowed = P_in is not None and leaves_clearance(ctx, P_in, P)
+            if not allowed:
+                raise PlanError(name, f"the joint path to {name} at {100.0 * k / steps:.0f} %: {problem[1]}")
+        P_in = P if problem is not None else None
     dur = _nominal_duration(model, cfg, q_start, q_goal, scene.durations.get(name, scene.durations["home"]))
     segments = {name: _joint_path_segment(model, name, q_start, q_goal, 8, dur, cfg.time_scaling)}
     goal = _waypoint(model, name, fk(model, q_goal), q_goal.copy())

@@ -17,7 +17,7 @@ Order of the limits, each on the output of the one before:
    result carries a violation, which the loop latches as a fault. The one exception is the
    counterpart of 5's "only inward": an arm (not holding the cube) that is already inside the
    clearance of the table or the box, without touching, as a stop from speed can leave it, may
-   move when the predicted pose is farther from both and its tool inside the workspace
+   move when the predicted pose's smallest gap to them is larger and its tool in the workspace
    (:func:`leaves_clearance`); otherwise nothing could take it away, not even the way home.
 """
 
@@ -208,8 +208,9 @@ def limit_command(
 
 def leaves_clearance(ctx: SafetyContext, P_now: Array, P_next: Array) -> bool:
     """True when the arm at P_now is inside the clearance of the table or the box without
-    touching either, and at P_next farther from both, with the tool inside the workspace: the
-    motion is on its way out. Standing still there, or any contact, is not."""
+    touching either, and at P_next its smallest gap to them (:func:`body_clearance`) is larger,
+    with the tool inside the workspace: the motion is on its way out. Standing still there, or
+    any contact, is not."""
     now = body_clearance(ctx, P_now)
     if not -ctx.cfg.clearance <= now < 0.0 or body_clearance(ctx, P_next) <= now:
         return False
