@@ -8,7 +8,10 @@ reachable poses (ours, modern_robotics' IKinSpace); plan time; one supervisor ti
 the 115200-baud wire limit and against pymycobot. Each target of issue 7 is printed with its
 verdict. A benchmark, not a test: nothing fails on a number.
 
-    python -m bench [--quick] [--json] [--skip driver,rerun,...]
+    python -m bench [--quick] [--json] [--skip driver,rerun,...] [--instructions]
+
+``--instructions`` adds the instructions per tick, counted by valgrind (``bench/instructions.py``;
+about two minutes): unlike the tick's time, it does not move with the host's load.
 
 The reference libraries are optional (``pip install -e '.[bench]'``): a missing one is a
 skipped column, never an error.
@@ -26,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from bench import kinematics, loop
+from bench import instructions, kinematics, loop
 from myarm_hil.config import load_robot, load_scene, load_supervisor
 
 SECTIONS = ("kinematics", "batch", "ik", "loop", "zenoh", "rerun", "driver")
@@ -171,6 +174,17 @@ def report(r: dict[str, Any]) -> str:
             f"p99 {lp['p99_us']:.0f} µs, max {lp['max_us']:.0f} µs"
         )
         lines.append(f"task real-time factor: headless {lp['rtf_headless']:.0f}")
+    ins = r.get("instructions")
+    if ins:
+        if "skipped" in ins:
+            lines.append(f"  instructions per tick: {ins['skipped']}")
+        else:
+            per_tick = ins["per_tick"]
+            rate = f", {per_tick / lp['median_us']:,.0f} per µs at this run's median" if lp else ""
+            lines.append(
+                f"  instructions per tick (callgrind, {ins['ticks']} ticks): {per_tick / 1e3:,.0f} k"
+                f"{rate}; a 200 µs tick needs {per_tick / 200:,.0f} per µs"
+            )
     z = r.get("zenoh")
     if z:
         lines.append(
@@ -207,6 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer samples (about a minute instead of several)")
     ap.add_argument("--json", action="store_true", help="print one JSON object (after the table)")
     ap.add_argument("--skip", default="", help=f"comma-separated sections to skip: {', '.join(SECTIONS)}")
+    ap.add_argument(
+        "--instructions", action="store_true", help="also count instructions per tick with valgrind (~2 min)"
+    )
     args = ap.parse_args(argv)
     skip = {s for s in args.skip.split(",") if s}
     unknown = skip - set(SECTIONS)
@@ -228,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         plan, r["plan"] = loop.plan_row(model, scene, cfg, repeat=1 if quick else 3)
         if "loop" not in skip:
             r["loop"] = loop.tick_row(model, scene, cfg, plan, runs=3 if quick else 10)
+        if args.instructions:
+            r["instructions"] = instructions.instructions_row(model, scene, cfg, plan)
         if "zenoh" not in skip:
             r["zenoh"] = loop.zenoh_rtf(model, scene, cfg, plan, runs=1 if quick else 3)
         if "rerun" not in skip:

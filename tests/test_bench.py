@@ -58,3 +58,33 @@ def test_bench_refuses_an_unknown_section() -> None:
     )
     assert proc.returncode == 2
     assert "unknown section(s) kinematic" in proc.stderr and "allowed: kinematics" in proc.stderr
+
+
+def test_the_instruction_counts_child_runs_the_pickled_plan(tmp_path: Path) -> None:
+    """``--instructions`` runs this child under valgrind (too slow for the suite): here it runs
+    bare, and must run the planned task to the end and print its tick count."""
+    import pickle
+
+    from myarm_hil.backend import SimClock
+    from myarm_hil.config import load_robot, load_scene, load_supervisor
+    from myarm_hil.sim_backend.kinematic import KinematicSim
+    from myarm_hil.supervisor.loop import Supervisor
+    from myarm_hil.supervisor.planner import make_plan
+
+    model, scene, cfg = load_robot(), load_scene(), load_supervisor()
+    plan = make_plan(model, scene, cfg)  # with its dry run, as the bench plans it
+    plan_file = tmp_path / "plan.pkl"
+    plan_file.write_bytes(pickle.dumps(plan))
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench.instructions", str(plan_file), "2"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    clock = SimClock()
+    with KinematicSim(model, clock=clock) as sim:
+        here = Supervisor(sim, model, scene, cfg, plan, clock=clock).run()
+    assert here.result == "done"
+    assert int(proc.stdout) == here.ticks  # the task to its end, as in this process
