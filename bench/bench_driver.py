@@ -34,7 +34,7 @@ import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import serial
@@ -265,7 +265,7 @@ class Reading:
     late: bool  # this read's reply was delayed past the reader's timeout
     true_deg: list[float]
     read_deg: list[float] | None  # None: the library returned -1 (or another non-list)
-    status: str  # "ok", "-1", "previous" (the position one move back), "wrong"
+    status: str  # "ok", "none" (pymycobot's -1, our LinkTimeout), "previous" (one move back), "wrong"
     read_ms: float
 
 
@@ -289,7 +289,7 @@ def wait_until_at(emu: FirmwareEmulator, target_deg: list[float], timeout: float
 
 def classify(read: list[float] | None, truth: list[float], previous: list[float] | None) -> str:
     if read is None:
-        return "-1"
+        return "none"
     r = np.array(read)
     if np.max(np.abs(r - np.array(truth))) <= TOLERANCE_DEG:
         return "ok"
@@ -353,7 +353,12 @@ def lag_ours(
             backend.arm.send_angles(np.radians(deg), 100)
 
         def read() -> list[float] | None:
-            return [float(x) for x in np.degrees(backend.read().q)]
+            # A control read fails fast: a reply later than the link's timeout is a LinkTimeout
+            # (no value), never an older reading.
+            try:
+                return [float(x) for x in np.degrees(backend.read().q)]
+            except LinkTimeout:
+                return None
 
         readings = late_reply_run(emu, targets, s.late_at, late_s, move, read)
         counters = counters_since(backend.link, before)
@@ -385,7 +390,7 @@ def summary(readings: list[Reading]) -> dict[str, object]:
     return {
         "reads": len(readings),
         "mismatches": sum(x != "ok" for x in status),
-        "minus_one": status.count("-1"),
+        "no_value": status.count("none"),
         "previous_position": status.count("previous"),
         "wrong": status.count("wrong"),
         "after_late_reply": [x for r, x in zip(readings, status, strict=True) if r.move > late.move],
@@ -408,21 +413,27 @@ def back_to_back(
     backend.arm.send_angles(target, 10)  # J1 alone at 18 deg/s, for longer than the run
     time.sleep(0.2)  # past the acceleration
     before = link_counters(backend.link)
-    ages: list[float] = []
+    ages: list[float | None] = []  # None: no value (the read failed fast with LinkTimeout)
     for k in range(s.stream_reads):
         if k == s.stream_late_at:
             emu.inject("delay", seconds=late_s)
-        q = backend.read().q
+        try:
+            q = backend.read().q
+        except LinkTimeout:
+            ages.append(None)
+            continue
         ages.append(1000.0 * (float(emu.q[0]) - float(q[0])) / float(emu.dq[0]))
     time.sleep(0.1)
     stale = backend.link.stats.stale_bytes
     backend.read()  # after a pause: its request first discards any reply still unread
     unread = backend.link.stats.stale_bytes - stale
-    others = [a for k, a in enumerate(ages) if k != s.stream_late_at]
+    others = [a for k, a in enumerate(ages) if k != s.stream_late_at and a is not None]
+    late_age = ages[s.stream_late_at]
     return {
         "late_s": late_s,
         "reads": len(ages),
-        "late_read_age_ms": round(ages[s.stream_late_at], 1),
+        "late_read_age_ms": None if late_age is None else round(late_age, 1),
+        "failed_reads": ages.count(None),
         "other_read_age_ms_median": round(statistics.median(others), 1),
         "other_read_age_ms_max": round(max(others), 1),
         "unread_bytes_after": unread,
@@ -576,7 +587,7 @@ def run_lag(model: ArmModel, s: Settings) -> dict[str, object]:
         )
     print("      (the arm stands still while the reply is late; 3b reads back to back while it moves)")
     print(
-        f"   pymycobot: {sv['mismatches']} mismatches in {sv['reads']} reads ({sv['minus_one']} x -1,"
+        f"   pymycobot: {sv['mismatches']} mismatches in {sv['reads']} reads ({sv['no_value']} x -1,"
         f" {sv['previous_position']} x the previous position, {sv['wrong']} x other)"
     )
 
@@ -589,7 +600,7 @@ def run_lag(model: ArmModel, s: Settings) -> dict[str, object]:
     rows = [
         [
             f"{st['late_s']} s",
-            f"{st['late_read_age_ms']} ms",
+            "no value (LinkTimeout)" if st["late_read_age_ms"] is None else f"{st['late_read_age_ms']} ms",
             f"{st['other_read_age_ms_median']} / {st['other_read_age_ms_max']} ms",
             f"{st['unread_bytes_after']}",
         ]
@@ -597,7 +608,8 @@ def run_lag(model: ArmModel, s: Settings) -> dict[str, object]:
     ]
     print(table(["late by", "late read's age", "other reads' age median / max", "unread B after"], rows))
     for st in streams:
-        fresh = st["late_read_age_ms"] <= 2 * st["other_read_age_ms_max"] and st["unread_bytes_after"] == 0
+        late, usual = cast(float | None, st["late_read_age_ms"]), cast(float, st["other_read_age_ms_max"])
+        fresh = (late is None or late <= 2 * usual) and st["unread_bytes_after"] == 0
         verdict = (
             "fresh, nothing left over"
             if fresh

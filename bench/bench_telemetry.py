@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(0.5)
         results["publishing, one subscriber"] = summary(timed_run(model, scene, cfg, plan, [telemetry.sink]))
         time.sleep(0.3)
-        sub.undeclare()
+        sub.undeclare()  # type: ignore[no-untyped-call]
         time.sleep(0.3)
         results["publishing, no subscriber"] = summary(timed_run(model, scene, cfg, plan, [telemetry.sink]))
         telemetry.close()
