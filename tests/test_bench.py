@@ -88,3 +88,25 @@ def test_the_instruction_counts_child_runs_the_pickled_plan(tmp_path: Path) -> N
         here = Supervisor(sim, model, scene, cfg, plan, clock=clock).run()
     assert here.result == "done"
     assert int(proc.stdout) == here.ticks  # the task to its end, as in this process
+
+
+@pytest.mark.timeout(120)
+def test_the_driver_benchmark_runs_and_its_late_reply_findings_hold() -> None:
+    """``bench/bench_driver.py`` as a user runs it. Its times are not checked; what the late
+    reply does is: ours gives no value for the late read and fresh readings after it, where
+    pymycobot returns -1 and then the previous position."""
+    proc = subprocess.run(
+        [sys.executable, "bench/bench_driver.py", "--quick", "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=110,
+    )
+    assert proc.returncode == 0, proc.stderr
+    late = json.loads(proc.stdout.strip().splitlines()[-1])["late_reply"]
+    for ours in (late["ours"], late["ours_same_delay"]):
+        assert ours["no_value"] == 1 and ours["mismatches"] == 1  # the late read alone
+        assert set(ours["after_late_reply"]) == {"ok"}
+    assert late["pymycobot"]["previous_position"] >= 1  # the vendor library's one-reply lag
+    for stream in late["ours_back_to_back"]:
+        assert stream["late_read_age_ms"] is None and stream["unread_bytes_after"] == 0
