@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         if "loop" not in skip:
             r["loop"] = loop.tick_row(model, scene, cfg, plan, runs=3 if quick else 10)
         if args.instructions:
-            r["instructions"] = instructions.instructions_row(model, scene, cfg, plan)
+            r["instructions"] = instructions.instructions_row(plan)
         if "zenoh" not in skip:
             r["zenoh"] = loop.zenoh_rtf(model, scene, cfg, plan, runs=1 if quick else 3)
         if "rerun" not in skip:

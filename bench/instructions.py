@@ -22,8 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from myarm_hil.backend import SimClock
-from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
-from myarm_hil.kinematics.arm import ArmModel
+from myarm_hil.config import load_robot, load_scene, load_supervisor
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
@@ -31,13 +30,11 @@ from myarm_hil.supervisor.plan import Plan
 _TOTALS = re.compile(r"^(?:summary|totals):\s+(\d+)", re.MULTILINE)
 
 
-def instructions_row(
-    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
-) -> dict[str, Any]:
+def instructions_row(plan: Plan) -> dict[str, Any]:
+    """The count for ``plan``, made from the default files (the child loads those)."""
     valgrind = shutil.which("valgrind")
     if valgrind is None:
         return {"skipped": "valgrind is not installed (apt install valgrind)"}
-    del model, scene, cfg  # the child loads the default files, as the plan was made from them
     counts: dict[int, int] = {}
     ticks = 0
     with tempfile.TemporaryDirectory() as tmp:

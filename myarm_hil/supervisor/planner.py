@@ -48,6 +48,7 @@ from myarm_hil.supervisor.safety import (
     SafetyContext,
     body_clearance,
     check_geometry,
+    in_clearance,
     leaves_clearance,
 )
 from myarm_hil.supervisor.scene import WAYPOINTS, TaskPoses, centred_depth, task_poses
@@ -445,7 +446,7 @@ def make_move_plan(
         problem = check_geometry(ctx, P, None, False)
         if problem is not None:
             if k == 0:
-                allowed = problem[0] is not Limit.WORKSPACE and body_clearance(ctx, P) >= -cfg.clearance
+                allowed = problem[0] in (Limit.TABLE, Limit.KEEP_OUT) and in_clearance(ctx, P)
             else:
                 allowed = P_in is not None and leaves_clearance(ctx, P_in, P)
             if not allowed:

@@ -38,7 +38,7 @@ from myarm_hil.kinematics.arm import (
     joint_transforms,
 )
 from myarm_hil.kinematics.lie import Array, all_finite
-from myarm_hil.supervisor.scene import KeepOut, Mask, box_distance, cube_points
+from myarm_hil.supervisor.scene import KeepOut, Mask, box_distance, cube_points, off_axis
 
 
 class Limit(enum.Enum):
@@ -206,17 +206,23 @@ def limit_command(
     return SafetyResult(dq, q_next, tuple(reasons), None, scale)
 
 
+def in_clearance(ctx: SafetyContext, P: Array) -> bool:
+    """True when the arm at P is inside the clearance of the table or the box without touching
+    either (where a stop from speed can leave it)."""
+    return -ctx.cfg.clearance <= body_clearance(ctx, P) < 0.0
+
+
 def leaves_clearance(ctx: SafetyContext, P_now: Array, P_next: Array) -> bool:
-    """True when the arm at P_now is inside the clearance of the table or the box without
-    touching either, and at P_next its smallest gap to them (:func:`body_clearance`) is larger,
-    with the tool inside the workspace: the motion is on its way out. Standing still there, or
-    any contact, is not."""
-    now = body_clearance(ctx, P_now)
-    if not -ctx.cfg.clearance <= now < 0.0 or body_clearance(ctx, P_next) <= now:
+    """True when the arm at P_now is :func:`in_clearance` and at P_next its smallest gap to the
+    table and the box (:func:`body_clearance`) is larger, with the tool inside the workspace: the
+    motion is on its way out. Standing still there, or any contact, is not."""
+    if not in_clearance(ctx, P_now) or body_clearance(ctx, P_next) <= body_clearance(ctx, P_now):
         return False
-    tcp = (P_next[-1] @ ctx.model.M)[:3, 3].tolist()
-    lim = ctx.limits
-    return all(a <= x <= b for x, a, b in zip(tcp, lim.workspace_min, lim.workspace_max, strict=True))
+    return not _outside_workspace(ctx.limits, (P_next[-1] @ ctx.model.M)[:3, 3].tolist())
+
+
+def _outside_workspace(lim: _Limits, tcp: list[float]) -> bool:
+    return any(x < a or x > b for x, a, b in zip(tcp, lim.workspace_min, lim.workspace_max, strict=True))
 
 
 def check_geometry(
@@ -251,9 +257,7 @@ def check_geometry(
     if touching.any():
         if not allow_channel:
             return first_violation(ctx, P, T_ee_cube, allow_channel)
-        hole = xyz[2]
-        across = abs(hole - (hole @ pm.axis)[:, None] * pm.axis).max(axis=1)
-        if (touching & (across >= pm.channel_free)).any():
+        if (touching & (off_axis(xyz[2], pm.axis) >= pm.channel_free)).any():
             return first_violation(ctx, P, T_ee_cube, allow_channel)
     return None
 
@@ -304,7 +308,7 @@ def first_violation(
         return Limit.KEEP_OUT, f"{labels[i]} at {np.round(P_arr[i], 3).tolist()} inside the box"
     wmin, wmax = lim.workspace_min, lim.workspace_max
     tcp = T_ee[:3, 3].tolist()
-    if any(x < a or x > b for x, a, b in zip(tcp, wmin, wmax, strict=True)):
+    if _outside_workspace(lim, tcp):
         return (
             Limit.WORKSPACE,
             f"tool at {np.round(tcp, 3).tolist()} outside the workspace {list(wmin)}…{list(wmax)}",

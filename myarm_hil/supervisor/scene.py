@@ -123,7 +123,7 @@ def _touches(d: Array, inflate: Array | float) -> Mask:
     return np.asarray((d < inflate) | (d <= 0.0))
 
 
-def _off_axis(local: Array, axis: Array) -> Array:
+def off_axis(local: Array, axis: Array) -> Array:
     """Largest coordinate across the channel axis of points in the hole's frame (k, 3)."""
     across = local - (local @ axis)[:, None] * axis
     off: Array = abs(across).max(axis=1)
@@ -146,7 +146,7 @@ def in_channel(scene: SceneConfig, pts: Array, radius: Array | float, tol: float
     local = (pts - scene.T_s_hole[:3, 3]) @ scene.T_s_hole[:3, :3]
     # The channel is a square prism along the axis: |x| and |z| (hole frame) within half the size.
     lim = (0.5 * scene.hole_size + tol + 1e-12) - np.asarray(radius)
-    return np.asarray(_off_axis(local, scene.hole_axis) <= lim)
+    return np.asarray(off_axis(local, scene.hole_axis) <= lim)
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,5 +176,5 @@ class KeepOut:
         mask = _touches(_gap(local[:, :3], self.half_box), inflate)
         if channel_radius is None or not mask.any():
             return mask
-        in_channel = _off_axis(local[:, 3:], self.axis) <= self.channel_half - np.asarray(channel_radius)
+        in_channel = off_axis(local[:, 3:], self.axis) <= self.channel_half - np.asarray(channel_radius)
         return np.asarray(mask & ~in_channel)
