@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from myarm_hil import __version__
-from myarm_hil.backend import Clock, SimClock, WallClock, in_process, open_backend, parse_url
+from myarm_hil.backend import Clock, SimClock, WallClock, in_process, open_backend
 from myarm_hil.config import (
     DEFAULT_ROBOT,
     DEFAULT_SCENE,
@@ -137,7 +137,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(emulate_main(argv[1:]))
     args = _parser().parse_args(argv)
     if args.command == "monitor":
-        return _guarded(args, lambda: _monitor(args))
+        from myarm_hil.cli_service import monitor_command
+
+        return _guarded(args, lambda: monitor_command(args))
     if args.command == "check":
         return _guarded(args, lambda: _check(args))
     try:
@@ -147,7 +149,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "plan":
             return _plan(args, model, scene, cfg)
         if args.command == "serve":
-            return _serve(args, model, scene, cfg)
+            from myarm_hil.cli_service import serve_command
+
+            return serve_command(args, model, scene, cfg)
         return _run(args, model, scene, cfg)
     except PlanError as exc:
         print(f"myarm-hil: plan refused: {exc}", file=sys.stderr)
@@ -205,106 +209,6 @@ def _check(args: argparse.Namespace) -> int:
     print(f"servos        {report['servos']}")
     if "wiggle" in report:
         print(f"wiggle        {report['wiggle']}")
-    return 0
-
-
-def _monitor(args: argparse.Namespace) -> int:
-    import signal
-    import time
-
-    import zenoh
-
-    from myarm_hil.supervisor.monitor import Monitor
-    from myarm_hil.supervisor.telemetry import zenoh_config
-
-    conf = zenoh_config(listen=None if args.zenoh else [], connect=args.connect, file=args.zenoh)
-    stop = False
-
-    def on_signal(signum: int, _frame: object) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    recording = painter = None
-    if args.rerun:
-        from myarm_hil.supervisor import viz
-
-        model = load_robot(args.robot)
-        roots = [f"robots/{args.robot_id}"] if args.robot_id else []
-        recording = _open_rerun(args.rerun, roots, model)
-        painter = viz.RemotePainter(recording, model, load_scene(args.scene), load_supervisor(args.config))
-    with zenoh.open(conf) as session:
-        monitor = Monitor(
-            session, args.robot_id, lost_after=args.lost_after, out=lambda line: print(line, flush=True)
-        )
-        if painter is not None:
-            monitor.listeners.append(painter.listener)
-        try:
-            if args.send:
-                if not args.robot_id:
-                    raise ArmError("--send needs --robot-id")
-                time.sleep(0.3)  # let the session find its peers
-                reply = monitor.send(args.robot_id, args.send, args.payload)
-                print(json.dumps(reply), flush=True)
-                return 0 if reply.get("ok") else 1
-            t0 = time.monotonic()
-            last_status = 0.0
-            while not stop and (args.duration is None or time.monotonic() - t0 < args.duration):
-                now = time.monotonic()
-                monitor.poll(status=now - last_status >= 1.0)
-                if now - last_status >= 1.0:
-                    last_status = now
-                time.sleep(0.02)
-        finally:
-            monitor.close()
-            if painter is not None:
-                painter.close()
-                viz.close_recording(recording)
-    return 0
-
-
-def _serve(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> int:
-    import signal
-
-    import zenoh
-
-    from myarm_hil.supervisor.service import Service
-    from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, zenoh_config
-
-    scheme, _, _ = parse_url(args.backend)
-    clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
-    listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])
-    conf = zenoh_config(listen=listen, connect=args.connect, file=args.zenoh)
-    backend = open_backend(args.backend, model=model, clock=clock)
-    with backend, zenoh.open(conf) as session:
-        service = Service(backend, model, scene, cfg, session, args.robot_id, clock=clock)
-        recording = None
-        if args.rerun:
-            from myarm_hil.supervisor import viz
-
-            recording = _open_rerun(args.rerun, [f"robots/{args.robot_id}"], model)
-            painter = viz.RemotePainter(recording, model, scene, cfg)
-            rid = args.robot_id
-            service.telemetry.listeners.append(lambda kind, msg: painter.listener(rid, kind, msg))
-            service.plan_listeners.append(lambda plan: painter.plan(rid, plan))
-
-        def on_signal(signum: int, _frame: object) -> None:
-            service.shutdown()
-
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-        print(
-            json.dumps({"serving": f"myarm/{args.robot_id}", "listen": listen, "backend": args.backend}),
-            flush=True,
-        )
-        try:
-            service.run()
-        finally:
-            service.close()
-            if recording is not None:
-                painter.close()
-                viz.close_recording(recording)
     return 0
 
 
@@ -402,7 +306,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
         if args.rerun:
             from myarm_hil.supervisor import viz
 
-            recording = _open_rerun(args.rerun, [""], model)
+            recording = open_rerun(args.rerun, [""], model)
             rerun_sink = viz.RerunSink(recording, model, scene, cfg, plan)
             sinks.append(rerun_sink)
             listeners.append(rerun_sink.on_transition)
@@ -443,7 +347,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
     return 0 if result.result == "done" else 1
 
 
-def _open_rerun(spec: str, roots: list[str], model: ArmModel) -> Any:
+def open_rerun(spec: str, roots: list[str], model: ArmModel) -> Any:
     """The recording ``--rerun SPEC`` asks for, laid out for ``roots``; its URL (serve) on stderr."""
     from myarm_hil.supervisor import viz
 

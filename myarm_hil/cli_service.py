@@ -1,0 +1,119 @@
+"""Command line, the Zenoh half: ``myarm-hil serve`` and ``myarm-hil monitor``.
+
+Kept beside :mod:`myarm_hil.cli` (which parses the arguments and reports errors) so the service
+commands can change without touching the task commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from myarm_hil.backend import Clock, SimClock, WallClock, open_backend, parse_url
+from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
+from myarm_hil.errors import ArmError
+from myarm_hil.kinematics.arm import ArmModel
+
+
+def monitor_command(args: argparse.Namespace) -> int:
+    import signal
+    import time
+
+    import zenoh
+
+    from myarm_hil.supervisor.monitor import Monitor
+    from myarm_hil.supervisor.telemetry import zenoh_config
+
+    conf = zenoh_config(listen=None if args.zenoh else [], connect=args.connect, file=args.zenoh)
+    stop = False
+
+    def on_signal(signum: int, _frame: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    recording = painter = None
+    if args.rerun:
+        from myarm_hil.cli import open_rerun
+        from myarm_hil.supervisor import viz
+
+        model = load_robot(args.robot)
+        roots = [f"robots/{args.robot_id}"] if args.robot_id else []
+        recording = open_rerun(args.rerun, roots, model)
+        painter = viz.RemotePainter(recording, model, load_scene(args.scene), load_supervisor(args.config))
+    with zenoh.open(conf) as session:
+        monitor = Monitor(
+            session, args.robot_id, lost_after=args.lost_after, out=lambda line: print(line, flush=True)
+        )
+        if painter is not None:
+            monitor.listeners.append(painter.listener)
+        try:
+            if args.send:
+                if not args.robot_id:
+                    raise ArmError("--send needs --robot-id")
+                time.sleep(0.3)  # let the session find its peers
+                reply = monitor.send(args.robot_id, args.send, args.payload)
+                print(json.dumps(reply), flush=True)
+                return 0 if reply.get("ok") else 1
+            t0 = time.monotonic()
+            last_status = 0.0
+            while not stop and (args.duration is None or time.monotonic() - t0 < args.duration):
+                now = time.monotonic()
+                monitor.poll(status=now - last_status >= 1.0)
+                if now - last_status >= 1.0:
+                    last_status = now
+                time.sleep(0.02)
+        finally:
+            monitor.close()
+            if painter is not None:
+                painter.close()
+                viz.close_recording(recording)
+    return 0
+
+
+def serve_command(
+    args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig
+) -> int:
+    import signal
+
+    import zenoh
+
+    from myarm_hil.supervisor.service import Service
+    from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, zenoh_config
+
+    scheme, _, _ = parse_url(args.backend)
+    clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
+    listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])
+    conf = zenoh_config(listen=listen, connect=args.connect, file=args.zenoh)
+    backend = open_backend(args.backend, model=model, clock=clock)
+    with backend, zenoh.open(conf) as session:
+        service = Service(backend, model, scene, cfg, session, args.robot_id, clock=clock)
+        recording = None
+        if args.rerun:
+            from myarm_hil.cli import open_rerun
+            from myarm_hil.supervisor import viz
+
+            recording = open_rerun(args.rerun, [f"robots/{args.robot_id}"], model)
+            painter = viz.RemotePainter(recording, model, scene, cfg)
+            rid = args.robot_id
+            service.telemetry.listeners.append(lambda kind, msg: painter.listener(rid, kind, msg))
+            service.plan_listeners.append(lambda plan: painter.plan(rid, plan))
+
+        def on_signal(signum: int, _frame: object) -> None:
+            service.shutdown()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        print(
+            json.dumps({"serving": f"myarm/{args.robot_id}", "listen": listen, "backend": args.backend}),
+            flush=True,
+        )
+        try:
+            service.run()
+        finally:
+            service.close()
+            if recording is not None:
+                painter.close()
+                viz.close_recording(recording)
+    return 0
