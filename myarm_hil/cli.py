@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -28,6 +29,7 @@ from myarm_hil.config import (
     load_robot,
     load_scene,
     load_supervisor,
+    shipped_files,
 )
 from myarm_hil.errors import ArmError, PlanError
 from myarm_hil.kinematics.arm import ArmModel
@@ -124,6 +126,10 @@ def _parser() -> argparse.ArgumentParser:
     mon.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML (for --rerun)")
     mon.add_argument("--scene", type=Path, default=DEFAULT_SCENE, help="scene TOML (for --rerun)")
     mon.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML (for --rerun)")
+    files = sub.add_parser("files", help="list the shipped robot, scene and deployment files, or copy them")
+    files.add_argument(
+        "--copy", type=Path, default=None, metavar="DIR", help="copy them into DIR for editing (never overwrites)"
+    )
     # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
     sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)
     return p
@@ -142,6 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _guarded(args, lambda: monitor_command(args))
     if args.command == "check":
         return _guarded(args, lambda: _check(args))
+    if args.command == "files":
+        return _guarded(args, lambda: _files(args.copy))
     try:
         model = load_robot(args.robot)
         scene = load_scene(args.scene)
@@ -176,6 +184,28 @@ def _guarded(args: argparse.Namespace, body: Callable[[], int]) -> int:
         if getattr(args, "json", False):
             print(json.dumps({"result": "error", "error": str(exc)}))
         return 2
+
+
+def _files(copy_to: Path | None) -> int:
+    shipped = shipped_files()
+    if copy_to is None:
+        for path in shipped:
+            print(path)
+        return 0
+    # Check everything before writing anything: a refused copy leaves DIR as it was.
+    clash = [copy_to / p.name for p in shipped if (copy_to / p.name).exists()]
+    if clash:
+        raise ArmError(f"{clash[0]} exists: copy into an empty folder, or move it away first")
+    if copy_to.exists() and not copy_to.is_dir():
+        raise ArmError(f"{copy_to} is not a folder: give a folder to copy the files into")
+    try:
+        copy_to.mkdir(parents=True, exist_ok=True)
+        for path in shipped:
+            shutil.copyfile(path, copy_to / path.name)
+    except OSError as exc:
+        raise ArmError(f"cannot copy into {copy_to}: {exc.strerror}") from None
+    print(f"copied {len(shipped)} files into {copy_to}")
+    return 0
 
 
 def _check(args: argparse.Namespace) -> int:

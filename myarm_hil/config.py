@@ -10,6 +10,7 @@ to a default.
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import tomllib
 from dataclasses import dataclass
@@ -22,10 +23,17 @@ from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel, ChainPoint
 from myarm_hil.kinematics.lie import Array, make_T, rpy_to_R
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
-DEFAULT_ROBOT = CONFIG_DIR / "robot-report.toml"
-DEFAULT_SCENE = CONFIG_DIR / "scene.toml"
-DEFAULT_SUPERVISOR = CONFIG_DIR / "supervisor.toml"
+# The shipped files live inside the package, so an installed wheel finds its defaults from any
+# directory; the checkout's config/ is a link to the same folder (one copy of each file).
+DATA_DIR = Path(str(importlib.resources.files("myarm_hil") / "data"))
+DEFAULT_ROBOT = DATA_DIR / "robot-report.toml"
+DEFAULT_SCENE = DATA_DIR / "scene.toml"
+DEFAULT_SUPERVISOR = DATA_DIR / "supervisor.toml"
+
+
+def shipped_files() -> list[Path]:
+    """The example files that ship with the package (robots, scenes, supervisor, Zenoh, systemd)."""
+    return sorted(p for p in DATA_DIR.iterdir() if p.is_file())
 
 _MISSING = object()
 
@@ -111,15 +119,20 @@ def _number(t: _Table, name: str, value: object, lo: float, hi: float, lo_open: 
     return x
 
 
-def _read(path: str | Path) -> tuple[str, dict[str, Any]]:
+def _read(path: str | Path, what: str) -> tuple[str, dict[str, Any]]:
     p = Path(path)
     name = str(p)
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(name, "<file>", name, "the file does not exist") from None
+        raise ConfigError(
+            name,
+            "<file>",
+            name,
+            f"no such {what} file (give an existing path; `myarm-hil files` lists the shipped ones)",
+        ) from None
     except OSError as exc:
-        raise ConfigError(name, "<file>", name, f"cannot be read ({exc.strerror})") from None
+        raise ConfigError(name, "<file>", name, f"the {what} file cannot be read ({exc.strerror})") from None
     try:
         return name, tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -131,7 +144,7 @@ def _read(path: str | Path) -> tuple[str, dict[str, Any]]:
 
 def load_robot(path: str | Path = DEFAULT_ROBOT) -> ArmModel:
     """Read a robot file into an :class:`ArmModel` (screw axes 6×n rows [ω; v], M 4×4, SI)."""
-    file, data = _read(path)
+    file, data = _read(path, "robot")
     top = _Table(file, data)
     r = top.table("robot")
     name = r.raw("name")
@@ -280,14 +293,15 @@ def load_can_arm(path: str | Path, model: ArmModel) -> CanArmConfig:
     joint, in joint order; ids unique; limits within the model's and the motor's range)."""
     from myarm_hil.driver.damiao import MODELS, PARAM_ID
 
-    file, data = _read(path)
+    file, data = _read(path, "robot")
     top = _Table(file, data)
     if "can" not in data:
         raise ConfigError(
             file,
             "can",
             "<missing>",
-            "a CAN arm needs a [can] table with its motors (an example: --robot config/robot-can-arm.toml)",
+            "a CAN arm needs a [can] table with its motors (the shipped example: --robot "
+            f"{DATA_DIR / 'robot-can-arm.toml'})",
         )
     c = top.table("can")
     bitrate = c.number("bitrate", 1_000_000, lo=10_000, hi=1_000_000, unit="bit/s")
@@ -445,7 +459,7 @@ class SceneConfig:
 
 def load_scene(path: str | Path = DEFAULT_SCENE) -> SceneConfig:
     """Read a scene file into a :class:`SceneConfig`."""
-    file, data = _read(path)
+    file, data = _read(path, "scene")
     top = _Table(file, data)
     table = top.table("table")
     table_z = table.number("z", 0.0, lo=-1.0, hi=1.0, unit="m")
@@ -599,7 +613,7 @@ def load_supervisor(
     path: str | Path = DEFAULT_SUPERVISOR, *, rate_hz: float | None = None
 ) -> SupervisorConfig:
     """Read a supervisor file into a :class:`SupervisorConfig`; ``rate_hz`` overrides the file."""
-    file, data = _read(path)
+    file, data = _read(path, "supervisor")
     top = _Table(file, data)
     d = SupervisorConfig()
     lp = top.table("loop", required=False)

@@ -39,6 +39,9 @@ class ConfigError(ArmError):
         self.key = key
         self.value = value
         self.allowed = allowed
+        if key == "<file>":  # the file itself: its whole path once, never cut
+            super().__init__(f"{file}: {allowed}")
+            return
         shown = repr(value)
         if len(shown) > 80:
             shown = shown[:77] + "..."

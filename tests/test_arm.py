@@ -13,7 +13,7 @@ import modern_robotics as mr
 import numpy as np
 import pytest
 
-from myarm_hil.config import CONFIG_DIR, load_robot
+from myarm_hil.config import DATA_DIR, load_robot
 from myarm_hil.errors import KinematicsError
 from myarm_hil.kinematics import (
     ArmModel,
@@ -52,7 +52,7 @@ def report() -> ArmModel:
 
 @pytest.fixture(scope="module")
 def vendor() -> ArmModel:
-    return load_robot(CONFIG_DIR / "robot-vendor-urdf.toml")
+    return load_robot(DATA_DIR / "robot-vendor-urdf.toml")
 
 
 @pytest.fixture(scope="module", params=["report", "vendor"])

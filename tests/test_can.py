@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from myarm_hil.backend import JointCommand, JointState, SimClock, in_process, open_backend
-from myarm_hil.config import CONFIG_DIR, CanArmConfig, load_can_arm, load_robot, load_scene, load_supervisor
+from myarm_hil.config import DATA_DIR, CanArmConfig, load_can_arm, load_robot, load_scene, load_supervisor
 from myarm_hil.driver import damiao
 from myarm_hil.driver.can_backend import CanArmBackend
 from myarm_hil.errors import BackendError, ConfigError, LinkTimeout, NotConnected
@@ -32,7 +32,7 @@ from myarm_hil.supervisor.loop import Supervisor, TickRecord
 from myarm_hil.supervisor.planner import make_plan
 
 ROOT = Path(__file__).resolve().parent.parent
-CAN_ROBOT = CONFIG_DIR / "robot-can-arm.toml"
+CAN_ROBOT = DATA_DIR / "robot-can-arm.toml"
 DT = 0.05
 CLI = (sys.executable, "-m", "myarm_hil.cli")
 LAST_MOTOR = (

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from myarm_hil.config import (
-    CONFIG_DIR,
+    DATA_DIR,
     DEFAULT_ROBOT,
     DEFAULT_SCENE,
     DEFAULT_SUPERVISOR,
@@ -30,7 +30,7 @@ from myarm_hil.errors import ArmError, ConfigError
 from myarm_hil.kinematics import ArmModel
 from myarm_hil.kinematics.lie import rot_x, rot_y
 
-VENDOR = CONFIG_DIR / "robot-vendor-urdf.toml"
+VENDOR = DATA_DIR / "robot-vendor-urdf.toml"
 Loader = Callable[[Path], Any]
 
 
@@ -52,7 +52,8 @@ def _fails(loader: Loader, path: Path, key: str, value: str, allowed: str) -> Co
     assert err.file == str(path)
     assert str(path) in msg
     assert err.key == key
-    assert f": {key} = " in msg
+    if key != "<file>":  # a file-level error names the file once, without a key
+        assert f": {key} = " in msg
     assert value in msg, f"value {value!r} not in {msg!r}"
     assert allowed in msg, f"allowed {allowed!r} not in {msg!r}"
     assert err.allowed in msg
@@ -63,10 +64,10 @@ def _fails(loader: Loader, path: Path, key: str, value: str, allowed: str) -> Co
 # ------------------------------------------------------------------------------ defaults
 
 
-def test_default_paths_point_at_the_repository_config() -> None:
-    assert DEFAULT_ROBOT == CONFIG_DIR / "robot-report.toml"
-    assert DEFAULT_SCENE == CONFIG_DIR / "scene.toml"
-    assert DEFAULT_SUPERVISOR == CONFIG_DIR / "supervisor.toml"
+def test_default_paths_point_at_the_package_data() -> None:
+    assert DEFAULT_ROBOT == DATA_DIR / "robot-report.toml"
+    assert DEFAULT_SCENE == DATA_DIR / "scene.toml"
+    assert DEFAULT_SUPERVISOR == DATA_DIR / "supervisor.toml"
     for p in (DEFAULT_ROBOT, DEFAULT_SCENE, DEFAULT_SUPERVISOR, VENDOR):
         assert p.is_file()
 
@@ -107,7 +108,7 @@ def test_load_robot_vendor_urdf() -> None:
 
 
 def test_load_robot_accepts_a_relative_string_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.chdir(CONFIG_DIR.parent)
+    monkeypatch.chdir(DATA_DIR.parent.parent)  # the checkout: config/ links to the package data
     m = load_robot("config/robot-vendor-urdf.toml")
     assert m.name == "myarm300pi-vendor-urdf"
     assert m.source == "config/robot-vendor-urdf.toml"
@@ -183,9 +184,19 @@ def dataclass_values(obj: object, skip: set[str]) -> dict[str, Any]:
 
 def test_missing_file(tmp_path: Path) -> None:
     path = tmp_path / "nope.toml"
-    for loader in (load_robot, load_scene, load_supervisor):
-        err = _fails(loader, path, "<file>", str(path), "does not exist")
+    for loader, what in ((load_robot, "robot"), (load_scene, "scene"), (load_supervisor, "supervisor")):
+        err = _fails(loader, path, "<file>", str(path), f"no such {what} file")
         assert err.value == str(path)
+
+
+def test_a_missing_file_with_a_long_path_is_named_once_and_whole(tmp_path: Path) -> None:
+    path = tmp_path / ("a-folder-with-a-long-name-" * 4) / "scene.toml"
+    with pytest.raises(ConfigError) as exc:
+        load_scene(path)
+    message = str(exc.value)
+    assert message.count(str(path)) == 1, message
+    assert "..." not in message
+    assert "myarm-hil files" in message
 
 
 def test_invalid_toml_syntax_names_the_line(tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from myarm_hil.backend import Backend, Clock, JointCommand, JointState, SimClock, WallClock, open_backend
-from myarm_hil.config import CONFIG_DIR, load_robot
+from myarm_hil.config import DATA_DIR, load_robot
 from myarm_hil.errors import BackendError, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
 
@@ -64,7 +64,7 @@ def _make(kind: str) -> Rig:
         b = open_backend("emulator://?query_delay=0.002", model=model, clock=clock)
         # readings are whole hundredths of a degree; the emulated servos ramp up on a trapezoid
         return Rig(kind, b, clock, model, lambda: b.emulator.q, math.radians(0.011), 0.35)  # type: ignore[attr-defined]
-    model = load_robot(CONFIG_DIR / "robot-can-arm.toml")
+    model = load_robot(DATA_DIR / "robot-can-arm.toml")
     clock = SimClock()
     b = open_backend(f"can://virtual/contract-{uuid.uuid4().hex[:8]}", model=model, clock=clock)
     # the wire's position step at the table's PMAX of 4 rad is 8 rad / 65535

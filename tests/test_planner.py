@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from myarm_hil.backend import SimClock
-from myarm_hil.config import CONFIG_DIR, load_robot, load_scene, load_supervisor
+from myarm_hil.config import DATA_DIR, load_robot, load_scene, load_supervisor
 from myarm_hil.errors import PlanError, UnreachableError
 from myarm_hil.kinematics import fk, joint_margin
 from myarm_hil.kinematics.lie import pose_error
@@ -30,7 +30,7 @@ CFG = load_supervisor()
 
 
 def scene_file(tmp_path: Path, old: str, new: str, base: str = "scene.toml") -> Path:
-    text = (CONFIG_DIR / base).read_text()
+    text = (DATA_DIR / base).read_text()
     assert text.count(old) == 1, f"{old!r} must occur once in {base}"
     p = tmp_path / "scene.toml"
     p.write_text(text.replace(old, new))
@@ -122,11 +122,11 @@ def test_report_hover_is_refused_with_the_reach(tmp_path: Path) -> None:
 
 
 def test_vendor_model_refuses_the_default_scene_and_runs_its_own() -> None:
-    vendor = load_robot(CONFIG_DIR / "robot-vendor-urdf.toml")
+    vendor = load_robot(DATA_DIR / "robot-vendor-urdf.toml")
     with pytest.raises(UnreachableError) as exc:
         make_plan(vendor, SCENE, CFG, dry_run=False)
     assert exc.value.where == "place"
-    scene_v = load_scene(CONFIG_DIR / "scene-vendor.toml")
+    scene_v = load_scene(DATA_DIR / "scene-vendor.toml")
     plan_v = make_plan(vendor, scene_v, CFG)
     res = run(plan_v, model=vendor, scene=scene_v)
     assert res.result == "done"
