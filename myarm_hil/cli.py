@@ -128,7 +128,7 @@ def _parser() -> argparse.ArgumentParser:
     mon.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML (for --rerun)")
     files = sub.add_parser("files", help="list the shipped robot, scene and deployment files, or copy them")
     files.add_argument(
-        "--copy", type=Path, default=None, metavar="DIR", help="copy them into DIR for editing (never overwrites)"
+        "--copy", type=Path, default=None, metavar="DIR", help="copy them into DIR to edit (never overwrites)"
     )
     # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
     sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)

@@ -35,6 +35,7 @@ def shipped_files() -> list[Path]:
     """The example files that ship with the package (robots, scenes, supervisor, Zenoh, systemd)."""
     return sorted(p for p in DATA_DIR.iterdir() if p.is_file())
 
+
 _MISSING = object()
 
 
