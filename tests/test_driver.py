@@ -4,11 +4,13 @@ the vendor-library backend, and the task end to end over emulator://."""
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
 import subprocess
 import sys
+import termios
 import time
 import warnings
 from collections.abc import Iterator
@@ -16,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import serial
 
 from myarm_hil.backend import Backend, JointCommand, WallClock, open_backend
 from myarm_hil.config import load_robot
@@ -123,6 +126,79 @@ def test_closed_link_fails_loudly(link: SerialLink, emulator: FirmwareEmulator) 
     with pytest.raises(BackendError):
         MyArm(link).angles()
         MyArm(link).angles()
+
+
+class FakePort:
+    """A port whose ``write``, ``flush`` or ``read`` raises ``exc`` (``fail_at``), as a USB-serial
+    adapter unplugged or a pty hung up does; ``open`` raises ``open_exc``. Otherwise silent."""
+
+    def __init__(self, fail_at: str = "", exc: BaseException | None = None) -> None:
+        self.fail_at = fail_at
+        self.exc = exc
+        self.open_exc: BaseException | None = None
+        self.exclusive = False
+        self.rts = True
+        self.written = bytearray()
+
+    def _maybe_fail(self, point: str) -> None:
+        if point == self.fail_at and self.exc is not None:
+            raise self.exc
+
+    def open(self) -> None:
+        if self.open_exc is not None:
+            raise self.open_exc
+
+    def close(self) -> None:
+        pass
+
+    @property
+    def in_waiting(self) -> int:
+        return 0
+
+    def reset_input_buffer(self) -> None:
+        pass
+
+    def write(self, data: bytes) -> int:
+        self._maybe_fail("write")
+        self.written += data
+        return len(data)
+
+    def flush(self) -> None:
+        self._maybe_fail("flush")
+
+    def read(self, n: int = 1) -> bytes:
+        self._maybe_fail("read")
+        return b""
+
+
+def fake_link(port: FakePort, url: str = "/dev/ttyUSB7") -> SerialLink:
+    return SerialLink(url, timeout=0.05, retries=0, resync=0.01, opener=lambda *a, **k: port)
+
+
+PORT_ERRORS = {
+    # What each layer raises for an unplugged adapter or a hung-up pty (EIO).
+    "termios.error": lambda: termios.error(errno.EIO, "Input/output error"),
+    "OSError": lambda: OSError(errno.EIO, "Input/output error"),
+    "SerialException": lambda: serial.SerialException(
+        "device reports readiness to read but returned no data (device disconnected?)"
+    ),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(PORT_ERRORS))
+@pytest.mark.parametrize("point", ["write", "flush", "read"])
+def test_a_dead_port_is_connection_failed_naming_the_port_and_the_step(point: str, kind: str) -> None:
+    cause = PORT_ERRORS[kind]()
+    lk = fake_link(FakePort(point, cause))
+    with lk, pytest.raises(ConnectionFailed) as exc:
+        lk.request(p.encode_query(Command.GET_ANGLES), Command.GET_ANGLES)
+    text = str(exc.value)
+    assert exc.value.__cause__ is cause
+    assert "/dev/ttyUSB7" in text and f"{point} failed" in text
+    assert ("device disconnected" if kind == "SerialException" else "Input/output error") in text
+    if point != "read":  # a motion frame meets the same
+        with lk, pytest.raises(ConnectionFailed, match=f"{point} failed"):
+            lk.send(p.encode_query(Command.STOP))
 
 
 def test_link_errors_are_typed(tmp_path: Path) -> None:

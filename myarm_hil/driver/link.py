@@ -32,6 +32,26 @@ from myarm_hil.errors import ConnectionFailed, LinkTimeout, NotConnected
 
 log = logging.getLogger(__name__)
 
+# What a port that went away raises (a USB-serial adapter unplugged, a pty hung up): pyserial's
+# SerialException, OSError from read/write/ioctl, and termios.error from flush (tcdrain) and
+# reset_input_buffer (tcflush), which is no OSError.
+try:
+    import termios
+
+    PORT_ERRORS: tuple[type[Exception], ...] = (serial.SerialException, OSError, termios.error)
+except ImportError:  # not POSIX: pyserial raises only the first two there
+    PORT_ERRORS = (serial.SerialException, OSError)
+_OPEN_ERRORS: tuple[type[Exception], ...] = (*PORT_ERRORS, ValueError)  # ValueError: a bad URL
+
+
+def describe_port_error(exc: BaseException) -> str:
+    """``exc`` in words: termios.error's bare ``(5, 'Input/output error')`` as an OSError's."""
+    args = exc.args
+    if not isinstance(exc, OSError) and len(args) == 2 and isinstance(args[0], int):
+        return f"[Errno {args[0]}] {args[1]}"
+    return str(exc) or type(exc).__name__
+
+
 BAUD = 115200  # the myArm 300 Pi's base controller (not the 1 000 000 of other Elephant arms)
 
 
@@ -97,7 +117,7 @@ class SerialLink:
                 port.exclusive = True  # one owner: a second opener fails instead of interleaving
             port.rts = False  # as the vendor library: RTS high resets some controller boards
             port.open()
-        except (serial.SerialException, OSError, ValueError) as exc:
+        except _OPEN_ERRORS as exc:
             raise ConnectionFailed(f"cannot open {self.url}: {exc}") from exc
         self._port = port
         self._parser = FrameParser()
@@ -107,8 +127,8 @@ class SerialLink:
         if port is not None:
             try:
                 port.close()
-            except (serial.SerialException, OSError) as exc:
-                log.warning("closing %s: %s", self.url, exc)
+            except PORT_ERRORS as exc:
+                log.warning("closing %s: %s", self.url, describe_port_error(exc))
 
     def reconnect(self) -> None:
         """Close and open again (after the link went away)."""
@@ -193,21 +213,30 @@ class SerialLink:
             raise NotConnected(f"{self.url}: link not open")
         return self._port
 
+    def _gone(self, step: str, exc: BaseException) -> ConnectionFailed:
+        return ConnectionFailed(
+            f"{self.url}: {step} failed, the port went away (unplugged, or its other end "
+            f"closed?): {describe_port_error(exc)}"
+        )
+
     def _write(self, data: bytes) -> None:
         port = self._need()
         try:
             port.write(data)
+        except PORT_ERRORS as exc:
+            raise self._gone("write", exc) from exc
+        try:
             port.flush()
-        except (serial.SerialException, OSError) as exc:
-            raise ConnectionFailed(f"{self.url}: write failed: {exc}") from exc
+        except PORT_ERRORS as exc:
+            raise self._gone("flush", exc) from exc
 
     def _read_some(self) -> bytes:
         port = self._need()
         try:
             n = port.in_waiting
             data: bytes = port.read(n if n > 0 else 1)
-        except (serial.SerialException, OSError) as exc:
-            raise ConnectionFailed(f"{self.url}: read failed: {exc}") from exc
+        except PORT_ERRORS as exc:
+            raise self._gone("read", exc) from exc
         return data
 
     def _discard_input(self) -> None:
@@ -217,8 +246,8 @@ class SerialLink:
             if waiting:
                 self.stats.stale_bytes += waiting
                 port.reset_input_buffer()
-        except (serial.SerialException, OSError) as exc:
-            raise ConnectionFailed(f"{self.url}: {exc}") from exc
+        except PORT_ERRORS as exc:
+            raise self._gone("discarding stale input", exc) from exc
         self.stats.stale_bytes += self._parser.pending
         self._parser.reset()
 
