@@ -115,7 +115,7 @@ def test_no_reply_is_a_link_timeout(link: SerialLink, emulator: FirmwareEmulator
     with pytest.raises(LinkTimeout) as exc:
         MyArm(link).angles()
     assert isinstance(exc.value, TimeoutError)
-    assert "0x20" in str(exc.value) and "3 tries" in str(exc.value)
+    assert "get-angles" in str(exc.value) and "3 tries" in str(exc.value)
     assert time.monotonic() - t0 < 2.0
 
 
@@ -199,6 +199,58 @@ def test_a_dead_port_is_connection_failed_naming_the_port_and_the_step(point: st
     if point != "read":  # a motion frame meets the same
         with lk, pytest.raises(ConnectionFailed, match=f"{point} failed"):
             lk.send(p.encode_query(Command.STOP))
+
+
+@pytest.mark.parametrize(
+    "refusal",
+    [
+        # pyserial's own form of os.open's EACCES, and the bare one.
+        serial.SerialException(
+            errno.EACCES,
+            "could not open port /dev/ttyAMA0: [Errno 13] Permission denied: '/dev/ttyAMA0'",
+        ),
+        PermissionError(errno.EACCES, "Permission denied", "/dev/ttyAMA0"),
+    ],
+    ids=["SerialException", "PermissionError"],
+)
+def test_a_refused_port_gives_the_dialout_hint(refusal: BaseException) -> None:
+    port = FakePort()
+    port.open_exc = refusal
+    with pytest.raises(ConnectionFailed) as exc:
+        fake_link(port, "/dev/ttyAMA0").open()
+    text = str(exc.value)
+    assert "/dev/ttyAMA0" in text and "permission denied" in text.lower()
+    assert "dialout" in text and "usermod" in text
+
+
+def test_another_open_error_has_no_dialout_hint() -> None:
+    port = FakePort()
+    port.open_exc = serial.SerialException(
+        errno.ENOENT, "could not open port /dev/ttyAMA9: [Errno 2] No such file or directory"
+    )
+    with pytest.raises(ConnectionFailed) as exc:
+        fake_link(port, "/dev/ttyAMA9").open()
+    assert "No such file" in str(exc.value) and "dialout" not in str(exc.value)
+
+
+def test_a_silent_device_names_the_request_in_words() -> None:
+    # A real pty nobody answers on: every request times out, deterministically.
+    master, slave = os.openpty()
+    try:
+        lk = SerialLink(os.ttyname(slave), timeout=0.1, retries=0, resync=0.01)
+        with lk, pytest.raises(LinkTimeout) as exc:
+            MyArm(lk).angles()
+        text = str(exc.value)
+        assert "no reply to get-angles within 100 ms" in text
+        assert "is the arm powered" in text and "baud rate 115200" in text
+        assert "0x20" not in text
+        assert p.command_name(0x99) == "command 0x99"  # a code the protocol does not know
+        lk.baudrate = 1_000_000
+        with lk, pytest.raises(LinkTimeout, match=r"no reply to get-system-version .* 1000000"):
+            MyArm(lk).system_version()
+    finally:
+        os.close(master)
+        os.close(slave)
 
 
 def test_link_errors_are_typed(tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ Built on ``serial.serial_for_url``, so a device path, ``socket://host:port``, ``
 
 from __future__ import annotations
 
+import errno
 import logging
 import threading
 import time
@@ -27,7 +28,7 @@ from typing import Any, Self
 
 import serial
 
-from myarm_hil.driver.protocol import Frame, FrameParser
+from myarm_hil.driver.protocol import Frame, FrameParser, command_name
 from myarm_hil.errors import ConnectionFailed, LinkTimeout, NotConnected
 
 log = logging.getLogger(__name__)
@@ -118,7 +119,12 @@ class SerialLink:
             port.rts = False  # as the vendor library: RTS high resets some controller boards
             port.open()
         except _OPEN_ERRORS as exc:
-            raise ConnectionFailed(f"cannot open {self.url}: {exc}") from exc
+            if isinstance(exc, PermissionError) or getattr(exc, "errno", None) == errno.EACCES:
+                raise ConnectionFailed(
+                    f"cannot open {self.url}: permission denied: your user may not use the port; "
+                    "add it to the dialout group (sudo usermod -aG dialout $USER) and log in again"
+                ) from exc
+            raise ConnectionFailed(f"cannot open {self.url}: {describe_port_error(exc)}") from exc
         self._port = port
         self._parser = FrameParser()
 
@@ -185,8 +191,15 @@ class SerialLink:
                     break
                 self._resync(cmd, data, time.monotonic() + self.resync)
         raise LinkTimeout(
-            f"{self.url}: no reply to command 0x{cmd:02X} within {wait * 1000:.0f} ms ({tries} tries)"
+            f"{self.url}: no reply to {command_name(cmd)} within {wait * 1000:.0f} ms "
+            f"({tries} {'try' if tries == 1 else 'tries'}): {self._silence_hint()}"
         )
+
+    def _silence_hint(self) -> str:
+        # The usual causes of a controller that never answers, on the wire we can see.
+        if self.url.startswith(("socket://", "loop://")):
+            return "is the arm powered, the server at the other end running?"
+        return f"is the arm powered, the baud rate {self.baudrate}?"
 
     # -- internals (called with the lock held)
     def _resync(self, cmd: int, request: bytes, deadline: float) -> None:

@@ -42,7 +42,7 @@ class MyArm:
         return self.link.request(data, cmd, retries=retries).payload
 
     def _flag(self, cmd: Command, retries: int | None = None) -> int:
-        return p.decode_u8(self._query(p.encode_query(cmd), cmd, retries), cmd.name)
+        return p.decode_u8(self._query(p.encode_query(cmd), cmd, retries), f"{p.command_name(cmd)} reply")
 
     # -- identity
     def system_version(self) -> float:
@@ -56,7 +56,7 @@ class MyArm:
         """0 = no error; 1–7 joint over its limit (the controller's codes)."""
         payload = self._query(p.encode_query(Command.GET_ERROR_INFORMATION), Command.GET_ERROR_INFORMATION)
         if not payload:
-            raise ProtocolError("GET_ERROR_INFORMATION reply has no payload")
+            raise ProtocolError("get-error-information reply has no payload")
         return payload[-1]
 
     # -- power and servos
@@ -129,7 +129,7 @@ class MyArm:
     # -- health
     def servo_health(self) -> ServoHealth:
         def seven(cmd: Command) -> tuple[int, ...]:
-            return p.decode_bytes7(self._query(p.encode_query(cmd), cmd), cmd.name)
+            return p.decode_bytes7(self._query(p.encode_query(cmd), cmd), f"{p.command_name(cmd)} reply")
 
         return ServoHealth(
             tuple(v / 10.0 for v in seven(Command.GET_SERVO_VOLTAGES)),

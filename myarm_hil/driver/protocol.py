@@ -81,6 +81,14 @@ class Command(enum.IntEnum):
     GET_SERVO_TEMPS = 0xE5
 
 
+def command_name(cmd: int) -> str:
+    """A command in words for messages: ``get-angles`` for 0x20; unknown codes as ``command 0x5F``."""
+    try:
+        return Command(cmd).name.lower().replace("_", "-")
+    except ValueError:
+        return f"command 0x{cmd:02X}"
+
+
 # Commands whose sender expects a reply (the rest are fire-and-forget; motion ACKs are optional).
 QUERIES = frozenset(
     {
