@@ -401,9 +401,10 @@ def test_bring_up_report_with_wiggle() -> None:
     assert len(report["joint_limits_deg"]) == 7
     wiggle = report["wiggle"]
     assert "error" not in wiggle
-    # The emulator's full speed is 180°/s: the wiggle measures it back within 15 %.
-    assert wiggle["implied_full_speed_deg_s"] == pytest.approx(180.0, rel=0.15)
-    assert wiggle["mean_speed_deg_s"] == pytest.approx(18.0, rel=0.15)
+    # The emulator's full speed is 180°/s: the wiggle measures it back (tests/test_bringup.py
+    # at other speeds).
+    assert wiggle["implied_full_speed_deg_s"] == pytest.approx(180.0, rel=0.05)
+    assert wiggle["speed_deg_s"] == pytest.approx(18.0, rel=0.05)
 
 
 # ---------------------------------------------------------------------------- vendor library

@@ -3,7 +3,10 @@
 What a first session on new hardware needs to know before letting the supervisor move it:
 firmware versions, power, fresh mode, the firmware's joint limits against the configured ones,
 the measured read rate and round-trip time, servo health, and — only when asked — a ±2° wiggle
-of the wrist joint at low speed, with the speed the joint actually reached.
+of the wrist joint at low speed, with the speed the joint actually reached: the slope of its
+timestamped readings on the constant-speed part of each move (neither the servo's acceleration
+nor the read delay enters it; a mean over the whole move read 143–148 °/s on an emulator set
+to 180).
 """
 
 from __future__ import annotations
@@ -11,15 +14,35 @@ from __future__ import annotations
 import math
 import statistics
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from myarm_hil.driver.backend import MyArmBackend
 from myarm_hil.errors import BackendError, LinkTimeout
+from myarm_hil.kinematics.lie import Array
 
 WIGGLE = math.radians(2.0)
 WIGGLE_SPEED = 10  # percent
+# The wiggle: out to +2°, full-width sweeps between ±2° until enough readings were taken on
+# their constant-speed parts (at least _MIN_SWEEPS, at most _MAX_SWEEPS: a fast joint gives
+# few readings per sweep), back to the start.
+_MIN_SWEEPS = 3
+_MAX_SWEEPS = 12
+_ENOUGH = 30  # readings on the constant-speed parts
+# The part of each move the speed is fitted on (fraction of the way from start to target):
+# the servo's acceleration and braking stay outside it.
+_CRUISE = (0.25, 0.75)
+_ARRIVED = math.radians(0.05)  # [rad] a move is done within this of its target ...
+_STILL = math.radians(0.02)  # [rad] ... with two successive readings this close
+_MOVE_TIMEOUT = 5.0  # [s]
+# A reading's time is the midpoint of its request and reply, off by at most half of how much
+# longer its round trip was than the shortest: one more than _LATE longer (a late reply on a
+# loaded machine) is dropped.
+_LATE = 0.003  # [s]
+_OUTLIER = 3.5  # residuals beyond this many robust standard deviations are dropped
+_WIRE_STEP = math.radians(0.01)  # [rad] the wire's angle resolution
 
 
 def bring_up_report(backend: MyArmBackend, *, move: bool = False, samples: int = 30) -> dict[str, Any]:
@@ -70,32 +93,165 @@ def bring_up_report(backend: MyArmBackend, *, move: bool = False, samples: int =
     return report
 
 
+@dataclass
+class _Move:
+    """The readings taken during one move: times [s], joint angle [rad], round trips [s]."""
+
+    start: float
+    target: float
+    t: list[float] = field(default_factory=list)
+    q: list[float] = field(default_factory=list)
+    rtt: list[float] = field(default_factory=list)
+
+
 def _wiggle(backend: MyArmBackend) -> dict[str, Any]:
+    """Sweep the last joint between ±WIGGLE and fit its speed on the constant-speed parts."""
     arm = backend.arm
     q0 = arm.angles()
     j = backend.n_joints - 1
-    out: dict[str, Any] = {"joint": j + 1, "amplitude_deg": 2.0, "speed_percent": WIGGLE_SPEED}
-    speeds = []
-    for offset in (WIGGLE, -WIGGLE, 0.0):
-        start = arm.angles()
+    out: dict[str, Any] = {
+        "joint": j + 1,
+        "amplitude_deg": math.degrees(WIGGLE),
+        "speed_percent": WIGGLE_SPEED,
+    }
+    moves: list[_Move] = []
+
+    def move_to(offset: float) -> bool:
         target = q0.copy()
-        target[j] = float(np.clip(q0[j] + offset, backend.q_min[j], backend.q_max[j]))
-        t0 = time.monotonic()
+        target[j] = float(np.clip(q0[j] + offset * WIGGLE, backend.q_min[j], backend.q_max[j]))
+        move = _Move(moves[-1].target if moves else float(q0[j]), float(target[j]))
+        moves.append(move)
         arm.send_angles(target, WIGGLE_SPEED)
-        deadline = t0 + 5.0
-        while time.monotonic() < deadline:
-            q = arm.angles()
-            if abs(q[j] - target[j]) < math.radians(0.05):
-                # Mean speed over the move (reads are ~20 ms apart on the real controller:
-                # differencing single readings is too noisy to measure a speed).
-                speeds.append(abs(target[j] - start[j]) / (time.monotonic() - t0))
-                break
-        else:
-            out["error"] = f"J{j + 1} did not reach {math.degrees(target[j]):.2f}° within 5 s"
-            break
-    if speeds:
-        mean = math.degrees(max(speeds))
-        out["mean_speed_deg_s"] = mean
-        # The speed at 100 % this implies (the configured full speed should match it).
-        out["implied_full_speed_deg_s"] = mean * 100.0 / WIGGLE_SPEED
+        deadline = time.monotonic() + _MOVE_TIMEOUT
+        while True:
+            t_sent = time.monotonic()
+            q = float(arm.angles()[j])
+            t_got = time.monotonic()
+            # The controller sampled the joint somewhere within the round trip.
+            move.t.append(0.5 * (t_sent + t_got))
+            move.q.append(q)
+            move.rtt.append(t_got - t_sent)
+            if abs(q - move.target) < _ARRIVED and len(move.q) > 1 and abs(q - move.q[-2]) <= _STILL:
+                return True
+            if t_got > deadline:
+                out["error"] = (
+                    f"J{j + 1} did not reach {math.degrees(move.target):.2f}° within {_MOVE_TIMEOUT:g} s"
+                )
+                return False
+
+    if not move_to(1.0):
+        return out
+    sweeps = 0
+    while sweeps < _MAX_SWEEPS and (
+        sweeps < _MIN_SWEEPS or sum(t.size for t, _ in _cruise_readings(moves)) < _ENOUGH
+    ):
+        if not move_to(-1.0 if sweeps % 2 == 0 else 1.0):
+            return out
+        sweeps += 1
+    if not move_to(0.0):
+        return out
+    span = [m.target - float(q0[j]) for m in moves]
+    out["range_deg"] = [round(math.degrees(min(span)), 3), round(math.degrees(max(span)), 3)]
+    out["sweeps"] = sweeps
+    out.update(_fit_speed(moves))
     return out
+
+
+def _rtt_bound(moves: list[_Move]) -> float:
+    """The longest round trip [s] whose reading's time is trusted."""
+    return min(min(m.rtt) for m in moves) + _LATE
+
+
+def _cruise_readings(moves: list[_Move]) -> list[tuple[Array, Array]]:
+    """Per move long enough: the times [s] and angles [rad] of its readings on the constant-speed
+    part, the angle signed so that every move runs upward; late readings left out."""
+    bound = _rtt_bound(moves)
+    out = []
+    for m in moves:
+        d = m.target - m.start
+        if abs(d) < 0.5 * WIGGLE:  # clipped at a joint limit: too short to cruise
+            continue
+        t, q, rtt = np.array(m.t), np.array(m.q), np.array(m.rtt)
+        progress = (q - m.start) / d
+        keep = (progress >= _CRUISE[0]) & (progress <= _CRUISE[1]) & (rtt <= bound)
+        out.append((t[keep], q[keep] * math.copysign(1.0, d)))
+    return out
+
+
+def _fit_speed(moves: list[_Move]) -> dict[str, Any]:
+    """The speed of the constant-speed parts: one slope for every move, one offset each."""
+    result: dict[str, Any] = {
+        "method": (
+            "least-squares slope of the joint angle against each reading's time (the midpoint "
+            f"of its request and reply) over the middle {100 * (_CRUISE[1] - _CRUISE[0]):.0f} % "
+            f"of each of {len(moves)} moves, one offset per move; readings with a round trip "
+            f"over {1000 * _rtt_bound(moves):.1f} ms and residuals beyond {_OUTLIER:g} robust "
+            "sigma dropped; uncertainty: the fit's standard error plus the worst case of the "
+            "wire's 0.01° steps"
+        ),
+        "samples": sum(len(m.t) for m in moves),
+    }
+    fit = _pooled_slope(_cruise_readings(moves))
+    result["samples_used"] = fit.used
+    if fit.slope is None or fit.slope <= 0.0:
+        result["error"] = f"only {fit.used} readings on the constant-speed part: too few to fit a speed"
+        return result
+    speed, err = math.degrees(fit.slope), math.degrees(fit.se + fit.resolution)
+    result["speed_deg_s"] = speed
+    result["speed_uncertainty_deg_s"] = err
+    # The speed at 100 % this implies (the configured full speed should match it).
+    result["implied_full_speed_deg_s"] = speed * 100.0 / WIGGLE_SPEED
+    result["implied_full_speed_uncertainty_deg_s"] = err * 100.0 / WIGGLE_SPEED
+    return result
+
+
+@dataclass(frozen=True)
+class _Fit:
+    slope: float | None  # [rad/s]; None: too few readings
+    se: float  # its standard error [rad/s]
+    resolution: float  # the most the wire's angle steps can move it [rad/s]
+    used: int  # readings in the fit
+
+
+def _pooled_slope(groups: list[tuple[Array, Array]]) -> _Fit:
+    """The slope of y [rad] against t [s] shared by all groups, one intercept each, refitted
+    without outliers (a reading whose time is off) until none is left."""
+    masks = [np.ones(t.size, dtype=bool) for t, _ in groups]
+    for _ in range(10):
+        parts = [
+            (t[m] - t[m].mean(), y[m] - y[m].mean(), y[m])
+            for (t, y), m in zip(groups, masks, strict=True)
+            if np.count_nonzero(m) >= 2
+        ]
+        used = sum(tc.size for tc, _, _ in parts)
+        dof = used - len(parts) - 1
+        if dof < 1:
+            return _Fit(None, math.inf, math.inf, used)
+        tc = np.concatenate([part[0] for part in parts])
+        yc = np.concatenate([part[1] for part in parts])
+        sxx = float(tc @ tc)
+        slope = float(tc @ yc) / sxx
+        resid = yc - slope * tc
+        se = math.sqrt(float(resid @ resid) / dof / sxx)
+        # A reading is off by at most one wire step, two where it changes sign (truncated
+        # toward zero): the worst case puts the error on the later half of each move.
+        resolution = (
+            sum(
+                (2.0 if y.min() < 0.0 < y.max() else 1.0) * _WIRE_STEP * float(np.sum(g[g > 0.0]))
+                for g, _, y in parts
+            )
+            / sxx
+        )
+        bound = max(_OUTLIER * 1.4826 * float(np.median(np.abs(resid))), _WIRE_STEP)
+        changed = False
+        for i, (t, y) in enumerate(groups):
+            m = masks[i]
+            if np.count_nonzero(m) < 2:
+                continue
+            r = y - y[m].mean() - slope * (t - t[m].mean())
+            new = m & (np.abs(r) <= bound)
+            changed |= bool(np.count_nonzero(new) != np.count_nonzero(m))
+            masks[i] = new
+        if not changed:
+            break
+    return _Fit(slope, se, resolution, used)
