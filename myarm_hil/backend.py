@@ -163,7 +163,11 @@ def parse_url(url: str) -> tuple[str, str, dict[str, str]]:
     """(scheme, path, query) of a backend URL such as ``sim://?lag=0.02``."""
     parts = urlsplit(url)
     if not parts.scheme:
-        raise ConfigError("--backend", "url", url, "must look like scheme://..., e.g. sim://")
+        # A bare device name is the commonest slip: say the URL that opens it.
+        looks_serial = url.startswith("/dev/") or url.upper().startswith("COM") or url.startswith("tty")
+        device = url if not url.startswith("tty") else f"/dev/{url}"
+        hint = f"; for a serial port: serial://{device}" if looks_serial else ""
+        raise ConfigError("--backend", "url", url, f"must look like scheme://..., e.g. sim://{hint}")
     return parts.scheme, parts.netloc + parts.path, dict(parse_qsl(parts.query, keep_blank_values=True))
 
 

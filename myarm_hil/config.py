@@ -625,10 +625,23 @@ def load_supervisor(
     pause_ramp = lp.number("pause_ramp_s", d.pause_ramp, lo=0.0, hi=5.0, unit="s")
     overrun = lp.number("overrun_s", d.overrun, lo=0.001, hi=5.0, unit="s")
     lp.finish()
+    c = top.table("controller", required=False)
+    kp_r = c.number("kp_rotation", d.kp_rotation, lo=0.0, hi=100.0, unit="1/s")
+    kp_t = c.number("kp_translation", d.kp_translation, lo=0.0, hi=100.0, unit="1/s")
+    # The usable rates: a period shorter than the command timeout (or the backend halts between
+    # ticks), and k·dt < 1 for both gains (or every tick overshoots).
+    lowest = max(1.0 / timeout, kp_r, kp_t)
+    why = (
+        f"command_timeout_s = {timeout:g} s needs a period shorter than it"
+        if lowest == 1.0 / timeout
+        else f"a gain of {max(kp_r, kp_t):g} 1/s needs k·dt < 1"
+    )
+    usable = f"must be above {lowest:g} Hz and at most 1000 Hz with {file} ({why})"
     if rate_hz is not None:
-        if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 1000.0):
-            raise ConfigError("--rate", "rate_hz", rate_hz, "must be a number in [1, 1000] Hz")
+        if not (math.isfinite(rate_hz) and lowest < rate_hz <= 1000.0):
+            raise ConfigError("--rate", "rate_hz", rate_hz, usable)
         rate = rate_hz
+    # The file's own rate against the file's own timeout and gains: blame the key that was edited.
     if 1.0 / rate >= timeout:
         raise ConfigError(
             file,
@@ -637,9 +650,6 @@ def load_supervisor(
             f"must be longer than the control period 1/rate_hz = {1.0 / rate:.3f} s, or the "
             "backend halts between ticks",
         )
-    c = top.table("controller", required=False)
-    kp_r = c.number("kp_rotation", d.kp_rotation, lo=0.0, hi=100.0, unit="1/s")
-    kp_t = c.number("kp_translation", d.kp_translation, lo=0.0, hi=100.0, unit="1/s")
     for name, k in (("kp_rotation", kp_r), ("kp_translation", kp_t)):
         if k / rate >= 1.0:
             raise c.fail(name, k, f"must be below rate_hz = {rate} (k·dt ≥ 1 overshoots every tick)")

@@ -329,7 +329,12 @@ def test_unknown_backend_exits_2_with_a_clear_message() -> None:
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize(
     ("url", "words"),
-    [("sim://?lag=abc", ["lag", "abc"]), ("sim://?speed=2", ["speed"]), ("ttyUSB0", ["scheme://"])],
+    [
+        ("sim://?lag=abc", ["lag", "abc"]),
+        ("sim://?speed=2", ["speed"]),
+        ("ttyUSB0", ["scheme://", "serial:///dev/ttyUSB0"]),
+        ("/dev/ttyAMA0", ["serial:///dev/ttyAMA0"]),
+    ],
 )
 def test_bad_backend_url_exits_2(url: str, words: list[str]) -> None:
     d = _cli("run", "--backend", url)
@@ -341,12 +346,14 @@ def test_bad_backend_url_exits_2(url: str, words: list[str]) -> None:
 
 
 @pytest.mark.timeout(120)
-def test_bad_rate_exits_2() -> None:
-    d = _cli("plan", "--rate", "5000")
+@pytest.mark.parametrize("rate", ["5000", "2"])
+def test_bad_rate_exits_2_blaming_the_flag(rate: str) -> None:
+    d = _cli("plan", "--rate", rate)
     assert d.returncode == 2
     assert "Traceback" not in d.stderr
-    assert "--rate" in d.stderr
-    assert "rate_hz" in d.stderr
+    assert d.stderr.startswith("myarm-hil: error: --rate: rate_hz = ")
+    assert "above 10 Hz and at most 1000 Hz" in d.stderr
+    assert d.stderr.count("\n") == 1
 
 
 @pytest.mark.timeout(120)

@@ -837,23 +837,28 @@ def test_rate_override_out_of_range(rate: float) -> None:
     assert err.key == "rate_hz"
     assert err.file == "--rate"
     assert repr(rate) in str(err)
-    assert "[1, 1000] Hz" in str(err)
+    assert "above 10 Hz and at most 1000 Hz" in str(err)
 
 
-def test_rate_override_is_checked_against_the_file(tmp_path: Path) -> None:
-    # 5 Hz is a valid rate, but the file's 0.1 s command timeout is shorter than 0.2 s.
+@pytest.mark.parametrize("rate", [1.0, 2.0, 10.0])
+def test_a_rate_flag_below_what_the_file_allows_blames_the_flag_and_names_the_lowest(rate: float) -> None:
+    # The file's 0.1 s command timeout needs a period shorter than it: above 10 Hz.
     with pytest.raises(ConfigError) as info:
-        load_supervisor(rate_hz=5.0)
+        load_supervisor(rate_hz=rate)
     err = info.value
-    assert err.file == str(DEFAULT_SUPERVISOR)
-    assert err.key == "loop.command_timeout_s"
-    assert "0.200 s" in str(err)
-    # ... and the gains against the overridden rate.
+    assert (err.file, err.key) == ("--rate", "rate_hz")
+    assert "must be above 10 Hz and at most 1000 Hz" in str(err)
+    assert str(DEFAULT_SUPERVISOR) in str(err) and "command_timeout_s = 0.1 s" in str(err)
+    assert load_supervisor(rate_hz=10.5).rate_hz == 10.5
+
+
+def test_the_lowest_rate_follows_the_gains_where_they_bind(tmp_path: Path) -> None:
     path = _edit(tmp_path, DEFAULT_SUPERVISOR, "command_timeout_s = 0.1", "command_timeout_s = 0.9")
+    kp = load_supervisor(path).kp_translation
     with pytest.raises(ConfigError) as info:
-        load_supervisor(path, rate_hz=3.0)
-    assert info.value.key == "controller.kp_translation"
-    assert "rate_hz = 3.0" in str(info.value)
+        load_supervisor(path, rate_hz=kp * 0.9)
+    assert info.value.file == "--rate"
+    assert f"above {kp:g} Hz" in str(info.value) and f"a gain of {kp:g} 1/s" in str(info.value)
 
 
 def test_max_via_points_must_be_whole(tmp_path: Path) -> None:
