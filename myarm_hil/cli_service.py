@@ -19,10 +19,8 @@ def monitor_command(args: argparse.Namespace) -> int:
     import signal
     import time
 
-    import zenoh
-
     from myarm_hil.supervisor.monitor import Monitor
-    from myarm_hil.supervisor.telemetry import zenoh_config
+    from myarm_hil.supervisor.telemetry import open_session, zenoh_config
 
     conf = zenoh_config(listen=None if args.zenoh else [], connect=args.connect, file=args.zenoh)
     stop = False
@@ -42,7 +40,7 @@ def monitor_command(args: argparse.Namespace) -> int:
         roots = [f"robots/{args.robot_id}"] if args.robot_id else []
         recording = open_rerun(args.rerun, roots, model)
         painter = viz.RemotePainter(recording, model, load_scene(args.scene), load_supervisor(args.config))
-    with zenoh.open(conf) as session:
+    with open_session(conf) as session:
         monitor = Monitor(
             session, args.robot_id, lost_after=args.lost_after, out=lambda line: print(line, flush=True)
         )
@@ -77,17 +75,16 @@ def serve_command(
 ) -> int:
     import signal
 
-    import zenoh
-
     from myarm_hil.supervisor.service import Service
-    from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, zenoh_config
+    from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, open_session, zenoh_config
 
     scheme, _, _ = parse_url(args.backend)
     clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
     listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])
     conf = zenoh_config(listen=listen, connect=args.connect, file=args.zenoh)
     backend = open_backend(args.backend, model=model, clock=clock)
-    with backend, zenoh.open(conf) as session:
+    # Zenoh first: a port in use (another serve) is refused before the arm is touched.
+    with open_session(conf) as session, backend:
         service = Service(backend, model, scene, cfg, session, args.robot_id, clock=clock)
         recording = None
         if args.rerun:

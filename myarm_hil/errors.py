@@ -114,3 +114,7 @@ class InvalidTransition(ArmError):
         self.state = state
         self.event = event
         super().__init__(f"event {event!r} is not accepted in state {state!r}")
+
+
+class NetworkError(ArmError):
+    """Zenoh could not listen, connect or open a session (names the endpoint and what to do)."""

@@ -585,3 +585,46 @@ def test_a_fault_in_serve_is_published_with_its_last_ticks_and_no_event_is_lost(
         assert proc.wait(timeout=20) == 0
     finally:
         finish(proc)
+
+
+def assert_one_line_error(out: subprocess.CompletedProcess[str], *parts: str) -> str:
+    """Exit 2 and exactly one stderr line ``myarm-hil: error: ...`` naming ``parts``; no traceback."""
+    assert "Traceback" not in out.stderr, out.stderr
+    lines = out.stderr.splitlines()
+    assert len(lines) == 1, out.stderr
+    assert lines[0].startswith("myarm-hil: error: "), lines[0]
+    for part in parts:
+        assert part in lines[0], (part, lines[0])
+    assert out.returncode == 2, (out.returncode, out.stderr)
+    return lines[0]
+
+
+def test_a_second_serve_on_a_port_in_use_is_one_line_and_exit_2(
+    served: tuple[subprocess.Popen[str], str],
+) -> None:
+    proc, endpoint = served
+    out = run_cli("serve", "--fast", "--robot-id", "r8", "--listen", endpoint)
+    line = assert_one_line_error(out, endpoint, "in use", "--listen")
+    assert "serving" not in out.stdout, out.stdout
+    assert "os error" not in line and ".rs:" not in line, line  # Zenoh's internals stay out
+    assert proc.poll() is None  # the first serve carries on
+
+
+@pytest.mark.parametrize(
+    ("args", "parts"),
+    [
+        # 192.0.2.0/24 is reserved for documentation: no interface here has it.
+        (("serve", "--listen", "tcp/192.0.2.1:7447"), ("tcp/192.0.2.1:7447", "cannot listen", "0.0.0.0")),
+        (("serve", "--listen", "bogus"), ("--listen", "'bogus'", "tcp/")),
+        (("serve", "--connect", "bogus"), ("--connect", "'bogus'", "tcp/")),
+        (("monitor", "--connect", "bogus"), ("--connect", "'bogus'", "tcp/")),
+    ],
+    ids=["unassignable", "listen-bogus", "connect-bogus", "monitor-connect-bogus"],
+)
+def test_zenoh_endpoint_errors_are_one_line_and_exit_2(args: tuple[str, ...], parts: tuple[str, ...]) -> None:
+    extra = (
+        ["--fast", "--listen", f"tcp/127.0.0.1:{free_port()}"] if args[:2] == ("serve", "--connect") else []
+    )
+    out = run_cli(*args, *extra)
+    line = assert_one_line_error(out, *parts)
+    assert "os error" not in line and ".rs:" not in line and "Json5Err" not in line, line

@@ -22,9 +22,11 @@ Key expressions (JSON payloads, encoding ``application/json``):
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
+import re
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -33,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from myarm_hil.backend import JointState
-from myarm_hil.errors import ConfigError
+from myarm_hil.errors import ConfigError, NetworkError
 from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.loop import TickRecord
 
@@ -65,17 +67,103 @@ def zenoh_config(
     try:
         conf = zenoh.Config.from_file(file) if file else zenoh.Config()
     except Exception as exc:  # zenoh raises its own error types for bad files
-        raise ConfigError(str(file), "<file>", file, f"is not a valid Zenoh JSON5 config ({exc})") from None
+        why = _RUST_LOCATION.sub("", str(exc)).strip()
+        raise ConfigError(str(file), "<file>", file, f"is not a valid Zenoh JSON5 config ({why})") from None
     if not file:
         conf.insert_json5("mode", json.dumps("peer"))
         conf.insert_json5("scouting/multicast/enabled", "false")
         if listen is None:
             listen = [DEFAULT_LISTEN]
     if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        _insert_endpoints(conf, "listen", listen)
     if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        _insert_endpoints(conf, "connect", connect)
     return conf
+
+
+_ENDPOINT_FORM = "must be <protocol>/<address>[:<port>], e.g. tcp/127.0.0.1:7447 or tcp/0.0.0.0:7447"
+
+
+def _insert_endpoints(conf: Any, key: str, endpoints: Sequence[str]) -> None:
+    zenoh = _zenoh()
+    try:
+        conf.insert_json5(f"{key}/endpoints", json.dumps(list(endpoints)))
+    except zenoh.ZError:
+        # Zenoh refuses the list as a whole: name the endpoint it objects to.
+        bad: object = list(endpoints)
+        for endpoint in endpoints:
+            try:
+                zenoh.Config().insert_json5(f"{key}/endpoints", json.dumps([endpoint]))
+            except zenoh.ZError:
+                bad = endpoint
+                break
+        raise ConfigError(f"--{key}", "endpoint", bad, _ENDPOINT_FORM) from None
+
+
+def endpoints(conf: Any, key: str) -> list[str]:
+    """The ``listen`` or ``connect`` endpoints ``conf`` holds for its mode."""
+    value = json.loads(conf.get_json(f"{key}/endpoints"))
+    if isinstance(value, dict):  # per mode: {"router": [...], "peer": [...], "client": [...]}
+        value = value.get(json.loads(conf.get_json("mode")) or "peer", [])
+    return [str(e) for e in value] if isinstance(value, list) else []
+
+
+def open_session(conf: Any) -> Any:
+    """``zenoh.open(conf)``; a failure to listen or connect is one :class:`NetworkError` that
+    says where and what to do (Zenoh's own message is a chain of Rust source locations)."""
+    zenoh = _zenoh()
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise NetworkError(
+            open_error_message(str(exc), endpoints(conf, "listen"), endpoints(conf, "connect"))
+        ) from None
+
+
+_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
+_LISTENER = re.compile(r"listener bound to (\S+?): \[.*?: (.+?) \(os error (\d+)\)")
+_PROTOCOL = re.compile(r"not supported for (\S+) protocol")
+_WHY = {
+    errno.EADDRINUSE: "the address is in use (another serve? stop it, or use --listen {scheme}/{host}:PORT "
+    "with another PORT)",
+    errno.EADDRNOTAVAIL: "no network interface of this machine has the address {host} (use "
+    "{scheme}/127.0.0.1:PORT for this machine only, {scheme}/0.0.0.0:PORT for every interface, or an "
+    "address that `ip -brief address` lists)",
+    errno.EACCES: "permission denied (ports below 1024 need privileges: use a PORT of 1024 or more)",
+}
+
+
+def open_error_message(text: str, listen: Sequence[str], connect: Sequence[str]) -> str:
+    """One line for a Zenoh session that did not open: what failed, where, and what to do."""
+    text = _RUST_LOCATION.sub("", text).strip()
+    m = _LISTENER.search(text)
+    if m:
+        endpoint, reason, code = m.group(1), m.group(2), int(m.group(3))
+        scheme, _, address = endpoint.partition("/")
+        host = address.rpartition(":")[0] or address
+        why = _WHY.get(code, reason.lower()).format(scheme=scheme, host=host)
+        return f"cannot listen on {endpoint}: {why}"
+    m = _PROTOCOL.search(text)
+    if m:
+        proto = m.group(1)
+        where = [e for e in [*listen, *connect] if e.startswith(f"{proto}/")] or [*listen, *connect]
+        return (
+            f"cannot use {', '.join(where)}: Zenoh has no {proto!r} transport here "
+            f"(endpoints {_ENDPOINT_FORM}; tcp/ and udp/ are built in)"
+        )
+    if text.startswith("Unable to connect"):
+        return (
+            f"cannot connect to {', '.join(connect)}: nothing answers there "
+            "(is the router or serve running? check the address and port)"
+        )
+    hint = f" (endpoints {_ENDPOINT_FORM})" if "invalid" in text else ""
+    return f"cannot open the Zenoh session ({describe_endpoints(listen, connect)}): {text}{hint}"
+
+
+def describe_endpoints(listen: Sequence[str], connect: Sequence[str]) -> str:
+    """``listen A, connect B`` (the parts that are there), for messages."""
+    parts = [f"{key} {', '.join(eps)}" for key, eps in (("listen", listen), ("connect", connect)) if eps]
+    return "; ".join(parts) or "no endpoints"
 
 
 def quaternion_xyzw(R: np.ndarray) -> list[float]:
