@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from myarm_hil.backend import Clock, SimClock, WallClock, open_backend, parse_url
 from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
-from myarm_hil.errors import ArmError
+from myarm_hil.errors import ArmError, NetworkError
 from myarm_hil.kinematics.arm import ArmModel
+
+CONNECT_TIMEOUT = 5.0  # a monitor that has no peer or router this long after opening gives up [s]
+NOTHING_SEEN_S = 5.0  # a monitor that sees no robot this long after connecting says so [s]
 
 
 def monitor_command(args: argparse.Namespace) -> int:
@@ -20,9 +24,22 @@ def monitor_command(args: argparse.Namespace) -> int:
     import time
 
     from myarm_hil.supervisor.monitor import Monitor
-    from myarm_hil.supervisor.telemetry import open_session, zenoh_config
+    from myarm_hil.supervisor.telemetry import (
+        DEFAULT_LISTEN,
+        describe_endpoints,
+        endpoints,
+        open_session,
+        wait_for_peer,
+        zenoh_config,
+    )
 
-    conf = zenoh_config(listen=None if args.zenoh else [], connect=args.connect, file=args.zenoh)
+    # Without --connect or a file, look where serve listens by default: this machine.
+    connect = args.connect or ([] if args.zenoh else [DEFAULT_LISTEN])
+    conf = zenoh_config(listen=None if args.zenoh else [], connect=connect, file=args.zenoh)
+    targets = endpoints(conf, "connect")
+    where = (
+        f"connected to {', '.join(targets)}" if targets else describe_endpoints(endpoints(conf, "listen"), [])
+    )
     stop = False
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -47,6 +64,16 @@ def monitor_command(args: argparse.Namespace) -> int:
         if painter is not None:
             monitor.listeners.append(painter.listener)
         try:
+            # A peer that cannot reach its endpoints still opens: ask Zenoh whom it reached.
+            if targets and not wait_for_peer(session, CONNECT_TIMEOUT, lambda: stop):
+                if stop:
+                    return 0
+                raise NetworkError(
+                    f"cannot connect to {', '.join(targets)}: no Zenoh peer or router answered within "
+                    f"{CONNECT_TIMEOUT:g} s (is serve running there? give its address with --connect "
+                    "tcp/HOST:PORT; a serve with access control wants credentials: "
+                    "--zenoh config/zenoh-monitor.json5)"
+                )
             if args.send:
                 if not args.robot_id:
                     raise ArmError("--send needs --robot-id")
@@ -56,11 +83,20 @@ def monitor_command(args: argparse.Namespace) -> int:
                 return 0 if reply.get("ok") else 1
             t0 = time.monotonic()
             last_status = 0.0
+            said_nothing_seen = False
             while not stop and (args.duration is None or time.monotonic() - t0 < args.duration):
                 now = time.monotonic()
                 monitor.poll(status=now - last_status >= 1.0)
                 if now - last_status >= 1.0:
                     last_status = now
+                if not said_nothing_seen and now - t0 >= NOTHING_SEEN_S and not monitor.seen:
+                    said_nothing_seen = True  # once: a robot may still come, and it is watched for
+                    who = f"robot {args.robot_id}" if args.robot_id else "robot"
+                    print(
+                        f"myarm-hil: no {who} seen in {NOTHING_SEEN_S:g} s ({where})",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 time.sleep(0.02)
         finally:
             monitor.close()

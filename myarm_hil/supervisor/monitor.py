@@ -3,7 +3,8 @@
 Subscribes to ``myarm/<id>/state``, ``/event`` and ``/alive`` (heartbeat and liveliness) for one
 robot or all (``*``), keeps the latest state per robot, and reports a supervisor as lost when
 its heartbeat stops for ``lost_after`` seconds or its liveliness token disappears — well under
-the 10 s Zenoh lease. Zenoh callbacks only record; :meth:`Monitor.poll` turns that into lines.
+the 10 s Zenoh lease — and as ``down`` when it said it was stopping (a clean shutdown). Zenoh
+callbacks only record; :meth:`Monitor.poll` turns that into lines.
 """
 
 from __future__ import annotations
@@ -13,11 +14,14 @@ import json
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from myarm_hil.errors import ArmError
+
+RATE_WINDOW = 3.0  # the status line's rate counts the states of the last this many seconds [s]
 
 
 @dataclass
@@ -30,8 +34,22 @@ class RobotView:
     last_state: float = -math.inf
     states_seen: int = 0
     first_state: float = math.nan
+    arrivals: deque[float] = field(default_factory=lambda: deque(maxlen=10_000))
     lost: bool = False
     alive: bool = True
+    down: bool = False  # stopped cleanly: silence is expected, not a loss
+
+    def rate(self, now: float) -> float:
+        """States per second over the last :data:`RATE_WINDOW` (0 once they stop)."""
+        while self.arrivals and self.arrivals[0] <= now - RATE_WINDOW:
+            self.arrivals.popleft()
+        n = len(self.arrivals)
+        if self.first_state > now - RATE_WINDOW:
+            # Watched for less than the window: the first state opens the span, it is not in it.
+            span, n = now - self.first_state, n - 1
+        else:
+            span = RATE_WINDOW
+        return n / span if n > 0 and span > 0 else 0.0
 
 
 class Monitor:
@@ -60,6 +78,9 @@ class Monitor:
             session.declare_subscriber(f"myarm/{who}/event", self._on_event),
             session.declare_subscriber(f"myarm/{who}/alive", self._on_beat),
             session.liveliness().declare_subscriber(f"myarm/{who}/alive", self._on_token, history=True),
+            # serve declares this token as it stops cleanly, before its alive token goes: both
+            # are declarations, which Zenoh keeps in order (a put may be overtaken by them).
+            session.liveliness().declare_subscriber(f"myarm/{who}/event", self._on_down_token),
         ]
 
     @staticmethod
@@ -86,6 +107,7 @@ class Monitor:
             view.state = msg
             view.last_state = now
             view.states_seen += 1
+            view.arrivals.append(now)
             if math.isnan(view.first_state):
                 view.first_state = now
             rid = view.robot_id
@@ -95,15 +117,40 @@ class Monitor:
     def _on_event(self, sample: Any) -> None:
         rid = self._robot_of(sample.key_expr)
         text = sample.payload.to_string()
-        with self._lock:
-            self._lines.append(f"{rid} event {text}")
         try:
             msg = json.loads(text)
         except ValueError:
-            return
+            msg = None
+        with self._lock:
+            self._lines.append(f"{rid} event {text}")
+            if isinstance(msg, dict) and msg.get("kind") == "service":
+                if msg.get("status") == "down":
+                    self._mark_down(rid)
+                elif msg.get("status") == "up":
+                    self._mark_up(rid)
         if isinstance(msg, dict):
             for listener in self.listeners:
                 listener(rid, "event", msg)
+
+    def _mark_down(self, rid: str) -> None:
+        view = self._view(rid)
+        if not view.down:
+            view.down = True
+            self._lines.append(f"{rid} down")
+
+    def _mark_up(self, rid: str) -> None:
+        view = self._view(rid)
+        if view.down:
+            view.down = False
+            view.lost = False
+            self._lines.append(f"{rid} up")
+
+    def _on_down_token(self, sample: Any) -> None:
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._lock:
+                self._mark_down(self._robot_of(sample.key_expr))
 
     def _on_beat(self, sample: Any) -> None:
         now = time.monotonic()
@@ -121,7 +168,9 @@ class Monitor:
         with self._lock:
             view = self._view(rid)
             view.alive = sample.kind == zenoh.SampleKind.PUT
-            if not view.alive and not view.lost:
+            if view.alive:
+                self._mark_up(rid)  # a new session of a robot that went down
+            elif not view.lost and not view.down:
                 view.lost = True
                 self._lines.append(f"{rid} LOST (liveliness token gone)")
 
@@ -130,28 +179,36 @@ class Monitor:
         now = time.monotonic()
         with self._lock:
             for view in self.robots.values():
-                if not view.lost and view.last_beat > -math.inf and now - view.last_beat > self.lost_after:
+                if view.lost or view.down:
+                    continue
+                if view.last_beat > -math.inf and now - view.last_beat > self.lost_after:
                     view.lost = True
                     self._lines.append(
                         f"{view.robot_id} LOST (no heartbeat for {now - view.last_beat:.2f} s)"
                     )
             if status:
+                # Nothing to say of a robot until its first state (no "mode=?" placeholders).
                 for view in self.robots.values():
-                    self._lines.append(self._status_line(view, now))
+                    if view.states_seen:
+                        self._lines.append(self._status_line(view, now))
             lines, self._lines = self._lines, []
         for line in lines:
             self.out(line)
 
+    @property
+    def seen(self) -> bool:
+        """Whether any robot's state has arrived."""
+        with self._lock:
+            return any(view.states_seen for view in self.robots.values())
+
     @staticmethod
     def _status_line(view: RobotView, now: float) -> str:
         st = view.state
-        span = view.last_state - view.first_state
-        rate = (view.states_seen - 1) / span if view.states_seen > 1 and span > 0 else 0.0
         fault = st.get("fault")
-        flag = "LOST " if view.lost else ""
+        flag = "down " if view.down else "LOST " if view.lost else ""
         mode = str(st.get("mode", "?")) + (" (paused)" if st.get("paused") else "")
         return (
-            f"{view.robot_id} {flag}mode={mode} seq={st.get('seq', '-')} rate={rate:.1f}Hz "
+            f"{view.robot_id} {flag}mode={mode} seq={st.get('seq', '-')} rate={view.rate(now):.1f}Hz "
             f"margin={_margin_text(st.get('joint_margin'))} fault={fault['code'] if fault else 'none'}"
         )
 

@@ -117,7 +117,7 @@ class Service:
                 # Simulated time passes while idle too (the gripper moves, readings stay fresh).
                 self.clock.sleep_until(self.clock.now() + _IDLE_PERIOD)
         self.backend.hold()
-        self.telemetry.event("service", status="down", mode=self.mode)
+        self.telemetry.announce_down(mode=self.mode)
 
     _job: str | None = None  # "task" or "home": asked for, being planned
     _cancel = False

@@ -15,7 +15,9 @@ Key expressions (JSON payloads, encoding ``application/json``):
   own ``seq``;
 - ``myarm/<id>/alive``: a liveliness token while the session lives, plus a heartbeat put every
   ``heartbeat_s`` from a background thread, so a monitor notices a lost supervisor in well
-  under the Zenoh lease (about 10 s).
+  under the Zenoh lease (about 10 s). On a clean shutdown (:meth:`Telemetry.announce_down`) a
+  liveliness token on ``myarm/<id>/event`` appears before the alive token goes: a monitor shows
+  the robot ``down``, not lost.
 
 ``zenoh`` is imported lazily: the rest of the package works without it.
 """
@@ -160,6 +162,18 @@ def open_error_message(text: str, listen: Sequence[str], connect: Sequence[str])
     return f"cannot open the Zenoh session ({describe_endpoints(listen, connect)}): {text}{hint}"
 
 
+def wait_for_peer(session: Any, timeout: float, stop: Callable[[], bool] = lambda: False) -> bool:
+    """Whether ``session`` reaches a peer or router within ``timeout`` [s] (``stop`` ends it early)."""
+    deadline = time.monotonic() + timeout
+    while not stop():
+        if session.info.peers_zid() or session.info.routers_zid():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.05)
+    return False
+
+
 def describe_endpoints(listen: Sequence[str], connect: Sequence[str]) -> str:
     """``listen A, connect B`` (the parts that are there), for messages."""
     parts = [f"{key} {', '.join(eps)}" for key, eps in (("listen", listen), ("connect", connect)) if eps]
@@ -300,6 +314,7 @@ class Telemetry:
                 "--robot-id", "robot_id", robot_id, "must be a non-empty name without / * $ ? #"
             )
         zenoh = _zenoh()
+        self._session = session
         self.robot_id = robot_id
         self.prefix = f"myarm/{robot_id}"
         self._json = zenoh.Encoding.APPLICATION_JSON
@@ -311,6 +326,7 @@ class Telemetry:
             f"{self.prefix}/alive", encoding=self._json, congestion_control=zenoh.CongestionControl.DROP
         )
         self._token = session.liveliness().declare_token(f"{self.prefix}/alive")
+        self._down_token: Any = None
         self._min_period = 0.0 if not state_rate_hz else 1.0 / state_rate_hz
         self._last_state_t = -math.inf
         self.state_seq = 0
@@ -355,6 +371,13 @@ class Telemetry:
         for listener in self.listeners:
             listener("event", message)
 
+    def announce_down(self, **data: object) -> None:
+        """A clean shutdown: the ``service`` ``down`` event, then a liveliness token on the event
+        key. Declarations travel ahead of data in Zenoh (control priority), so the alive token's
+        removal could overtake the event; it cannot overtake a declaration made before it."""
+        self.event("service", status="down", **data)
+        self._down_token = self._session.liveliness().declare_token(f"{self.prefix}/event")
+
     def on_transition(self, tr: Transition) -> None:
         """Supervisor transition callback: every FSM change is an event; a fault is remembered."""
         if tr.target.value == "fault":
@@ -372,7 +395,9 @@ class Telemetry:
     def close(self) -> None:
         self._stop.set()
         self._beat.join(timeout=1.0)
-        for entity in (self._token, self._state, self._event, self._alive_pub):
+        for entity in (self._token, self._state, self._event, self._alive_pub, self._down_token):
+            if entity is None:
+                continue
             try:
                 entity.undeclare()
             except Exception as exc:  # already gone with the session
