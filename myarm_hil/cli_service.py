@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 
 from myarm_hil.backend import Clock, SimClock, WallClock, open_backend, parse_url
@@ -112,8 +113,15 @@ def serve_command(
     import signal
 
     from myarm_hil.supervisor.service import Service
-    from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, open_session, zenoh_config
+    from myarm_hil.supervisor.telemetry import (
+        DEFAULT_LISTEN,
+        describe_endpoints,
+        endpoints,
+        open_session,
+        zenoh_config,
+    )
 
+    log_to_stderr()
     scheme, _, _ = parse_url(args.backend)
     clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
     listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])
@@ -121,7 +129,17 @@ def serve_command(
     backend = open_backend(args.backend, model=model, clock=clock)
     # Zenoh first: a port in use (another serve) is refused before the arm is touched.
     with open_session(conf) as session, backend:
-        service = Service(backend, model, scene, cfg, session, args.robot_id, clock=clock)
+        where = describe_endpoints(endpoints(conf, "listen"), endpoints(conf, "connect"))
+        service = Service(
+            backend,
+            model,
+            scene,
+            cfg,
+            session,
+            args.robot_id,
+            clock=clock,
+            describe=f"backend {args.backend}, {where}",
+        )
         recording = None
         if args.rerun:
             from myarm_hil.cli import open_rerun
@@ -134,7 +152,7 @@ def serve_command(
             service.plan_listeners.append(lambda plan: painter.plan(rid, plan))
 
         def on_signal(signum: int, _frame: object) -> None:
-            service.shutdown()
+            service.shutdown(signal.Signals(signum).name)
 
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
@@ -150,3 +168,16 @@ def serve_command(
                 painter.close()
                 viz.close_recording(recording)
     return 0
+
+
+def log_to_stderr() -> None:
+    """The package's log as plain lines on stderr: under systemd, the journal (which stamps time,
+    host and unit itself) gets one line per event of serve."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
+    root = logging.getLogger("myarm_hil")
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    root.propagate = False
+    # The loop logs each FSM transition too; the service's mode lines already say it, once.
+    logging.getLogger("myarm_hil.supervisor.loop").setLevel(logging.WARNING)

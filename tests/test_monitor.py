@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
-from test_service import ROOT, finish, free_port, run_cli, start_serve  # noqa: E402
+from test_service import ROOT, Serve, finish, free_port, run_cli, start_serve  # noqa: E402
 
 from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, zenoh_config  # noqa: E402
 
@@ -89,7 +89,7 @@ def status_lines(lines: list[str], rid: str) -> list[str]:
 
 
 @pytest.fixture
-def served() -> Iterator[tuple[subprocess.Popen[str], str]]:
+def served() -> Iterator[tuple[Serve, str]]:
     proc, endpoint = start_serve("--fast")
     try:
         yield proc, endpoint
@@ -141,7 +141,7 @@ def test_monitor_exits_non_zero_when_it_cannot_connect() -> None:
     assert lines[0].startswith("myarm-hil: error: cannot connect to") and endpoint in lines[0], lines[0]
 
 
-def test_a_clean_shutdown_shows_as_down_not_lost(served: tuple[subprocess.Popen[str], str]) -> None:
+def test_a_clean_shutdown_shows_as_down_not_lost(served: tuple[Serve, str]) -> None:
     proc, endpoint = served
     watch = Watch("--connect", endpoint)
     try:
@@ -162,7 +162,7 @@ def test_a_clean_shutdown_shows_as_down_not_lost(served: tuple[subprocess.Popen[
 
 
 def test_the_status_rate_is_recent_not_a_lifetime_average(
-    served: tuple[subprocess.Popen[str], str],
+    served: tuple[Serve, str],
 ) -> None:
     proc, endpoint = served
     watch = Watch("--connect", endpoint)
@@ -184,7 +184,7 @@ def test_the_status_rate_is_recent_not_a_lifetime_average(
 
 
 def test_no_status_line_is_printed_before_a_first_state(
-    served: tuple[subprocess.Popen[str], str],
+    served: tuple[Serve, str],
 ) -> None:
     _, endpoint = served
     # A "robot" whose liveliness token is seen but which never publishes a state.

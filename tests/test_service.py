@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -30,13 +31,35 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+class Serve(subprocess.Popen[str]):
+    """A ``serve`` child whose stderr (its log) goes to a file: a long log (a burst of commands)
+    would fill an unread pipe and block the service."""
+
+    def __init__(self, args: list[str]) -> None:
+        fd, self.log_path = tempfile.mkstemp(prefix="serve-", suffix=".log")
+        os.close(fd)
+        with open(self.log_path, "ab") as log:  # append mode: the child writes, we read any time
+            super().__init__(
+                args,
+                cwd=ROOT,
+                env={**os.environ, "PYTHONPATH": str(ROOT)},
+                stdout=subprocess.PIPE,
+                stderr=log,
+                text=True,
+            )
+
+    def log(self) -> list[str]:
+        """The lines serve has written to stderr so far."""
+        return Path(self.log_path).read_text(encoding="utf-8", errors="replace").splitlines()
+
+
 def start_serve(
     *extra: str, robot_id: str = "r7", backend: str = "sim://", listen: bool = True
-) -> tuple[subprocess.Popen[str], str]:
+) -> tuple[Serve, str]:
     """``myarm-hil serve --backend sim:// --robot-id r7`` on a free loopback port, once it is ready."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     where = ["--listen", endpoint] if listen else []
-    proc = subprocess.Popen(
+    proc = Serve(
         [
             sys.executable,
             "-m",
@@ -48,18 +71,13 @@ def start_serve(
             robot_id,
             *where,
             *extra,
-        ],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+        ]
     )
-    assert proc.stdout is not None and proc.stderr is not None
+    assert proc.stdout is not None
     line = proc.stdout.readline()
     if not line:
         proc.communicate(timeout=10)
-        pytest.fail("serve exited before it was ready")
+        pytest.fail(f"serve exited before it was ready: {proc.log()[-3:]}")
     assert json.loads(line)["serving"] == f"myarm/{robot_id}"
     return proc, endpoint
 
@@ -81,10 +99,12 @@ def finish(proc: subprocess.Popen[str]) -> None:
     if proc.poll() is None:
         proc.kill()
     proc.communicate(timeout=10)  # also closes the pipes
+    if isinstance(proc, Serve):
+        Path(proc.log_path).unlink(missing_ok=True)
 
 
 @pytest.fixture
-def served() -> Iterator[tuple[subprocess.Popen[str], str]]:
+def served() -> Iterator[tuple[Serve, str]]:
     proc, endpoint = start_serve("--fast")
     try:
         yield proc, endpoint
@@ -93,7 +113,7 @@ def served() -> Iterator[tuple[subprocess.Popen[str], str]]:
 
 
 @pytest.fixture
-def served_realtime() -> Iterator[tuple[subprocess.Popen[str], str]]:
+def served_realtime() -> Iterator[tuple[Serve, str]]:
     proc, endpoint = start_serve()
     try:
         yield proc, endpoint
@@ -109,7 +129,7 @@ def ask(session: Any, name: str, payload: str = "{}") -> dict[str, Any]:
 
 
 def test_serve_runs_the_task_on_command_and_stops_on_sigterm(
-    served: tuple[subprocess.Popen[str], str],
+    served: tuple[Serve, str],
 ) -> None:
     proc, endpoint = served
     states: list[dict[str, Any]] = []
@@ -150,10 +170,10 @@ def test_serve_runs_the_task_on_command_and_stops_on_sigterm(
     for state in ("approach", "grasp", "transport", "insert", "release", "retreat", "return", "done"):
         assert state in seen, (state, seen)
     proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=20) == 0, proc.stderr.read() if proc.stderr else ""
+    assert proc.wait(timeout=20) == 0, proc.log()[-5:]
 
 
-def test_estop_latches_until_reset(served: tuple[subprocess.Popen[str], str]) -> None:
+def test_estop_latches_until_reset(served: tuple[Serve, str]) -> None:
     proc, endpoint = served
     with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
         time.sleep(0.5)
@@ -164,11 +184,11 @@ def test_estop_latches_until_reset(served: tuple[subprocess.Popen[str], str]) ->
         assert ask(session, "reset")["mode"] == "idle"
         assert ask(session, "status")["fault"] is None
     proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=20) == 0, proc.stderr.read() if proc.stderr else ""
+    assert proc.wait(timeout=20) == 0, proc.log()[-5:]
 
 
 def test_a_burst_of_bad_commands_is_answered_and_the_loop_keeps_its_rate(
-    served_realtime: tuple[subprocess.Popen[str], str],
+    served_realtime: tuple[Serve, str],
 ) -> None:
     proc, endpoint = served_realtime
     states: list[tuple[float, dict[str, Any]]] = []
@@ -217,7 +237,7 @@ def test_a_burst_of_bad_commands_is_answered_and_the_loop_keeps_its_rate(
 
 
 def test_monitor_reports_a_killed_supervisor_within_half_a_second(
-    served: tuple[subprocess.Popen[str], str],
+    served: tuple[Serve, str],
 ) -> None:
     proc, endpoint = served
     mon = subprocess.Popen(
@@ -256,7 +276,7 @@ def test_monitor_reports_a_killed_supervisor_within_half_a_second(
         reader.join(timeout=5)
 
 
-def test_monitor_sends_a_command(served: tuple[subprocess.Popen[str], str]) -> None:
+def test_monitor_sends_a_command(served: tuple[Serve, str]) -> None:
     proc, endpoint = served
     out = run_cli("monitor", "--connect", endpoint, "--robot-id", "r7", "--send", "status")
     assert out.returncode == 0, out.stderr
@@ -379,13 +399,13 @@ def test_home_gripper_and_commands_out_of_turn() -> None:
             assert all(b > a for a, b in itertools.pairwise(seqs))
             log.close()
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == 0, proc.stderr.read() if proc.stderr else ""
+        assert proc.wait(timeout=20) == 0, proc.log()[-5:]
     finally:
         finish(proc)
 
 
 def test_pause_holds_the_arm_and_resume_finishes_the_task(
-    served_realtime: tuple[subprocess.Popen[str], str],
+    served_realtime: tuple[Serve, str],
 ) -> None:
     proc, endpoint = served_realtime
     events: list[dict[str, Any]] = []
@@ -426,7 +446,7 @@ def test_pause_holds_the_arm_and_resume_finishes_the_task(
 
 
 def test_stop_is_controlled_and_estop_is_immediate(
-    served_realtime: tuple[subprocess.Popen[str], str],
+    served_realtime: tuple[Serve, str],
 ) -> None:
     proc, endpoint = served_realtime
     with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
@@ -583,6 +603,11 @@ def test_a_fault_in_serve_is_published_with_its_last_ticks_and_no_event_is_lost(
         assert {"q", "q_cmd", "dq_cmd", "position_error", "mode"} <= set(fault["log"][-1])
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
+        # The journal's story: the fault with its code, then the reset that cleared it.
+        log = proc.log()
+        at = next(i for i, line in enumerate(log) if "fault encoder_jump: " in line and "J1" in line)
+        assert any("-> fault (encoder_jump: " in line for line in log[:at]), log
+        assert any("command reset: ok" in line for line in log[at:]), log[at:]
     finally:
         finish(proc)
 
@@ -600,7 +625,7 @@ def assert_one_line_error(out: subprocess.CompletedProcess[str], *parts: str) ->
 
 
 def test_a_second_serve_on_a_port_in_use_is_one_line_and_exit_2(
-    served: tuple[subprocess.Popen[str], str],
+    served: tuple[Serve, str],
 ) -> None:
     proc, endpoint = served
     out = run_cli("serve", "--fast", "--robot-id", "r8", "--listen", endpoint)
@@ -628,3 +653,92 @@ def test_zenoh_endpoint_errors_are_one_line_and_exit_2(args: tuple[str, ...], pa
     out = run_cli(*args, *extra)
     line = assert_one_line_error(out, *parts)
     assert "os error" not in line and ".rs:" not in line and "Json5Err" not in line, line
+
+
+def in_order(lines: list[str], *parts: str) -> None:
+    """Each of ``parts`` is in a line, each after the line of the one before it."""
+    at = 0
+    for part in parts:
+        found = next((i for i in range(at, len(lines)) if part in lines[i]), None)
+        assert found is not None, f"{part!r} not after line {at}: {lines[at:][:12]}"
+        at = found + 1
+
+
+def test_serve_logs_one_line_per_event_to_stderr() -> None:
+    proc, endpoint = start_serve("--fast")
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            log = StateLog(session)
+            log.wait(lambda m: m["mode"] == "idle", 10, "idle state")
+            assert ask(session, "status")["ok"] is True
+            assert ask(session, "fly")["error"] == "unknown_command"
+            assert ask(session, "gripper", '{"action": "close"}')["ok"] is True
+            assert ask(session, "start")["ok"] is True
+            log.wait(lambda m: m["mode"] == "done", 90, "task done")
+            assert ask(session, "estop")["ok"] is True
+            assert ask(session, "reset")["mode"] == "idle"
+            log.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+        lines = proc.log()
+    finally:
+        finish(proc)
+    assert not any("Traceback" in line for line in lines), lines
+    in_order(
+        lines,
+        f"up: myarm/r7 (backend sim://, listen {endpoint}), mode idle",
+        "command status: ok",
+        "command fly: refused (unknown_command): 'fly' is not a command",
+        'command gripper {"action": "close"}: ok',
+        "command start: ok, mode planning",
+        "mode idle -> planning",
+        "mode planning -> approach",
+        "mode approach -> grasp",
+        "mode grasp -> transport (grasp point",
+        "mode return -> done",
+        "fault estop: emergency stop requested",
+        "command estop: ok",
+        "command reset: ok, mode idle",
+        "down: SIGTERM, mode idle, arm held",
+    )
+    assert lines[-1].endswith("down: SIGTERM, mode idle, arm held"), lines[-3:]
+    # One line per event: the mode lines are the FSM's transitions, each once.
+    assert sum("-> grasp" in line for line in lines) == 1, lines
+
+
+UNIT = ROOT / "config" / "myarm-hil.service"
+
+
+def test_the_systemd_unit_runs_serve_and_restarts_on_failure() -> None:
+    import configparser
+    import shlex
+
+    from myarm_hil.cli import _parser
+
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.optionxform = str  # type: ignore[assignment,method-assign]  # systemd keys are case-sensitive
+    unit.read(UNIT, encoding="utf-8")
+    argv = shlex.split(unit["Service"]["ExecStart"])
+    assert argv[0].endswith("/.venv/bin/myarm-hil") and argv[1] == "serve", argv
+    args = _parser().parse_args(argv[1:])  # every flag is one serve accepts
+    assert args.command == "serve" and args.backend.startswith("serial:///dev/ttyAMA0"), args
+    assert unit["Service"]["Restart"] == "on-failure"
+    assert unit["Install"]["WantedBy"] == "multi-user.target"
+
+
+def test_the_systemd_unit_passes_systemd_analyze_verify(tmp_path: Path) -> None:
+    import shutil
+
+    analyze, true = shutil.which("systemd-analyze"), shutil.which("true")
+    if analyze is None or true is None:
+        pytest.skip("systemd-analyze is not installed")
+    # verify insists that ExecStart's program exists: the Pi's venv path becomes /bin/true here.
+    text = UNIT.read_text(encoding="utf-8")
+    program = text.split("ExecStart=", 1)[1].split()[0]
+    copy = tmp_path / UNIT.name
+    copy.write_text(text.replace(program, true), encoding="utf-8")
+    out = subprocess.run(
+        [analyze, "verify", "--man=no", str(copy)], capture_output=True, text=True, timeout=60, check=False
+    )
+    # It exits 0 on some mistakes (an unknown Restart= value is "ignored"): stderr must be empty.
+    assert out.returncode == 0 and out.stderr == "", out.stderr

@@ -16,6 +16,10 @@ between ticks, so a command burst never blocks the control loop.
 
 Error codes: ``bad_payload``, ``unknown_command``, ``busy`` (a motion is running or being
 planned), ``faulted`` (reset first), ``not_running``, ``already_paused``, ``not_paused``.
+
+Each event is also one line on this module's logger (start-up, every command and its answer,
+every mode change, every fault with its code, shutdown): under systemd, the journal tells the
+story.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ _QUERIES_PER_TICK = 20
 # Faults after which reset reconnects the backend before holding.
 _RECONNECT_ON = ("backend", "overrun", "tracking")
 _AT_HOME = 2e-3  # no joint farther than this from home: already there [rad]
+_LOGGED_PAYLOAD = 200  # a command's payload in the log is cut to this many characters
 
 
 class Service:
@@ -64,6 +69,7 @@ class Service:
         robot_id: str,
         *,
         clock: Clock,
+        describe: str = "",
     ) -> None:
         self.backend = backend
         self.model = model
@@ -71,7 +77,9 @@ class Service:
         self.cfg = cfg
         self.clock = clock
         self.telemetry = Telemetry(session, robot_id)
-        self.mode = "idle"
+        self.describe = describe  # where it runs, for the start-up line (backend, endpoints)
+        self._mode = "idle"
+        self._stop_reason = ""
         self.fault: dict[str, str] | None = None
         self.last_result: dict[str, object] | None = None
         self._queries: queue.Queue[Any] = queue.Queue()
@@ -81,9 +89,24 @@ class Service:
         self.plan_listeners: list[Callable[[Plan], None]] = []
         self._queryable = session.declare_queryable(f"{self.telemetry.prefix}/cmd/**", self._queries.put)
 
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @mode.setter
+    def mode(self, mode: str) -> None:
+        self._set_mode(mode)
+
+    def _set_mode(self, mode: str, detail: str = "") -> None:
+        if mode != self._mode:
+            log.info("mode %s -> %s%s", self._mode, mode, f" ({detail})" if detail else "")
+            self._mode = mode
+
     # -- lifecycle
-    def shutdown(self) -> None:
-        """Ask the loop to hold the arm and return (thread- and signal-safe)."""
+    def shutdown(self, reason: str = "") -> None:
+        """Ask the loop to hold the arm and return (thread- and signal-safe); ``reason`` (e.g.
+        ``SIGTERM``) goes into the last log line."""
+        self._stop_reason = reason
         self._shutdown.set()
         sup = self._supervisor
         if sup is not None:
@@ -95,6 +118,8 @@ class Service:
 
     def run(self) -> None:
         self.backend.hold()
+        where = f" ({self.describe})" if self.describe else ""
+        log.info("up: %s%s, mode %s", self.telemetry.prefix, where, self.mode)
         self.telemetry.event("service", status="up", mode=self.mode)
         while not self._shutdown.is_set():
             self._answer_queries()
@@ -117,6 +142,7 @@ class Service:
                 # Simulated time passes while idle too (the gripper moves, readings stay fresh).
                 self.clock.sleep_until(self.clock.now() + _IDLE_PERIOD)
         self.backend.hold()
+        log.info("down: %s, mode %s, arm held", self._stop_reason or "shutdown", self.mode)
         self.telemetry.announce_down(mode=self.mode)
 
     _job: str | None = None  # "task" or "home": asked for, being planned
@@ -138,32 +164,39 @@ class Service:
 
     def _answer(self, query: Any) -> None:
         name = str(query.key_expr).rsplit("/", 1)[-1]
+        said = name  # the command as the log shows it: its name, and its payload when it has one
         try:
             text = query.payload.to_string() if query.payload is not None else ""
+            if text.strip() not in ("", "{}"):
+                said = f"{name} {text.strip()[:_LOGGED_PAYLOAD]}"
             args = json.loads(text) if text.strip() else {}
             if not isinstance(args, dict):
                 raise ValueError("the payload must be a JSON object")
         except (ValueError, UnicodeDecodeError) as exc:
-            self._error(query, "bad_payload", f"{name}: {exc}")
+            self._error(query, said, "bad_payload", f"{name}: {exc}")
             return
         if name not in COMMANDS:
-            self._error(query, "unknown_command", f"{name!r} is not a command; known: {', '.join(COMMANDS)}")
+            self._error(
+                query, said, "unknown_command", f"{name!r} is not a command; known: {', '.join(COMMANDS)}"
+            )
             return
         try:
             reply = getattr(self, f"_cmd_{name}")(args)
         except _Refused as exc:
-            self._error(query, exc.code, str(exc))
+            self._error(query, said, exc.code, str(exc))
             return
         except ArmError as exc:  # the backend failed while obeying: a fault, and said so
-            self._error(query, "backend", f"{name}: {exc}")
+            self._error(query, said, "backend", f"{name}: {exc}")
             self._latch("backend", str(exc))
             return
         # On our own key (the query may have a wildcard robot id: each robot answers as itself).
         query.reply(f"{self.telemetry.prefix}/cmd/{name}", json.dumps({"ok": True, "command": name, **reply}))
+        log.info("command %s: ok%s", said, f", mode {reply['mode']}" if "mode" in reply else "")
         self.telemetry.event("command", command=name, ok=True)
 
-    def _error(self, query: Any, code: str, message: str) -> None:
+    def _error(self, query: Any, said: str, code: str, message: str) -> None:
         query.reply_err(json.dumps({"ok": False, "error": code, "message": message}))
+        log.info("command %s: %s (%s): %s", said, "failed" if code == "backend" else "refused", code, message)
         self.telemetry.event("command", command=str(query.key_expr).rsplit("/", 1)[-1], ok=False, error=code)
 
     @property
@@ -243,6 +276,7 @@ class Service:
     def _cmd_estop(self, args: dict[str, object]) -> dict[str, object]:
         self.backend.hold()
         self.fault = {"code": "estop", "message": "emergency stop requested"}
+        log.warning("fault estop: %s", self.fault["message"])
         self.telemetry.fault = self.fault
         self._cancel = self._job is not None
         sup = self._supervisor
@@ -300,12 +334,13 @@ class Service:
 
     def _run_task(self, plan: Plan) -> None:
         def between_ticks(rec: TickRecord) -> None:
-            self.mode = rec.state.value
+            # No mode from rec: it is the state the tick began in, and on_transition has already
+            # moved the mode on (setting it back here made each transition A -> B -> A -> B).
             # A burst of commands waits its turn: at most this many per tick keeps the rate.
             self._answer_queries(_QUERIES_PER_TICK)
 
         def on_transition(tr: Transition) -> None:
-            self.mode = tr.target.value
+            self._set_mode(tr.target.value, tr.detail)
             self.telemetry.on_transition(tr)
 
         sup = Supervisor(
@@ -331,20 +366,21 @@ class Service:
         }
         if result.fault is not None and self.fault is None:
             self._latch(
-                result.fault.code, result.fault.message, log=[tick_summary(r) for r in result.fault.log]
+                result.fault.code, result.fault.message, ticks=[tick_summary(r) for r in result.fault.log]
             )
         elif self.fault is None:
             self.mode = result.result
         else:
             self.mode = "fault"
 
-    def _latch(self, code: str, message: str, log: list[dict[str, object]] | None = None) -> None:
+    def _latch(self, code: str, message: str, ticks: list[dict[str, object]] | None = None) -> None:
         self.backend.hold()
         self.fault = {"code": code, "message": message}
+        log.warning("fault %s: %s", code, message)
         self.telemetry.fault = self.fault
         self.mode = "fault"
         # Like libfranka's ControlException: the last ticks before the fault go with it.
-        self.telemetry.event("fault", code=code, message=message, log=log or [])
+        self.telemetry.event("fault", code=code, message=message, log=ticks or [])
 
     def _publish_idle(self) -> None:
         try:
