@@ -10,11 +10,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -39,6 +41,7 @@ from myarm_hil.supervisor.loop import RunResult, Supervisor, TickRecord
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
 
+EXIT_INTERRUPTED = 130  # Ctrl-C, during planning or motion alike (128 + SIGINT, as shells report it)
 RERUN_HELP = "show it in Rerun: save:PATH.rrd, spawn, connect[:URL] or serve (web viewer)"
 
 
@@ -172,8 +175,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(json.dumps({"result": "error", "error": str(exc)}))
         return 2
     except KeyboardInterrupt:
+        # Before the motion (planning, connecting) or after it: nothing is moving.
         print("myarm-hil: interrupted", file=sys.stderr)
-        return 130
+        if getattr(args, "json", False):
+            print(json.dumps({"result": "interrupted"}))
+        return EXIT_INTERRUPTED
 
 
 def _guarded(args: argparse.Namespace, body: Callable[[], int]) -> int:
@@ -238,7 +244,20 @@ def _check(args: argparse.Namespace) -> int:
         print(f"  J{row['joint']}  {row['firmware']}  {row['config']}  {row['used']}")
     print(f"servos        {report['servos']}")
     if "wiggle" in report:
-        print(f"wiggle        {report['wiggle']}")
+        w = report["wiggle"]
+        head = f"wiggle        J{w['joint']} ±{w['amplitude_deg']:g}° at {w['speed_percent']} %"
+        if "error" in w:
+            print(f"{head}: {w['error']}")
+        else:
+            print(
+                f"{head}: {w['speed_deg_s']:.2f} ± {w['speed_uncertainty_deg_s']:.2f} °/s, implied full "
+                f"speed {w['implied_full_speed_deg_s']:.1f} "
+                f"± {w['implied_full_speed_uncertainty_deg_s']:.1f} °/s"
+            )
+            print(
+                f"              {w['samples_used']} of {w['samples']} readings, {w['sweeps']} sweeps: "
+                f"{w['method']}"
+            )
     return 0
 
 
@@ -306,60 +325,147 @@ def _plan_json(plan: Plan, model: ArmModel) -> dict[str, object]:
     }
 
 
+class _CtrlC:
+    """SIGINT during the motion: the first a controlled stop (the same ramp as ``serve``'s
+    ``stop``), the second an immediate hold. The handler only sets flags; the loop acts on them at
+    its next tick, and a sink reports them."""
+
+    def __init__(self, cfg: SupervisorConfig, out: TextIO) -> None:
+        self.sup: Supervisor | None = None  # set once made: its sinks include ``tell``
+        self.cfg = cfg
+        self.out = out
+        self.count = 0
+        self._told = 0
+        self._previous: Any = None
+
+    def __enter__(self) -> _CtrlC:
+        self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        signal.signal(signal.SIGINT, self._previous)
+
+    def _on_sigint(self, _signum: int, _frame: object) -> None:
+        self.count += 1
+        if self.sup is not None:
+            self.sup.request_stop(immediate=self.count > 1)
+
+    def tell(self, _rec: TickRecord | None = None) -> None:
+        if self._told < self.count:
+            self._told = self.count
+            what = (
+                "holding the arm now"
+                if self.count > 1
+                else f"stopping: slowing down along the path over {self.cfg.pause_ramp:g} s "
+                "(Ctrl-C again to hold at once)"
+            )
+            print(f"  interrupted: {what}", file=self.out, flush=True)
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse a bad --rerun or --plots before the arm moves or the plan is made."""
+    if args.rerun:
+        from myarm_hil.supervisor import viz
+
+        viz.check_spec(args.rerun)
+    if args.plots is not None:
+        from myarm_hil.supervisor.figures import require_matplotlib
+
+        require_matplotlib()
+        if args.plots.exists() and not args.plots.is_dir():
+            raise ArmError(f"--plots {args.plots}: exists and is not a folder; give a folder for the figures")
+        try:
+            args.plots.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ArmError(f"--plots {args.plots}: the folder cannot be made ({exc.strerror})") from None
+        if not os.access(args.plots, os.W_OK):
+            raise ArmError(f"--plots {args.plots}: the folder is not writable")
+
+
 def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> int:
     clock: Clock = WallClock() if (args.realtime or not in_process(args.backend)) else SimClock()
     # With --json, stdout carries only the JSON line: progress goes to stderr.
     out = sys.stderr if args.json else sys.stdout
+    _check_outputs(args)
     backend = open_backend(args.backend, model=model, clock=clock)
+    recording = None
+    viewer_reached = True
     with backend:
-        q_start = backend.read().q
-        print(
-            f"planning on {model.name} from q = {np.round(np.degrees(q_start), 1).tolist()} deg",
-            file=out,
-        )
-        plan = make_plan(model, scene, cfg, q_start, progress=lambda m: print(f"  {m}", file=out))
-
-        def on_transition(tr: Transition) -> None:
-            print(
-                f"  {tr.t:7.2f} s  {tr.source.value} -> {tr.target.value}"
-                + (f"  ({tr.detail})" if tr.detail else ""),
-                file=out,
-                flush=True,
-            )
-
-        sinks: list[Callable[[TickRecord], None]] = []
-        listeners = [on_transition]
-        records: list[TickRecord] = []
-        if args.plots is not None:
-            sinks.append(records.append)
-        recording = None
-        if args.rerun:
-            from myarm_hil.supervisor import viz
-
-            recording = open_rerun(args.rerun, [""], model)
-            rerun_sink = viz.RerunSink(recording, model, scene, cfg, plan)
-            sinks.append(rerun_sink)
-            listeners.append(rerun_sink.on_transition)
-
-        def on_any_transition(tr: Transition) -> None:
-            for listener in listeners:
-                listener(tr)
-
-        sup = Supervisor(
-            backend, model, scene, cfg, plan, clock=clock, sinks=sinks, on_transition=on_any_transition
-        )
         try:
-            result = sup.run()
-        finally:
+            if args.rerun:
+                recording = open_rerun(args.rerun, [""], model)
+            q_start = backend.read().q
+            print(
+                f"planning on {model.name} from q = {np.round(np.degrees(q_start), 1).tolist()} deg",
+                file=out,
+            )
+            plan = make_plan(model, scene, cfg, q_start, progress=lambda m: print(f"  {m}", file=out))
+            t_motion: list[float] = []  # the first transition's time: printed times count from it
+
+            def on_transition(tr: Transition) -> None:
+                if not t_motion:
+                    t_motion.append(tr.t)
+                print(
+                    f"  {tr.t - t_motion[0]:7.2f} s  {tr.source.value} -> {tr.target.value}"
+                    + (f"  ({tr.detail})" if tr.detail else ""),
+                    file=out,
+                    flush=True,
+                )
+
+            sinks: list[Callable[[TickRecord], None]] = []
+            listeners = [on_transition]
+            records: list[TickRecord] = []
+            if args.plots is not None:
+                sinks.append(records.append)
+            if recording is not None:
+                from myarm_hil.supervisor import viz
+
+                rerun_sink = viz.RerunSink(recording, model, scene, cfg, plan)
+                sinks.append(rerun_sink)
+                listeners.append(rerun_sink.on_transition)
+
+            def on_any_transition(tr: Transition) -> None:
+                for listener in listeners:
+                    listener(tr)
+
+            ctrl_c = _CtrlC(cfg, out)
+            sinks.append(ctrl_c.tell)
+            sup = Supervisor(
+                backend, model, scene, cfg, plan, clock=clock, sinks=sinks, on_transition=on_any_transition
+            )
+            ctrl_c.sup = sup
+            with ctrl_c:
+                result = sup.run()
+            ctrl_c.tell()  # a hold at once ends the loop before a tick could tell it
             if recording is not None:
                 rerun_sink.finish()
-                viz.close_recording(recording)
+        finally:
+            if recording is not None:
+                from myarm_hil.supervisor import viz
+
+                viewer_reached = viz.close_recording(recording)
         # Backends that can say what their link saw (serial://, emulator://) add it.
         report = backend.report() if hasattr(backend, "report") else None
+    if not viewer_reached:
+        print(
+            f"myarm-hil: warning: --rerun {args.rerun}: the viewer did not take the recording within "
+            f"{viz.FLUSH_TIMEOUT_S:g} s; not waiting for it",
+            file=sys.stderr,
+            flush=True,
+        )
     if args.plots is not None:
         from myarm_hil.supervisor.figures import write_figures
 
-        written = write_figures(args.plots, records, plan, model, cfg, final_state=sup.fsm.state)
+        written = write_figures(
+            args.plots,
+            records,
+            plan,
+            model,
+            cfg,
+            scene=scene,
+            backend=result.backend,
+            final_state=sup.fsm.state,
+        )
         print(f"figures: {len(written)} PNG files in {args.plots}", file=out)
     if args.rerun and args.rerun == "serve":
         _serve_viewer_until_interrupted()
@@ -368,12 +474,26 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
         "insertion_depth_m": plan.task.depth,
         "plan_notes": list(plan.notes),
     }
+    if ctrl_c.count:
+        summary["interrupted"] = True
     if report is not None:
         summary["backend_report"] = report
     if args.json:
         print(json.dumps(summary))
     else:
         _print_summary(result, summary, plan)
+    if not viewer_reached:
+        # rerun-sdk waits seconds at exit for a viewer that is not there, deaf to Ctrl-C:
+        # everything is printed and the arm is closed, so leave without that wait.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_INTERRUPTED if ctrl_c.count else _exit_code(result))
+    if ctrl_c.count:
+        return EXIT_INTERRUPTED
+    return _exit_code(result)
+
+
+def _exit_code(result: RunResult) -> int:
     return 0 if result.result == "done" else 1
 
 

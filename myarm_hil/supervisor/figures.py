@@ -81,6 +81,11 @@ def _pyplot() -> Any:
     return plt
 
 
+def require_matplotlib() -> None:
+    """One ConfigError naming the extra when matplotlib is missing (checked before a run)."""
+    _pyplot()
+
+
 def write_figures(
     out_dir: str | Path,
     records: Sequence[TickRecord],

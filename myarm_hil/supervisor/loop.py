@@ -111,6 +111,7 @@ class RunResult:
 
     def summary(self) -> dict[str, object]:
         ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube_final)
+        t_motion = self.transitions[0].t if self.transitions else 0.0
         return {
             "result": self.result,
             "fault": None
@@ -132,7 +133,7 @@ class RunResult:
             "states": self.states,
             "events": [
                 {
-                    "t": round(tr.t, 6),
+                    "t": round(tr.t - t_motion, 6),  # from the start of motion, as printed
                     "from": tr.source.value,
                     "event": tr.event.value,
                     "to": tr.target.value,

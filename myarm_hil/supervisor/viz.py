@@ -24,11 +24,15 @@ Timelines: ``tick`` (sequence) and ``sim_time`` (duration) for every tick; a mon
 from __future__ import annotations
 
 import math
+import os
+import socket
+import sys
 import threading
 import time
 import urllib.parse
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,6 +48,8 @@ from myarm_hil.supervisor.scene import hole_half_length
 from myarm_hil.supervisor.telemetry import quaternion_xyzw
 
 SPECS = "save:PATH.rrd, spawn, connect[:URL] or serve"
+DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
+FLUSH_TIMEOUT_S = 3.0  # at the end of a run, the longest a viewer may keep it waiting
 RERUN_VERSION = "0.41.0"
 _PATH_EVERY = 5  # ticks between re-logs of the growing actual path
 _REMOTE_PATH = 2000  # a long-running robot's path keeps its latest points only
@@ -123,6 +129,75 @@ def blueprint(roots: Sequence[str], model: ArmModel) -> Any:
     return rrb.Blueprint(views[0] if len(views) == 1 else rrb.Tabs(*views), collapse_panels=True)
 
 
+def check_spec(spec: str) -> RerunSpec:
+    """Everything about ``spec`` that can be known before a run: its form, rerun-sdk installed,
+    a ``save:`` folder that exists, a display for ``spawn``, a viewer listening for ``connect``.
+    A run is refused before it plans, not after it has moved, with one ConfigError."""
+    s = parse_spec(spec)
+    rerun_module()
+    if s.kind == "save":
+        assert s.arg is not None
+        folder = Path(s.arg).resolve().parent
+        if not folder.is_dir():
+            raise ConfigError(
+                "--rerun", "save", s.arg, f"the folder {folder} does not exist: create it first"
+            )
+        if not os.access(folder, os.W_OK):
+            raise ConfigError("--rerun", "save", s.arg, f"the folder {folder} is not writable")
+    elif s.kind == "spawn" and sys.platform.startswith("linux"):
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise ConfigError(
+                "--rerun",
+                "spawn",
+                "no display",
+                "a native viewer needs a display (DISPLAY is not set): use save:PATH.rrd, serve, "
+                "or connect to a viewer on another machine",
+            )
+    elif s.kind == "connect":
+        _probe_viewer(s.arg or DEFAULT_VIEWER)
+    return s
+
+
+# An HTTP/2 client's opening (RFC 9113 §3.4): the preface, then an empty SETTINGS frame.
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+_PROBE_TIMEOUT_S = 2.0
+
+
+def _probe_viewer(url: str) -> None:
+    # rerun-sdk's gRPC sink blocks without end (deaf to Ctrl-C) when nothing, or something that
+    # is not a gRPC server, is at the URL: ask the port for HTTP/2's SETTINGS before a run starts.
+    parts = urllib.parse.urlsplit(url.removeprefix("rerun+"))
+    host, port = parts.hostname, parts.port
+    if not host or port is None or parts.scheme not in ("http", "https", "rerun"):
+        raise ConfigError("--rerun", "connect", url, "must look like rerun+http://HOST:PORT/proxy")
+
+    def refuse(why: str) -> ConfigError:
+        return ConfigError(
+            "--rerun",
+            "connect",
+            url,
+            f"no Rerun viewer answers there ({why}): start `rerun`, or use save:PATH.rrd",
+        )
+
+    try:
+        with socket.create_connection((host, port), timeout=_PROBE_TIMEOUT_S) as sock:
+            if parts.scheme == "https":
+                return  # TLS: the port is open; the handshake is the SDK's
+            sock.sendall(_H2_PREFACE)
+            head = b""
+            while len(head) < 9:
+                chunk = sock.recv(9 - len(head))
+                if not chunk:
+                    raise refuse("it closed the connection")
+                head += chunk
+    except TimeoutError:
+        raise refuse(f"no HTTP/2 answer within {_PROBE_TIMEOUT_S:g} s") from None
+    except OSError as exc:
+        raise refuse(exc.strerror or str(exc)) from None
+    if head[3] != 4:  # a server's first frame is its SETTINGS
+        raise refuse("it does not speak gRPC")
+
+
 def open_recording(spec: str, bp: Any, *, app_id: str = "myarm-hil") -> tuple[Any, str | None]:
     """A RecordingStream sending where ``spec`` says, and a line to show the user (or None)."""
     s = parse_spec(spec)
@@ -144,10 +219,25 @@ def open_recording(spec: str, bp: Any, *, app_id: str = "myarm-hil") -> tuple[An
     return rec, f"rerun: web viewer at {url} (gRPC {uri})"
 
 
-def close_recording(rec: Any) -> None:
-    """Flush what is buffered and close the sink (a saved file is complete after this)."""
-    rec.flush()
+def close_recording(rec: Any, *, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+    """Flush what is buffered and close the sink (a saved file is complete after this).
+
+    Waits at most ``timeout_s`` and in short slices, so Ctrl-C is heard; False when the sink
+    could not take everything (a viewer gone or never there): the caller says so and does not
+    wait for it again. A sink that did not flush is left as it is: closing it waits seconds more.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0.0:  # (a zero timeout would start a flush and not wait for it)
+            return False
+        try:
+            rec.flush(timeout_sec=min(0.2, remaining))
+            break
+        except RuntimeError:  # rerun-sdk: "Flush timed out", or the gRPC link's own failure
+            time.sleep(0.05)
     rec.disconnect()
+    return True
 
 
 class Painter:
