@@ -34,6 +34,10 @@ def monitor_command(args: argparse.Namespace) -> int:
         zenoh_config,
     )
 
+    if args.rerun:
+        from myarm_hil.supervisor import viz
+
+        viz.check_spec(args.rerun)  # before anything connects
     # Without --connect or a file, look where serve listens by default: this machine.
     connect = args.connect or ([] if args.zenoh else [DEFAULT_LISTEN])
     conf = zenoh_config(listen=None if args.zenoh else [], connect=connect, file=args.zenoh)
@@ -122,6 +126,10 @@ def serve_command(
     )
 
     log_to_stderr()
+    if args.rerun:
+        from myarm_hil.supervisor import viz
+
+        viz.check_spec(args.rerun)  # before the arm or the network is touched
     scheme, _, _ = parse_url(args.backend)
     clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
     listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])

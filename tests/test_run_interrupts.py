@@ -78,6 +78,11 @@ def test_plots_into_a_file_is_refused_before_planning(tmp_path: Path) -> None:
     assert a_file.read_text() == "mine\n"
 
 
+@pytest.mark.parametrize("command", ["serve", "monitor"])
+def test_serve_and_monitor_check_their_rerun_spec_before_connecting(command: str) -> None:
+    _refused_before_planning(_cli(command, "--rerun", "spawn"), "display")
+
+
 def test_a_bad_rerun_spec_is_refused_before_planning() -> None:
     _refused_before_planning(_cli("run", "--rerun", "sav:x.rrd"), "save:PATH.rrd")
 
@@ -244,6 +249,9 @@ def test_ctrl_c_in_motion_is_the_controlled_stop(slow_ramp: Path) -> None:
     assert summary["events"][-1]["detail"] == "stop requested"  # decelerated, not held
     assert "slowing down along the path over 5 s" in stderr
     assert "Traceback" not in stderr
+    # In wall time the clock ran through planning: the times still count from the motion's start.
+    assert "     0.00 s  idle -> approach" in stderr
+    assert summary["events"][0]["t"] == 0.0
 
 
 def test_a_second_ctrl_c_holds_at_once(slow_ramp: Path) -> None:
