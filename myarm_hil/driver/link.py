@@ -9,6 +9,7 @@ Built on ``serial.serial_for_url``, so a device path, ``socket://host:port``, ``
   returns every later reply one request late);
 - a reply counts only if its command byte is the request's; anything else is dropped and
   counted;
+- on a TCP link (``socket://``) Nagle's algorithm is off and keepalive on (:func:`tune_tcp_socket`);
 - timeouts raise :class:`~myarm_hil.errors.LinkTimeout` (a ``TimeoutError``), queries are
   retried a bounded number of times, and motion frames are written without waiting. The last
   timeout raises at once (a control loop learns of it within its period): the wait for the late
@@ -17,8 +18,10 @@ Built on ``serial.serial_for_url``, so a device path, ``socket://host:port``, ``
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import logging
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -43,6 +46,43 @@ try:
 except ImportError:  # not POSIX: pyserial raises only the first two there
     PORT_ERRORS = (serial.SerialException, OSError)
 _OPEN_ERRORS: tuple[type[Exception], ...] = (*PORT_ERRORS, ValueError)  # ValueError: a bad URL
+
+# A serial line over TCP (socket://, rfc2217://): a dead peer that sent no FIN (a cable pulled, a
+# host powered off) is noticed within about KEEPIDLE + KEEPCNT·KEEPINTVL when idle, and within
+# USER_TIMEOUT when a frame waits unacknowledged (both [s]); the kernel's defaults are hours.
+TCP_KEEPIDLE_S = 2
+TCP_KEEPINTVL_S = 1
+TCP_KEEPCNT = 3
+TCP_USER_TIMEOUT_S = 3.0
+
+
+def tune_tcp_socket(sock: socket.socket) -> None:
+    """Make a TCP socket fit for small request/reply frames (raises OSError).
+
+    Nagle's algorithm off: a query written right after a fire-and-forget motion frame would
+    otherwise wait for the peer's (delayed, ~40 ms) ACK of that frame — measured 62 ms per
+    query instead of 21 ms, which overran a 20 Hz loop within ten ticks. Keepalive and a user
+    timeout so a vanished peer becomes a port error instead of endless silence.
+    """
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+    for name, value in (
+        ("TCP_KEEPIDLE", TCP_KEEPIDLE_S),
+        ("TCP_KEEPINTVL", TCP_KEEPINTVL_S),
+        ("TCP_KEEPCNT", TCP_KEEPCNT),
+        ("TCP_USER_TIMEOUT", round(TCP_USER_TIMEOUT_S * 1000)),  # in ms
+    ):
+        option = getattr(socket, name, None)  # Linux; others keep their defaults
+        if option is not None:
+            sock.setsockopt(socket.IPPROTO_TCP, option, value)
+
+
+def _tcp_socket_of(port: Any) -> socket.socket | None:
+    # pyserial's socket:// and rfc2217:// handlers keep their connection in ``_socket``.
+    sock = getattr(port, "_socket", None)
+    if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
+        return sock
+    return None
 
 
 def describe_port_error(exc: BaseException) -> str:
@@ -125,6 +165,16 @@ class SerialLink:
                     "add it to the dialout group (sudo usermod -aG dialout $USER) and log in again"
                 ) from exc
             raise ConnectionFailed(f"cannot open {self.url}: {describe_port_error(exc)}") from exc
+        sock = _tcp_socket_of(port)
+        if sock is not None:
+            try:
+                tune_tcp_socket(sock)
+            except OSError as exc:
+                with contextlib.suppress(*PORT_ERRORS):
+                    port.close()
+                raise ConnectionFailed(
+                    f"cannot set up {self.url}: socket options refused: {describe_port_error(exc)}"
+                ) from exc
         self._port = port
         self._parser = FrameParser()
 
