@@ -24,6 +24,7 @@ story.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -54,6 +55,9 @@ _QUERIES_PER_TICK = 20
 _RECONNECT_ON = ("backend", "overrun", "tracking")
 _AT_HOME = 2e-3  # no joint farther than this from home: already there [rad]
 _LOGGED_PAYLOAD = 200  # a command's payload in the log is cut to this many characters
+# A command is a small JSON object: anything bigger or deeper is refused unread (bad_payload).
+MAX_PAYLOAD = 64 * 1024  # [bytes]
+MAX_DEPTH = 16  # bracket nesting
 
 
 class Service:
@@ -163,41 +167,50 @@ class Service:
             answered += 1
 
     def _answer(self, query: Any) -> None:
-        name = str(query.key_expr).rsplit("/", 1)[-1]
-        said = name  # the command as the log shows it: its name, and its payload when it has one
+        """Answer one query; whatever it carries, the service goes on (the last guard below)."""
+        key = str(query.key_expr)
+        name = _command_name(key)
         try:
-            text = query.payload.to_string() if query.payload is not None else ""
-            if text.strip() not in ("", "{}"):
-                said = f"{name} {text.strip()[:_LOGGED_PAYLOAD]}"
-            args = json.loads(text) if text.strip() else {}
-            if not isinstance(args, dict):
-                raise ValueError("the payload must be a JSON object")
-        except (ValueError, UnicodeDecodeError) as exc:
-            self._error(query, said, "bad_payload", f"{name}: {exc}")
+            self._obey(query, key, name)
+        except Exception as exc:  # a bug must cost one reply, never the service and its arm
+            log.exception("command %s: internal error", name or key)
+            with contextlib.suppress(Exception):
+                self._error(query, name or key, name or key, "internal", f"{type(exc).__name__}: {exc}")
+
+    def _obey(self, query: Any, key: str, name: str | None) -> None:
+        shown = name if name is not None else key
+        said = shown  # the command as the log shows it: its name, and its payload when it has one
+        try:
+            args, text = _parse_payload(query.payload)
+            if text:
+                said = f"{shown} {' '.join(text.split())[:_LOGGED_PAYLOAD]}"
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            self._error(query, said, shown, "bad_payload", f"{shown}: {exc}")
             return
         if name not in COMMANDS:
-            self._error(
-                query, said, "unknown_command", f"{name!r} is not a command; known: {', '.join(COMMANDS)}"
-            )
+            what = f"{name!r} is not a command" if name else f"{key!r} is not myarm/<id>/cmd/<name>"
+            self._error(query, said, shown, "unknown_command", f"{what}; known: {', '.join(COMMANDS)}")
             return
         try:
             reply = getattr(self, f"_cmd_{name}")(args)
         except _Refused as exc:
-            self._error(query, said, exc.code, str(exc))
+            self._error(query, said, name, exc.code, str(exc))
             return
         except ArmError as exc:  # the backend failed while obeying: a fault, and said so
-            self._error(query, said, "backend", f"{name}: {exc}")
+            self._error(query, said, name, "backend", f"{name}: {exc}")
             self._latch("backend", str(exc))
             return
-        # On our own key (the query may have a wildcard robot id: each robot answers as itself).
+        # On our own concrete key (the query may have a wildcard robot id: each robot answers as
+        # itself); it intersects the query, as Zenoh requires, since the query has this form.
         query.reply(f"{self.telemetry.prefix}/cmd/{name}", json.dumps({"ok": True, "command": name, **reply}))
         log.info("command %s: ok%s", said, f", mode {reply['mode']}" if "mode" in reply else "")
         self.telemetry.event("command", command=name, ok=True)
 
-    def _error(self, query: Any, said: str, code: str, message: str) -> None:
+    def _error(self, query: Any, said: str, name: str, code: str, message: str) -> None:
+        # An error reply has no key: it suits any query, wildcards included.
         query.reply_err(json.dumps({"ok": False, "error": code, "message": message}))
         log.info("command %s: %s (%s): %s", said, "failed" if code == "backend" else "refused", code, message)
-        self.telemetry.event("command", command=str(query.key_expr).rsplit("/", 1)[-1], ok=False, error=code)
+        self.telemetry.event("command", command=name, ok=False, error=code)
 
     @property
     def paused(self) -> bool:
@@ -404,6 +417,44 @@ class Service:
             margin=joint_margin(self.model, st.q),
         )
         self.telemetry.publish_state(msg)
+
+
+def _command_name(key: str) -> str | None:
+    """The command a query's key names, ``myarm/<id>/cmd/<name>`` with a plain name; None for
+    any other form (``cmd/x/status``, ``cmd/**``, ``myarm/**``), which no command answers."""
+    parts = key.split("/")
+    if len(parts) != 4 or parts[2] != "cmd" or any(c in parts[3] for c in "*$"):
+        return None
+    return parts[3]
+
+
+def _parse_payload(payload: Any) -> tuple[dict[str, object], str]:
+    """A query's payload as a JSON object (empty: ``{}``) and its text; ValueError when it is too
+    big, too deep or not an object."""
+    data = payload.to_bytes() if payload is not None else b""
+    if len(data) > MAX_PAYLOAD:
+        raise ValueError(f"the payload has {len(data)} bytes (at most {MAX_PAYLOAD})")
+    text = data.decode("utf-8").strip()
+    if text in ("", "{}"):
+        return {}, ""
+    args = json.loads(text)  # too deep for json's recursion: RecursionError, a bad payload too
+    if not isinstance(args, dict):
+        raise ValueError("the payload must be a JSON object")
+    if _depth(args) > MAX_DEPTH:  # deep values would recurse again later (logs, replies)
+        raise ValueError(f"the payload nests deeper than {MAX_DEPTH}")
+    return args, text
+
+
+def _depth(value: object) -> int:
+    """How deep containers nest in a parsed JSON value (iteratively: no recursion to exhaust)."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict | list):
+            deepest = max(deepest, depth)
+            if depth <= MAX_DEPTH:
+                stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
+    return deepest
 
 
 class _Refused(ArmError):

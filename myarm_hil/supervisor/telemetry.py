@@ -44,6 +44,11 @@ from myarm_hil.supervisor.loop import TickRecord
 log = logging.getLogger(__name__)
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+# Zenoh drops a received message bigger than this before it reaches a callback (its default is
+# 1 GiB; below about 4 MiB it keeps its own floor: measured with zenoh 1.10, 4.0 MB passes and
+# 5 MB is dropped). Commands are refused beyond 64 KiB in code; this bounds what gets that far.
+MAX_MESSAGE_SIZE = 4 * 2**20  # [bytes]
+_ZENOH_MAX_MESSAGE_SIZE = 2**30  # Zenoh's own default: a file that leaves it gets ours
 
 
 def _zenoh() -> Any:
@@ -64,7 +69,8 @@ def zenoh_config(
 ) -> Any:
     """A Zenoh config. Without ``file``: peer mode, multicast scouting off, listening on
     ``listen`` (default loopback only). With ``file``, its settings, and ``listen`` /
-    ``connect`` replace its endpoints when given."""
+    ``connect`` replace its endpoints when given. Either way a received message is bounded
+    (:data:`MAX_MESSAGE_SIZE`) unless the file sets its own bound."""
     zenoh = _zenoh()
     try:
         conf = zenoh.Config.from_file(file) if file else zenoh.Config()
@@ -76,6 +82,8 @@ def zenoh_config(
         conf.insert_json5("scouting/multicast/enabled", "false")
         if listen is None:
             listen = [DEFAULT_LISTEN]
+    if json.loads(conf.get_json("transport/link/rx/max_message_size")) == _ZENOH_MAX_MESSAGE_SIZE:
+        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_SIZE))
     if listen is not None:
         _insert_endpoints(conf, "listen", listen)
     if connect:

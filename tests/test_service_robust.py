@@ -1,0 +1,205 @@
+"""``serve`` against its own network and a failing arm (issue 15): fuzzed selectors and payloads,
+a killed or frozen backend, estop ahead of a flood, a bounded queue, the journal of a restart.
+
+Every test runs real ``serve`` processes and talks to them over real Zenoh sessions on loopback.
+No assertion depends on timing: the service reports the order it acted in, and the tests wait
+for conditions with generous deadlines.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import threading
+import time
+from typing import Any
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+from test_service import ask, finish, start_serve  # noqa: E402
+
+from myarm_hil.supervisor.telemetry import zenoh_config  # noqa: E402
+
+pytestmark = pytest.mark.timeout(180)
+
+OUR_KEYS = "myarm/r7/cmd/**"
+
+
+def replies_of(handle: Any) -> list[dict[str, Any]]:
+    """Each reply of one get as {"ok": bool (a Zenoh ok reply), "key": str | None, "body": ...}."""
+    out: list[dict[str, Any]] = []
+    for r in handle:
+        sample = r.ok if r.ok is not None else r.err
+        text = sample.payload.to_string()
+        try:
+            body: Any = json.loads(text)
+        except ValueError:
+            body = text
+        key = str(r.ok.key_expr) if r.ok is not None else None
+        out.append({"ok": r.ok is not None, "key": key, "body": body})
+    return out
+
+
+class Events:
+    """Every event of robot r7 (thread-safe)."""
+
+    def __init__(self, session: Any) -> None:
+        self._lock = threading.Lock()
+        self._items: list[dict[str, Any]] = []
+        self._sub = session.declare_subscriber("myarm/r7/event", self._on)
+
+    def _on(self, sample: Any) -> None:
+        with self._lock:
+            self._items.append(json.loads(sample.payload.to_string()))
+
+    def wait(self, pred: Any, timeout: float, what: str) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                found = next((e for e in self._items if pred(e)), None)
+            if found is not None:
+                return found
+            assert time.monotonic() < deadline, what
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+# -- item 1: nothing a client sends ends the service
+
+CHUNKS = ["myarm", "r7", "r8", "cmd", "status", "start", "stop", "x", "*", "**", "r*", "$*", "st$*", "é"]
+NAMES = ["status", "pause", "resume", "fly", "reset", "gripper", "stop", "x", ""]
+
+
+def fuzz_key(rng: random.Random) -> str:
+    """A key expression: mostly of the command form with a twist, sometimes any chunks."""
+    if rng.random() < 0.6:
+        robot = rng.choice(["r7", "*", "**", "r*", "$*", "r7/x"])
+        name = rng.choice(NAMES) or rng.choice(CHUNKS)
+        extra = rng.choice(["", "", "/x", "/**", "/status", "/*"])
+        prefix = rng.choice(["", "", "x/"])
+        return f"{prefix}myarm/{robot}/cmd/{name}{extra}"
+    return "/".join(rng.choice(CHUNKS) for _ in range(rng.randint(1, 6)))
+
+
+def fuzz_json(rng: random.Random, depth: int = 0) -> Any:
+    kind = rng.randint(0, 7 if depth < 4 else 3)
+    if kind == 0:
+        return rng.choice([None, True, False, 0, -1, 1e308, 2**70, 0.5])
+    if kind == 1:
+        return rng.choice(["open", "close", "", "\u0000", "\ud800", "é" * 50, "x" * rng.randint(0, 3000)])
+    if kind == 2:
+        return rng.choice(["action", "timeout_s", "{"])
+    if kind == 3:
+        return {"action": rng.choice(["open", "close", "half", 1, None, [], {}])}
+    if kind in (4, 5):
+        keys = ["action", "timeout_s", "a", "", "é"]
+        return {rng.choice(keys): fuzz_json(rng, depth + 1) for _ in range(3)}
+    return [fuzz_json(rng, depth + 1) for _ in range(rng.randint(0, 4))]
+
+
+def fuzz_payload(rng: random.Random) -> bytes:
+    """A payload from a small grammar: JSON values, deep nests, broken JSON, bytes, big strings."""
+    kind = rng.randint(0, 9)
+    if kind <= 3:
+        return json.dumps(fuzz_json(rng)).encode()
+    if kind == 4:
+        n = rng.choice([20, 200, 1000, 5000])
+        opener, closer = rng.choice([("[", "]"), ('{"a":', "}")])
+        return (opener * n + "1" + closer * n).encode()
+    if kind == 5:  # truncated or spliced JSON
+        text = json.dumps(fuzz_json(rng))
+        return text[: rng.randint(0, len(text))].encode() + rng.choice([b"", b"}", b"]]", b'"', b"\\"])
+    if kind == 6:
+        return bytes(rng.randrange(256) for _ in range(rng.randint(1, 64)))
+    if kind == 7:
+        return rng.choice([b"", b"   ", b"{}", b"NaN", b"Infinity", b"-0", b"1" * 5000, b'{"a":1,"a":2}'])
+    if kind == 8:
+        return json.dumps({"action": "x" * rng.choice([1000, 70_000, 300_000])}).encode()
+    return ('{"timeout_s": ' + rng.choice(["0", "-1", "1e-9", "1e999", '"x"', "null", "5"]) + "}").encode()
+
+
+def well_formed(reply: dict[str, Any], query_key: str) -> None:
+    body = reply["body"]
+    assert isinstance(body, dict) and isinstance(body.get("ok"), bool), reply
+    assert body["ok"] is reply["ok"], reply
+    if reply["ok"]:
+        key = reply["key"]
+        assert key.startswith("myarm/r7/cmd/") and zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(query_key))
+        assert body["command"] == key.rsplit("/", 1)[-1]
+    else:
+        assert isinstance(body.get("error"), str) and isinstance(body.get("message"), str), reply
+
+
+def test_known_killers_get_an_error_reply_and_serve_lives() -> None:
+    proc, endpoint = start_serve("--fast")
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            time.sleep(0.5)
+            cases = [
+                ("myarm/r7/cmd/start", "[" * 1000 + "]" * 1000),
+                ("myarm/r7/cmd/gripper", '{"action":' * 1000 + "1" + "}" * 1000),
+                ("myarm/r7/cmd/x/status", "{}"),
+                ("myarm/*/cmd/x/status", "{}"),
+                ("myarm/r7/cmd/**", "{}"),
+                ("myarm/**", "{}"),
+                ("myarm/r7/cmd/status", "x" * 200_000),
+            ]
+            for key, payload in cases:
+                got = replies_of(session.get(key, payload=payload, timeout=10.0))
+                assert len(got) == 1, (key, got)
+                well_formed(got[0], key)
+                assert got[0]["ok"] is False, (key, got)
+                assert proc.poll() is None, (key, proc.log()[-5:])
+            # Beyond Zenoh's own limit the message is dropped before it reaches us.
+            list(session.get("myarm/r7/cmd/status", payload=b"x" * 6_000_000, timeout=3.0))
+            assert ask(session, "status")["ok"] is True
+            # The wildcard robot id: each robot answers on its own concrete key.
+            got = replies_of(session.get("myarm/*/cmd/status", payload="{}", timeout=5.0))
+            assert [g["key"] for g in got] == ["myarm/r7/cmd/status"], got
+        assert proc.poll() is None
+        assert not any("Traceback" in line for line in proc.log()), proc.log()[-20:]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        finish(proc)
+
+
+def test_fuzzed_selectors_and_payloads_are_each_answered_once() -> None:
+    proc, endpoint = start_serve("--fast")
+    rng = random.Random(15)
+    ours = zenoh.KeyExpr(OUR_KEYS)
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            time.sleep(0.5)
+            sent = 0
+            for _ in range(24):
+                batch: list[tuple[str, Any]] = []
+                while len(batch) < 25:
+                    key = fuzz_key(rng)
+                    params = rng.choice(["", "", "?x=1", "?_anyke", "?a=b;c=d", "?é=%"])
+                    try:
+                        ke = zenoh.KeyExpr(key)
+                    except zenoh.ZError:
+                        continue  # not a key expression: the client library refuses it itself
+                    handle = session.get(key + params, payload=fuzz_payload(rng), timeout=10.0)
+                    batch.append((key, ke, handle))  # type: ignore[arg-type]
+                for key, ke, handle in batch:  # type: ignore[misc]
+                    got = replies_of(handle)
+                    if ke.intersects(ours):
+                        assert len(got) == 1, (key, got)
+                        well_formed(got[0], key)
+                    else:
+                        assert got == [], (key, got)
+                sent += len(batch)
+                assert proc.poll() is None, proc.log()[-5:]
+            assert sent == 600
+            assert ask(session, "status")["ok"] is True
+        assert not any("Traceback" in line for line in proc.log()), proc.log()[-20:]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        finish(proc)
