@@ -342,6 +342,26 @@ def test_probe_sets_fresh_mode_and_takes_the_narrower_limits() -> None:
         em.close()
 
 
+def test_a_new_backend_reads_the_gripper_it_finds(emulator: FirmwareEmulator) -> None:
+    # A supervisor restarted mid-transport: the gripper is closed on the cube. The new backend
+    # must say so from its first reading, not assume it open.
+    path = emulator.serve_pty()
+    first = MyArmBackend(SerialLink(path), MODEL, clock=WallClock())
+    with first:
+        assert first.read().gripper == pytest.approx(1.0)
+        first.set_gripper(0.0)
+        deadline = time.monotonic() + 10.0
+        while emulator.gripper_value > 0.0:
+            assert time.monotonic() < deadline, "the emulated gripper did not close"
+            time.sleep(0.02)
+    asked = emulator.commands[Command.GET_GRIPPER_VALUE]
+    second = MyArmBackend(SerialLink(path), MODEL, clock=WallClock())
+    with second:
+        assert emulator.commands[Command.GET_GRIPPER_VALUE] == asked + 1  # once, at connect
+        assert second.read().gripper == 0.0
+        assert second.read().gripper == 0.0  # and it stays what was read, not an estimate
+
+
 def test_backend_never_sends_a_target_outside_the_limits() -> None:
     backend = open_backend("emulator://?query_delay=0.002", model=MODEL, clock=WallClock())
     assert isinstance(backend, EmulatedArmBackend)

@@ -9,8 +9,9 @@ supervisor stops talking, the arm stops at most one period's motion further on, 
 backend's watchdog. ``read`` queries the angles every time (a missing reply is a
 ``LinkTimeout``, never the last value) and estimates velocity from successive readings; every
 ``power_check_every`` reads it also asks whether the controller is powered (a powered-off
-controller still answers GET_ANGLES: the reading then carries the fault ``power_off``), and
-while a gripper command plays out it reads the gripper's opening back.
+controller still answers GET_ANGLES: the reading then carries the fault ``power_off``). The
+gripper's opening is read at connect (a restarted supervisor may find it closed on a cube) and
+again while a gripper command plays out; in between it is the last reading.
 
 URL: ``serial:///dev/ttyAMA0?baud=115200&timeout=0.1&full_speed_deg_s=180&lead=0.05`` (any pyserial URL
 after ``serial://``, e.g. ``serial://socket://127.0.0.1:5000``).
@@ -90,7 +91,7 @@ class MyArmBackend(BackendBase):
         self.q_max = model.q_max.copy()
         self.firmware: dict[str, object] = {}
         self._velocity = VelocityEstimate()
-        # The gripper is not read back (pymycobot 4.0.7 dropped the query for MyArm): its
+        # Between readings of the gripper (at connect, and while a command plays out) its
         # opening is estimated from the last command and the stroke time.
         self.gripper_time = 0.5
         self._gripper_from = 1.0
@@ -165,6 +166,14 @@ class MyArmBackend(BackendBase):
         narrower = np.nonzero((fw_min > self.model.q_min) | (fw_max < self.model.q_max))[0]
         if narrower.size:
             log.warning("%s: firmware limits narrower on joints %s", self.url, [int(i) + 1 for i in narrower])
+        # Where the gripper is, not where it would be after a fresh power-up: a supervisor
+        # restarted mid-transport finds it closed on the cube.
+        opening = arm.gripper_value()
+        if opening > 100:
+            raise BackendError(f"{self.url}: the gripper reads {opening}, outside 0-100")
+        self._gripper_from = self._gripper_to = opening / 100.0
+        self._gripper_measured = opening / 100.0
+        self._gripper_t = -math.inf
 
     def close(self) -> None:
         if self._connected and self.link.is_open:
