@@ -9,16 +9,20 @@ for conditions with generous deadlines.
 from __future__ import annotations
 
 import json
+import os
 import random
 import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
-from test_service import ask, finish, start_serve  # noqa: E402
+from test_service import ROOT, Serve, StateLog, ask, finish, free_port, start_serve  # noqa: E402
 
 from myarm_hil.supervisor.telemetry import zenoh_config  # noqa: E402
 
@@ -203,3 +207,99 @@ def test_fuzzed_selectors_and_payloads_are_each_answered_once() -> None:
         assert proc.wait(timeout=20) == 0
     finally:
         finish(proc)
+
+
+# -- item 2: a lost backend is a latched fault
+
+
+class Emulator:
+    """``myarm-hil emulate`` as a child process: over TCP on ``port``, or on a pty whose path a
+    symlink at ``link`` names (a restarted emulator gets a new pty; the link follows it)."""
+
+    def __init__(self, *, port: int | None = None, link: Path | None = None) -> None:
+        self.port, self.link = port, link
+        self.proc: subprocess.Popen[str] | None = None
+        self.start()
+
+    def start(self) -> None:
+        where = ["--tcp", f"127.0.0.1:{self.port}"] if self.port is not None else ["--pty"]
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "myarm_hil.cli", "emulate", *where],
+            cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline().strip()
+        assert line, "the emulator did not start"
+        if self.link is not None:
+            tmp = self.link.with_suffix(".new")
+            tmp.unlink(missing_ok=True)
+            tmp.symlink_to(line)
+            os.replace(tmp, self.link)
+
+    @property
+    def url(self) -> str:
+        return (
+            f"serial://socket://127.0.0.1:{self.port}" if self.port is not None else f"serial://{self.link}"
+        )
+
+    def signal(self, sig: int) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(sig)
+        if sig == signal.SIGKILL:
+            self.proc.wait(timeout=10)
+            self.proc.communicate(timeout=10)
+
+    def close(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.kill()
+            self.proc.communicate(timeout=10)
+
+
+@pytest.mark.parametrize("how", ["tcp-killed", "pty-killed", "tcp-frozen"])
+def test_a_lost_backend_is_a_latched_fault_and_reset_reconnects(how: str, tmp_path: Path) -> None:
+    emu = Emulator(port=free_port()) if how.startswith("tcp") else Emulator(link=tmp_path / "arm")
+    proc: Serve | None = None
+    try:
+        proc, endpoint = start_serve(backend=emu.url)
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            log, events = StateLog(session), Events(session)
+            log.wait(lambda m: m["mode"] == "idle" and m["fault"] is None, 20, "idle state")
+            # The arm goes away while the gripper closes (a command in flight).
+            assert ask(session, "gripper", '{"action": "close"}')["ok"] is True
+            emu.signal(signal.SIGSTOP if how.endswith("frozen") else signal.SIGKILL)
+            fault = events.wait(lambda e: e["kind"] == "fault", 20, "no fault event")
+            assert fault["code"] == "backend", fault
+            # State keeps coming, marked stale, with the fault.
+            first = log.wait(lambda m: m["stale"] is True, 10, "no stale state")
+            later = log.wait(lambda m: m["seq"] >= first["seq"] + 5, 20, "state stopped")
+            assert later["stale"] is True and later["fault"]["code"] == "backend", later
+            assert later["mode"] == "fault"
+            assert proc.poll() is None, proc.log()[-5:]
+            # A command still gets its answer; a reset while the arm is away fails and says so.
+            assert ask(session, "status")["fault"]["code"] == "backend"
+            if how.endswith("killed"):
+                refused = ask(session, "reset")
+                assert refused["ok"] is False and refused["error"] == "backend", refused
+                emu.start()
+            else:
+                emu.signal(signal.SIGCONT)
+            r = ask(session, "reset")
+            assert r["ok"] is True and r["mode"] == "idle", r
+            fresh = log.wait(lambda m: m["stale"] is False, 10, "no fresh state after reset")
+            assert fresh["fault"] is None and fresh["mode"] == "idle"
+            status = ask(session, "status")
+            assert status["ok"] and status["fault"] is None
+            log.close()
+            events.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0, proc.log()[-5:]
+        assert not any("Traceback" in line for line in proc.log()), proc.log()[-20:]
+    finally:
+        if proc is not None:
+            finish(proc)
+        emu.close()

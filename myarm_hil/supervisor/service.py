@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from myarm_hil.backend import Backend, Clock, SimClock
+from myarm_hil.backend import Backend, Clock, JointState, SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError
 from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin
@@ -89,6 +89,7 @@ class Service:
         self._queries: queue.Queue[Any] = queue.Queue()
         self._shutdown = threading.Event()
         self._supervisor: Supervisor | None = None
+        self._last_state: JointState | None = None  # the last reading, for state while the arm is away
         # Told of every plan about to run (serve's Rerun view draws its waypoints and path).
         self.plan_listeners: list[Callable[[Plan], None]] = []
         self._queryable = session.declare_queryable(f"{self.telemetry.prefix}/cmd/**", self._queries.put)
@@ -121,7 +122,8 @@ class Service:
         self.telemetry.close()
 
     def run(self) -> None:
-        self.backend.hold()
+        if not self._hold():
+            self._latch("backend", "the arm does not answer a hold at start-up")
         where = f" ({self.describe})" if self.describe else ""
         log.info("up: %s%s, mode %s", self.telemetry.prefix, where, self.mode)
         self.telemetry.event("service", status="up", mode=self.mode)
@@ -145,8 +147,8 @@ class Service:
             if isinstance(self.clock, SimClock):
                 # Simulated time passes while idle too (the gripper moves, readings stay fresh).
                 self.clock.sleep_until(self.clock.now() + _IDLE_PERIOD)
-        self.backend.hold()
-        log.info("down: %s, mode %s, arm held", self._stop_reason or "shutdown", self.mode)
+        held = "arm held" if self._hold() else "the hold failed"
+        log.info("down: %s, mode %s, %s", self._stop_reason or "shutdown", self.mode, held)
         self.telemetry.announce_down(mode=self.mode)
 
     _job: str | None = None  # "task" or "home": asked for, being planned
@@ -287,8 +289,10 @@ class Service:
         return {"mode": "stopping"}
 
     def _cmd_estop(self, args: dict[str, object]) -> dict[str, object]:
-        self.backend.hold()
-        self.fault = {"code": "estop", "message": "emergency stop requested"}
+        # Latched whether or not the arm answers: a dead link must not turn estop into an error.
+        held = self._hold()
+        message = "emergency stop requested" + ("" if held else " (the hold failed: the arm does not answer)")
+        self.fault = {"code": "estop", "message": message}
         log.warning("fault estop: %s", self.fault["message"])
         self.telemetry.fault = self.fault
         self._cancel = self._job is not None
@@ -386,8 +390,18 @@ class Service:
         else:
             self.mode = "fault"
 
+    def _hold(self) -> bool:
+        """Hold the arm; False (and logged) when the backend fails: a dead link is a fault to
+        report, never a reason for the service to exit."""
+        try:
+            self.backend.hold()
+        except ArmError as exc:
+            log.error("hold failed: %s", exc)
+            return False
+        return True
+
     def _latch(self, code: str, message: str, ticks: list[dict[str, object]] | None = None) -> None:
-        self.backend.hold()
+        self._hold()
         self.fault = {"code": code, "message": message}
         log.warning("fault %s: %s", code, message)
         self.telemetry.fault = self.fault
@@ -398,10 +412,15 @@ class Service:
     def _publish_idle(self) -> None:
         try:
             st = self.backend.read()
+            stale = False
+            self._last_state = st
         except ArmError as exc:
             if self.fault is None:  # latched once; a dead link is not a new fault every 0.1 s
                 self._latch("backend", str(exc))
-            return
+            if self._last_state is None:
+                return
+            # The last reading, said to be old: a monitor sees the fault and no false liveness.
+            st, stale = self._last_state, True
         self.telemetry.state_seq += 1
         msg = state_dict(
             self.telemetry.state_seq,
@@ -415,6 +434,7 @@ class Service:
             cond=math.nan,
             fault=self.fault,
             margin=joint_margin(self.model, st.q),
+            stale=stale,
         )
         self.telemetry.publish_state(msg)
 

@@ -9,7 +9,8 @@ Key expressions (JSON payloads, encoding ``application/json``):
   [rad]} against the reference), ``fault`` (null or {code, message}), ``joint_margin``
   (each joint's distance to its nearer limit [rad]), ``paused`` and ``speed`` (the
   reference's playback speed, 0…1), ``cube`` (null while idle, or the cube's pose as the
-  supervisor tracks it: {``position``, ``quaternion_xyzw``, ``attached``});
+  supervisor tracks it: {``position``, ``quaternion_xyzw``, ``attached``}), ``stale`` (true
+  while the arm does not answer: the rest is its last reading, and ``fault`` says why);
   published with a dropping congestion policy, so a slow network never stalls the control loop;
 - ``myarm/<id>/event``: FSM transitions, faults, pauses and command results, each with its
   own ``seq``;
@@ -227,8 +228,10 @@ def state_dict(
     tracking: tuple[float, float] | None = None,
     T_s_cube: np.ndarray | None = None,
     attached: bool = False,
+    stale: bool = False,
 ) -> dict[str, object]:
-    """The JSON object published on ``myarm/<id>/state`` (one schema for ticks and idle holds)."""
+    """The JSON object published on ``myarm/<id>/state`` (one schema for ticks and idle holds);
+    ``stale``: the arm does not answer, ``q`` and the rest are its last reading."""
     return {
         "seq": seq,
         "t": t,
@@ -248,6 +251,7 @@ def state_dict(
             "cond": cond if math.isfinite(cond) else None,
         },
         "fault": fault,
+        "stale": stale,
         "joint_margin": [float(x) for x in margin],
         "paused": paused,
         "speed": speed,
