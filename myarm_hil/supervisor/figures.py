@@ -209,54 +209,59 @@ def _draw(
             title_fontsize=8,
         )
 
+    def per_joint(
+        name: str,
+        title: str,
+        lines: tuple[tuple[Array, str], tuple[Array, str]],
+        limits: tuple[Array, Array, str],
+        ylabel: str,
+        key_labels: Sequence[str] | None = None,
+    ) -> None:
+        # One row per joint: the main line wide and pale, the other thin and dashed over it (where
+        # they agree both stay visible), its two limits dotted, the rows' scale set by the limits.
+        (main, main_label), (other, other_label) = lines
+        lo, hi, limit_label = limits
+        fig = figure(name, title, (10, 1.15 * model.n + 1.6))
+        axes = fig.subplots(model.n, 1, sharex=True)
+        for i, ax in enumerate(axes):
+            ax.plot(t, main[:, i], color="tab:blue", lw=2.2, alpha=0.55, label=main_label)
+            ax.plot(t, other[:, i], color="k", lw=0.8, ls="--", label=other_label)
+            ax.axhline(hi[i], color="r", ls=":", lw=1.2, label=limit_label)
+            ax.axhline(lo[i], color="r", ls=":", lw=1.2, label=f"_{limit_label}")
+            pad = 0.06 * float(hi[i] - lo[i])
+            top = max(float(hi[i]), float(np.max(main[:, i])), float(np.max(other[:, i])))
+            bottom = min(float(lo[i]), float(np.min(main[:, i])), float(np.min(other[:, i])))
+            ax.set_ylim(bottom - pad, top + pad)
+            ax.set_ylabel(names[i], rotation=0, ha="right", va="center")
+            shade(ax)
+        fig.supylabel(ylabel, fontsize=10)
+        axes[-1].set_xlabel("t [s]")
+        keys(fig, axes[0].get_lines()[:3], key_labels)
+
     # ---------------------------------------------------------------- joint velocities
+    bound = model.dq_max * cfg.velocity_share
     dq_cmd = np.array([r.sent.dq for r in records])
     dq_meas = np.array([r.measured.dq for r in records])
-    bound = model.dq_max * cfg.velocity_share
-    fig = figure(
+    per_joint(
         "joint_velocities",
         "Joint velocities: commanded (sent after the safety layer) and measured",
-        (10, 1.15 * model.n + 1.6),
+        ((dq_cmd, "commanded"), (dq_meas, "measured")),
+        (-bound, bound, "bound"),
+        "θ̇ [rad/s]",
+        ["commanded", "measured", f"bound ±{cfg.velocity_share:g}·θ̇_max"],
     )
-    axes = fig.subplots(model.n, 1, sharex=True)
-    for i, ax in enumerate(axes):
-        ax.plot(t, dq_cmd[:, i], color="tab:blue", lw=2.2, alpha=0.55, label="commanded")
-        # Drawn over the commanded line, thin and dashed: where they agree both stay visible.
-        ax.plot(t, dq_meas[:, i], color="k", lw=0.8, ls="--", label="measured")
-        ax.axhline(bound[i], color="r", ls=":", lw=1.2, label="bound")
-        ax.axhline(-bound[i], color="r", ls=":", lw=1.2, label="_bound")
-        top = 1.15 * max(
-            float(bound[i]), float(np.max(np.abs(dq_cmd[:, i]))), float(np.max(np.abs(dq_meas[:, i])))
-        )
-        ax.set_ylim(-top, top)
-        ax.set_ylabel(names[i], rotation=0, ha="right", va="center")
-        shade(ax)
-    fig.supylabel("θ̇ [rad/s]", fontsize=10)
-    axes[-1].set_xlabel("t [s]")
-    keys(fig, axes[0].get_lines()[:3], ["commanded", "measured", f"bound ±{cfg.velocity_share:g}·θ̇_max"])
 
     # ---------------------------------------------------------------- joint positions
-    q = np.degrees(np.array([r.measured.q for r in records]))
-    q_cmd = np.degrees(np.array([r.sent.q_target for r in records]))
-    fig = figure(
+    per_joint(
         "joint_positions",
         "Joint positions: measured, with the commanded target and the joint limits",
-        (10, 1.15 * model.n + 1.6),
+        (
+            (np.degrees(np.array([r.measured.q for r in records])), "measured"),
+            (np.degrees(np.array([r.sent.q_target for r in records])), "commanded target"),
+        ),
+        (np.degrees(model.q_min), np.degrees(model.q_max), "joint limit"),
+        "θ [°]",
     )
-    axes = fig.subplots(model.n, 1, sharex=True)
-    for i, ax in enumerate(axes):
-        ax.plot(t, q[:, i], color="tab:blue", lw=2.2, alpha=0.55, label="measured")
-        ax.plot(t, q_cmd[:, i], color="k", lw=0.8, ls="--", label="commanded target")
-        lo, hi = math.degrees(model.q_min[i]), math.degrees(model.q_max[i])
-        ax.axhline(lo, color="r", ls=":", lw=1.2, label="joint limit")
-        ax.axhline(hi, color="r", ls=":", lw=1.2, label="_joint limit")
-        span = hi - lo
-        ax.set_ylim(lo - 0.06 * span, hi + 0.06 * span)
-        ax.set_ylabel(names[i], rotation=0, ha="right", va="center")
-        shade(ax)
-    fig.supylabel("θ [°]", fontsize=10)
-    axes[-1].set_xlabel("t [s]")
-    keys(fig, axes[0].get_lines()[:3])
 
     # ---------------------------------------------------------------- tracking error
     fig = figure("tracking_error", "Tracking error: measured tool pose against the reference", (10, 4.4))
