@@ -303,3 +303,123 @@ def test_a_lost_backend_is_a_latched_fault_and_reset_reconnects(how: str, tmp_pa
         if proc is not None:
             finish(proc)
         emu.close()
+
+
+# -- item 4: commands by priority, with bounds
+
+
+def test_estop_is_acted_on_ahead_of_a_flood_of_queued_commands() -> None:
+    proc, endpoint = start_serve(backend="sim://?q0=zero")  # real time: 20 Hz ticks
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            log = StateLog(session)
+            log.wait(lambda m: m["mode"] == "idle", 20, "idle state")
+            assert ask(session, "home")["ok"] is True
+            log.wait(lambda m: m["mode"] == "move", 60, "moving home")
+            flood = [session.get("myarm/r7/cmd/status", payload="{}", timeout=30.0) for _ in range(2000)]
+            estop = replies_of(session.get("myarm/r7/cmd/estop", payload="{}", timeout=30.0))
+            statuses = [replies_of(h) for h in flood]
+            log.close()
+        assert len(estop) == 1 and estop[0]["ok"], estop
+        e = estop[0]["body"]
+        assert all(len(s) == 1 for s in statuses)
+        bodies = [s[0]["body"] for s in statuses]
+        busy = [b for b in bodies if not b["ok"] and b["error"] == "busy"]
+        answered = [b for b in bodies if b.get("n") is not None]
+        assert {b["error"] for b in bodies if not b["ok"]} <= {"busy", "expired"}
+        assert busy, "the queue is bounded: some of the flood is refused at once"
+        # Deterministic by the service's own counters: commands were waiting when the estop came,
+        # it overtook them, and at most the one being answered finished between its arrival and it.
+        assert e["queued_at_rx"] >= 1, e
+        overtaken = [b for b in answered if b["rx"] < e["rx"] and b["n"] > e["n"]]
+        assert overtaken, e
+        assert e["answered_since_rx"] <= 1, e
+        between = [b for b in answered if e["n_at_rx"] < b["n"] < e["n"]]
+        assert len(between) == e["answered_since_rx"]
+        print(  # noqa: T201  (the measured numbers, for the record: pytest -s)
+            f"estop waited {e['waited_s'] * 1000:.1f} ms behind {e['queued_at_rx']} queued, "
+            f"{len(busy)} busy, {len(overtaken)} overtaken"
+        )
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        finish(proc)
+
+
+def test_a_command_whose_client_gave_up_is_not_executed_but_estop_is() -> None:
+    proc, endpoint = start_serve("--fast")
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            log = StateLog(session)
+            log.wait(lambda m: m["mode"] == "idle" and m["gripper"] == 1.0, 20, "idle state")
+            # timeout_s: how long the client waits; a command that waited longer is not run.
+            r = ask(session, "gripper", '{"action": "close", "timeout_s": 1e-9}')
+            assert r["ok"] is False and r["error"] == "expired", r
+            r = ask(session, "start", '{"timeout_s": 1e-9}')
+            assert r["error"] == "expired", r
+            r = ask(session, "status")
+            assert r["mode"] == "idle" and r["last_result"] is None, r
+            later = log.wait(lambda m: m["seq"] > 0, 5, "state")
+            log.wait(lambda m: m["seq"] >= later["seq"] + 5, 10, "more state")
+            assert all(m["gripper"] == 1.0 for _, m in log.items), "an expired gripper command moved it"
+            for bad in ("0", "-1", '"x"', "1e999"):
+                assert ask(session, "status", '{"timeout_s": ' + bad + "}")["error"] == "bad_payload"
+            # estop always runs, late or not, and says how late.
+            r = ask(session, "estop", '{"timeout_s": 1e-9}')
+            assert r["ok"] is True and r["waited_s"] > 1e-9, r
+            assert ask(session, "status")["fault"]["code"] == "estop"
+            log.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        finish(proc)
+
+
+def rss_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmRSS")
+
+
+RSS_BOUND = 30 * 2**20  # growth allowed over the soak [bytes]
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc")
+def test_memory_stays_flat_under_a_query_flood() -> None:
+    proc, endpoint = start_serve()
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            log = StateLog(session)
+            log.wait(lambda m: m["mode"] == "idle", 20, "idle state")
+
+            def flood(n: int) -> dict[str, int]:
+                counts: dict[str, int] = {}
+                for _ in range(n // 1000):
+                    handles = [
+                        session.get("myarm/r7/cmd/status", payload='{"x": "' + "y" * 200 + '"}', timeout=30.0)
+                        for _ in range(1000)
+                    ]
+                    for h in handles:
+                        got = replies_of(h)
+                        assert len(got) == 1, got
+                        b = got[0]["body"]
+                        key = "ok" if b["ok"] else b["error"]
+                        counts[key] = counts.get(key, 0) + 1
+                return counts
+
+            flood(2000)  # warm-up: Zenoh's and Python's pools reach their working size
+            before = rss_bytes(proc.pid)
+            counts = flood(20_000)
+            after = rss_bytes(proc.pid)
+            assert sum(counts.values()) == 20_000
+            assert set(counts) <= {"ok", "busy", "expired"}, counts
+            log.wait(lambda m: True, 5, "state after the flood")  # the loop is still publishing
+            log.close()
+            assert ask(session, "status")["ok"] is True
+        print(f"RSS {before / 2**20:.1f} -> {after / 2**20:.1f} MiB over 20000 queries: {counts}")  # noqa: T201
+        assert after - before < RSS_BOUND, (before, after)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        finish(proc)

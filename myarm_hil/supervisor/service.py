@@ -28,9 +28,11 @@ import contextlib
 import json
 import logging
 import math
-import queue
 import threading
+import time
+from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -51,6 +53,14 @@ COMMANDS = ("start", "pause", "resume", "stop", "estop", "reset", "home", "gripp
 GRIPPER_ACTIONS = {"open": GRIPPER_OPEN, "close": GRIPPER_CLOSED}
 _IDLE_PERIOD = 0.1  # state rate while no task runs [s]
 _QUERIES_PER_TICK = 20
+# The queue of commands, bounded: beyond it a command gets `busy` at once from Zenoh's thread.
+_URGENT = ("estop", "stop")  # acted on first, at the next tick, whatever else waits
+_QUEUE_MAX = 256  # commands waiting [count]
+_QUEUE_BYTES = 1024 * 1024  # their payloads together [bytes]
+_URGENT_MAX = 64  # estops and stops waiting (more are the same request again)
+# A command older than this when its turn comes is answered `expired`, not run (estop is always
+# run): a client has given up by then (a payload's "timeout_s" says when it does).
+MAX_AGE = 2.0  # [s]
 # Faults after which reset reconnects the backend before holding.
 _RECONNECT_ON = ("backend", "overrun", "tracking")
 _AT_HOME = 2e-3  # no joint farther than this from home: already there [rad]
@@ -86,13 +96,20 @@ class Service:
         self._stop_reason = ""
         self.fault: dict[str, str] | None = None
         self.last_result: dict[str, object] | None = None
-        self._queries: queue.Queue[Any] = queue.Queue()
+        self._lock = threading.Lock()  # the lanes and counters, shared with Zenoh's thread
+        self._urgent: deque[_Pending] = deque()
+        self._normal: deque[_Pending] = deque()
+        self._normal_bytes = 0
+        self._received = 0  # queries that reached the callback (each reply's "rx")
+        self._answered = 0  # queries the loop answered (each reply's "n")
+        self._refused_busy = 0  # refused since last said in the log
+        self._wake = threading.Event()  # an urgent command wakes the idle loop
         self._shutdown = threading.Event()
         self._supervisor: Supervisor | None = None
         self._last_state: JointState | None = None  # the last reading, for state while the arm is away
         # Told of every plan about to run (serve's Rerun view draws its waypoints and path).
         self.plan_listeners: list[Callable[[Plan], None]] = []
-        self._queryable = session.declare_queryable(f"{self.telemetry.prefix}/cmd/**", self._queries.put)
+        self._queryable = session.declare_queryable(f"{self.telemetry.prefix}/cmd/**", self._on_query)
 
     @property
     def mode(self) -> str:
@@ -113,6 +130,7 @@ class Service:
         ``SIGTERM``) goes into the last log line."""
         self._stop_reason = reason
         self._shutdown.set()
+        self._wake.set()
         sup = self._supervisor
         if sup is not None:
             sup.request_stop()
@@ -143,7 +161,8 @@ class Service:
                     self.mode = "fault" if self.fault else "idle"
                 continue
             self._publish_idle()
-            self._shutdown.wait(_IDLE_PERIOD)
+            self._wake.wait(_IDLE_PERIOD)
+            self._wake.clear()
             if isinstance(self.clock, SimClock):
                 # Simulated time passes while idle too (the gripper moves, readings stay fresh).
                 self.clock.sleep_until(self.clock.now() + _IDLE_PERIOD)
@@ -152,24 +171,79 @@ class Service:
         self.telemetry.announce_down(mode=self.mode)
 
     _job: str | None = None  # "task" or "home": asked for, being planned
+    _stamp: dict[str, int] = {}  # noqa: RUF012  (replaced per answer, never mutated)
+    _item: _Pending
     _cancel = False
     _planner: threading.Thread | None = None
     _planned: Plan | None = None
     _plan_error = ""
 
     # -- commands
+    def _on_query(self, query: Any) -> None:
+        """Zenoh's thread: sort the query into its lane, or refuse it at once when the lane is
+        full (the loop never sees a flood; memory stays bounded)."""
+        try:
+            key = str(query.key_expr)
+            name = _command_name(key)
+            size = len(query.payload) if query.payload is not None else 0
+            with self._lock:
+                self._received += 1
+                urgent = name in _URGENT
+                item = _Pending(
+                    query, time.monotonic(), self._received, self._answered, len(self._normal), size, urgent
+                )
+                if urgent and len(self._urgent) < _URGENT_MAX:
+                    self._urgent.append(item)
+                    self._wake.set()
+                    return
+                full = len(self._normal) >= _QUEUE_MAX or self._normal_bytes + size > _QUEUE_BYTES
+                if not full:
+                    self._normal.append(item)
+                    self._normal_bytes += size
+                    return
+                self._refused_busy += 1
+                first = self._refused_busy == 1
+                waiting = len(self._normal)
+            if first:  # one line per overflow, not one per refused query
+                log.warning("queue full (%d commands waiting): refusing with busy", waiting)
+            body = {"ok": False, "error": "busy", "message": f"{waiting} commands are waiting: try later"}
+            query.reply_err(json.dumps({**body, "rx": item.rx}))
+            query.drop()  # the client's get ends now
+        except Exception:  # never into Zenoh's thread
+            log.exception("query callback")
+
+    def _next_query(self) -> _Pending | None:
+        with self._lock:
+            if self._urgent:
+                return self._urgent.popleft()
+            if self._normal:
+                item = self._normal.popleft()
+                self._normal_bytes -= item.size
+                return item
+            if self._refused_busy:
+                log.info("queue drained (%d commands were refused busy)", self._refused_busy)
+                self._refused_busy = 0
+            return None
+
     def _answer_queries(self, limit: int | None = None) -> None:
+        """Answer waiting commands, urgent ones first (checked before each of the others); at
+        most ``limit`` of the others."""
         answered = 0
         while limit is None or answered < limit:
-            try:
-                query = self._queries.get_nowait()
-            except queue.Empty:
+            item = self._next_query()
+            if item is None:
                 return
-            self._answer(query)
-            answered += 1
+            self._answer(item)
+            answered += 0 if item.urgent else 1
 
-    def _answer(self, query: Any) -> None:
+    def _answer(self, item: _Pending) -> None:
         """Answer one query; whatever it carries, the service goes on (the last guard below)."""
+        query = item.query
+        with self._lock:
+            self._answered += 1
+            # In every reply: the order the query came in and the order it was answered in.
+            self._stamp = {"rx": item.rx, "n": self._answered}
+        self._item = item
         key = str(query.key_expr)
         name = _command_name(key)
         try:
@@ -178,6 +252,12 @@ class Service:
             log.exception("command %s: internal error", name or key)
             with contextlib.suppress(Exception):
                 self._error(query, name or key, name or key, "internal", f"{type(exc).__name__}: {exc}")
+        finally:
+            # Zenoh ends the query (its client stops waiting) when the query object goes: now,
+            # not when the next one replaces it here.
+            del self._item
+            with contextlib.suppress(Exception):
+                query.drop()
 
     def _obey(self, query: Any, key: str, name: str | None) -> None:
         shown = name if name is not None else key
@@ -186,8 +266,15 @@ class Service:
             args, text = _parse_payload(query.payload)
             if text:
                 said = f"{shown} {' '.join(text.split())[:_LOGGED_PAYLOAD]}"
+            timeout = _client_timeout(args)
         except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             self._error(query, said, shown, "bad_payload", f"{shown}: {exc}")
+            return
+        waited = time.monotonic() - self._item.t_rx
+        if name != "estop" and waited > timeout:  # its client has given up: not run late
+            self._error(
+                query, said, shown, "expired", f"{shown}: waited {waited:.3f} s (limit {timeout:g} s)"
+            )
             return
         if name not in COMMANDS:
             what = f"{name!r} is not a command" if name else f"{key!r} is not myarm/<id>/cmd/<name>"
@@ -204,13 +291,14 @@ class Service:
             return
         # On our own concrete key (the query may have a wildcard robot id: each robot answers as
         # itself); it intersects the query, as Zenoh requires, since the query has this form.
-        query.reply(f"{self.telemetry.prefix}/cmd/{name}", json.dumps({"ok": True, "command": name, **reply}))
+        body = {"ok": True, "command": name, **reply, **self._stamp}
+        query.reply(f"{self.telemetry.prefix}/cmd/{name}", json.dumps(body))
         log.info("command %s: ok%s", said, f", mode {reply['mode']}" if "mode" in reply else "")
         self.telemetry.event("command", command=name, ok=True)
 
     def _error(self, query: Any, said: str, name: str, code: str, message: str) -> None:
         # An error reply has no key: it suits any query, wildcards included.
-        query.reply_err(json.dumps({"ok": False, "error": code, "message": message}))
+        query.reply_err(json.dumps({"ok": False, "error": code, "message": message, **self._stamp}))
         log.info("command %s: %s (%s): %s", said, "failed" if code == "backend" else "refused", code, message)
         self.telemetry.event("command", command=name, ok=False, error=code)
 
@@ -300,7 +388,20 @@ class Service:
         if sup is not None:
             sup.request_stop(immediate=True)
         self.telemetry.event("fault", code="estop", message=self.fault["message"])
-        return {"mode": "fault"}
+        item = self._item
+        with self._lock:
+            queued = len(self._normal)
+        # When it was acted on, by the service's own clock and counters.
+        return {
+            "mode": "fault",
+            "held": held,
+            "t": self.clock.now(),
+            "waited_s": time.monotonic() - item.t_rx,
+            "queued_at_rx": item.queued_at_rx,
+            "queued": queued,
+            "n_at_rx": item.answered_at_rx,
+            "answered_since_rx": self._stamp["n"] - 1 - item.answered_at_rx,
+        }
 
     def _cmd_reset(self, args: dict[str, object]) -> dict[str, object]:
         if self._supervisor is not None:
@@ -437,6 +538,27 @@ class Service:
             stale=stale,
         )
         self.telemetry.publish_state(msg)
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A query waiting for the loop, with what the service knew when it came."""
+
+    query: Any
+    t_rx: float  # time.monotonic() at arrival [s]
+    rx: int  # arrival order
+    answered_at_rx: int  # the loop's answer count then
+    queued_at_rx: int  # the other commands waiting then
+    size: int  # payload [bytes]
+    urgent: bool
+
+
+def _client_timeout(args: dict[str, object]) -> float:
+    """How long the client waits for its answer [s]: the payload's ``timeout_s``, else MAX_AGE."""
+    value = args.get("timeout_s", MAX_AGE)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
+        raise ValueError(f'"timeout_s" must be a positive number of seconds, got {json.dumps(value)}')
+    return float(value)
 
 
 def _command_name(key: str) -> str | None:
