@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -419,6 +420,52 @@ def test_memory_stays_flat_under_a_query_flood() -> None:
             assert ask(session, "status")["ok"] is True
         print(f"RSS {before / 2**20:.1f} -> {after / 2**20:.1f} MiB over 20000 queries: {counts}")  # noqa: T201
         assert after - before < RSS_BOUND, (before, after)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        finish(proc)
+
+
+# -- item 6: the journal
+
+
+@pytest.fixture(autouse=True)
+def state_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    """serve's journal goes to $XDG_STATE_HOME/myarm-hil/<id>.json: here, a temporary folder."""
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path))
+    yield tmp_path / "myarm-hil" / "r7.json"
+
+
+def test_a_restart_reports_the_interrupted_task(state_home: Path) -> None:
+    proc, endpoint = start_serve()
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            log = StateLog(session)
+            log.wait(lambda m: m["mode"] == "idle", 20, "idle state")
+            assert ask(session, "start")["ok"] is True
+            log.wait(lambda m: m["mode"] == "approach", 90, "task moving")
+            log.close()
+        journal = json.loads(state_home.read_text())
+        assert journal["running"]["motion"] == "task", journal
+        proc.kill()  # no clean shutdown: the journal still says the task is running
+        proc.wait(timeout=10)
+    finally:
+        finish(proc)
+    proc, endpoint = start_serve("--fast")
+    try:
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
+            status = ask(session, "status")
+            last = status["last_result"]
+            assert last is not None and last["result"] == "interrupted" and last["motion"] == "task", status
+            # The next task's end replaces it, in the status and in the journal.
+            log = StateLog(session)
+            assert ask(session, "start")["ok"] is True
+            log.wait(lambda m: m["mode"] == "done", 90, "task done")
+            log.close()
+            assert ask(session, "status")["last_result"]["result"] == "done"
+        journal = json.loads(state_home.read_text())
+        assert journal["running"] is None and journal["last_result"]["result"] == "done", journal
+        assert any("up: myarm/r7" in line and "interrupted" in line for line in proc.log()), proc.log()[:5]
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
     finally:

@@ -2,8 +2,13 @@
 
 Commands are Zenoh queries on ``myarm/<id>/cmd/<name>`` with an optional JSON object payload;
 each gets one reply, ``{"ok": true, ...}`` or an error reply ``{"ok": false, "error": <code>,
-"message": ...}``. The Zenoh callback only enqueues the query; the service loop answers it
-between ticks, so a command burst never blocks the control loop.
+"message": ...}``, with ``rx`` and ``n`` (the order it came in and was answered in). The Zenoh
+callback only sorts the query: ``estop`` and ``stop`` into a lane answered first (at the next
+tick), the others into a lane bounded in count and bytes (beyond it: ``busy`` at once); the
+service loop answers between ticks, so a command burst never blocks the control loop. A command
+that waited longer than its client's ``timeout_s`` (payload; default 2 s) is answered
+``expired`` and not run; estop always runs and says how long it waited. Payloads are bounded
+(64 KiB, 16 deep); a key not of the form ``myarm/<id>/cmd/<name>`` is an ``unknown_command``.
 
 - ``start``: plan from the measured position and run the task; ``home``: plan and run one
   joint-space motion to the model's home configuration (outside the task);
@@ -15,7 +20,12 @@ between ticks, so a command burst never blocks the control loop.
 - ``status``: mode, pause, fault, the last result.
 
 Error codes: ``bad_payload``, ``unknown_command``, ``busy`` (a motion is running or being
-planned), ``faulted`` (reset first), ``not_running``, ``already_paused``, ``not_paused``.
+planned, or the queue is full), ``faulted`` (reset first), ``not_running``, ``already_paused``,
+``not_paused``, ``expired``, ``backend`` (the arm failed: a latched fault), ``internal``.
+
+A lost arm is a latched ``backend`` fault, never an exit: state goes on as the last reading
+marked ``stale``. A small journal (``$XDG_STATE_HOME/myarm-hil/<id>.json``) records the motion
+running and the last result, so a restart reports an interrupted task.
 
 Each event is also one line on this module's logger (start-up, every command and its answer,
 every mode change, every fault with its code, shutdown): under systemd, the journal tells the
@@ -28,11 +38,13 @@ import contextlib
 import json
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -84,6 +96,7 @@ class Service:
         *,
         clock: Clock,
         describe: str = "",
+        journal: Path | None = None,
     ) -> None:
         self.backend = backend
         self.model = model
@@ -96,6 +109,9 @@ class Service:
         self._stop_reason = ""
         self.fault: dict[str, str] | None = None
         self.last_result: dict[str, object] | None = None
+        # What ran and how it ended, kept across restarts (a task cut short says so).
+        self.journal = journal if journal is not None else default_journal(robot_id)
+        self._read_journal()
         self._lock = threading.Lock()  # the lanes and counters, shared with Zenoh's thread
         self._urgent: deque[_Pending] = deque()
         self._normal: deque[_Pending] = deque()
@@ -143,8 +159,10 @@ class Service:
         if not self._hold():
             self._latch("backend", "the arm does not answer a hold at start-up")
         where = f" ({self.describe})" if self.describe else ""
-        log.info("up: %s%s, mode %s", self.telemetry.prefix, where, self.mode)
-        self.telemetry.event("service", status="up", mode=self.mode)
+        last = self.last_result
+        said = f", last result {last['result']}" if last else ""
+        log.info("up: %s%s, mode %s%s", self.telemetry.prefix, where, self.mode, said)
+        self.telemetry.event("service", status="up", mode=self.mode, last_result=last)
         while not self._shutdown.is_set():
             self._answer_queries()
             if self._job is not None and self._planner is None:
@@ -474,14 +492,18 @@ class Service:
         for listener in self.plan_listeners:
             listener(plan)
         self._supervisor = sup
+        motion = "home" if plan.poses is None else "task"
+        self._write_journal({"motion": motion, "started": time.time()})
         try:
             result = sup.run()
         finally:
             self._supervisor = None
         self.last_result = {
-            "motion": "home" if plan.poses is None else "task",
+            "motion": motion,
             **{k: v for k, v in result.summary().items() if k in ("result", "fault", "ticks")},
+            "ended": time.time(),
         }
+        self._write_journal(None)
         if result.fault is not None and self.fault is None:
             self._latch(
                 result.fault.code, result.fault.message, ticks=[tick_summary(r) for r in result.fault.log]
@@ -490,6 +512,36 @@ class Service:
             self.mode = result.result
         else:
             self.mode = "fault"
+
+    def _read_journal(self) -> None:
+        try:
+            entry = json.loads(self.journal.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return
+        except (OSError, ValueError) as exc:  # a broken journal costs the history, not the service
+            log.warning("journal %s unreadable: %s", self.journal, exc)
+            return
+        if not isinstance(entry, dict):
+            return
+        last, running = entry.get("last_result"), entry.get("running")
+        self.last_result = last if isinstance(last, dict) else None
+        if isinstance(running, dict):  # started and never ended: the service went down under it
+            self.last_result = {**running, "result": "interrupted"}
+            log.warning(
+                "journal: the %s started at %s was interrupted", running.get("motion"), running.get("started")
+            )
+            self._write_journal(None)
+
+    def _write_journal(self, running: dict[str, object] | None) -> None:
+        """Atomically (a reader or a crash sees the old entry or the new, never half)."""
+        entry = {"robot_id": self.telemetry.robot_id, "running": running, "last_result": self.last_result}
+        tmp = self.journal.with_name(self.journal.name + ".tmp")
+        try:
+            self.journal.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(entry), encoding="utf-8")
+            os.replace(tmp, self.journal)
+        except OSError as exc:  # a read-only disk must not stop the arm's service
+            log.warning("journal %s not written: %s", self.journal, exc)
 
     def _hold(self) -> bool:
         """Hold the arm; False (and logged) when the backend fails: a dead link is a fault to
@@ -538,6 +590,12 @@ class Service:
             stale=stale,
         )
         self.telemetry.publish_state(msg)
+
+
+def default_journal(robot_id: str) -> Path:
+    """``$XDG_STATE_HOME/myarm-hil/<robot_id>.json`` (``~/.local/state`` without it)."""
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "myarm-hil" / f"{robot_id}.json"
 
 
 @dataclass(frozen=True)
