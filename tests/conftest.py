@@ -20,6 +20,13 @@ settings.register_profile("myarm-hil", derandomize=True, database=None)
 settings.load_profile("myarm-hil")
 
 
+@pytest.fixture(autouse=True)
+def _state_home(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    # serve keeps a journal under $XDG_STATE_HOME: each test its own, none in the user's home
+    # (and no test sees an earlier test's interrupted task). Subprocesses inherit it.
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path_factory.mktemp("state")))
+
+
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption(
         "--hardware-url", default=None, help="backend URL of a real arm, e.g. serial:///dev/ttyAMA0"
