@@ -109,6 +109,11 @@ def _parser() -> argparse.ArgumentParser:
         "--fast", action="store_true", help="sim:// only: simulated time, as fast as it computes"
     )
     serve.add_argument("--rerun", default=None, metavar="SPEC", help=RERUN_HELP)
+    serve.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow listening beyond loopback without authentication (anyone who reaches it may command)",
+    )
     mon = sub.add_parser("monitor", help="watch robots on a Zenoh network; report lost supervisors")
     who = mon.add_mutually_exclusive_group()
     who.add_argument("--robot-id", default=None, metavar="ID", help="one robot (default: all)")

@@ -7,17 +7,20 @@ commands can change without touching the task commands.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import logging
 import sys
+from typing import Any
 
 from myarm_hil.backend import Clock, SimClock, WallClock, open_backend, parse_url
 from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
-from myarm_hil.errors import ArmError, NetworkError
+from myarm_hil.errors import ArmError, ConfigError, NetworkError
 from myarm_hil.kinematics.arm import ArmModel
 
 CONNECT_TIMEOUT = 5.0  # a monitor that has no peer or router this long after opening gives up [s]
 NOTHING_SEEN_S = 5.0  # a monitor that sees no robot this long after connecting says so [s]
+DUPLICATE_WAIT_S = 1.0  # how long serve asks the network whether its robot id is already alive [s]
 
 
 def monitor_command(args: argparse.Namespace) -> int:
@@ -134,47 +137,52 @@ def serve_command(
     clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
     listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])
     conf = zenoh_config(listen=listen, connect=args.connect, file=args.zenoh)
+    if not args.insecure:
+        check_exposure(conf, "--listen" if args.listen is not None or not args.zenoh else args.zenoh)
     backend = open_backend(args.backend, model=model, clock=clock)
     # Zenoh first: a port in use (another serve) is refused before the arm is touched.
-    with open_session(conf) as session, backend:
-        where = describe_endpoints(endpoints(conf, "listen"), endpoints(conf, "connect"))
-        service = Service(
-            backend,
-            model,
-            scene,
-            cfg,
-            session,
-            args.robot_id,
-            clock=clock,
-            describe=f"backend {args.backend}, {where}",
-        )
-        recording = None
-        if args.rerun:
-            from myarm_hil.cli import open_rerun
-            from myarm_hil.supervisor import viz
+    with open_session(conf) as session:
+        # Two supervisors under one id would both obey every command meant for one arm.
+        refuse_duplicate(session, args.robot_id)
+        with backend:
+            where = describe_endpoints(endpoints(conf, "listen"), endpoints(conf, "connect"))
+            service = Service(
+                backend,
+                model,
+                scene,
+                cfg,
+                session,
+                args.robot_id,
+                clock=clock,
+                describe=f"backend {args.backend}, {where}",
+            )
+            recording = None
+            if args.rerun:
+                from myarm_hil.cli import open_rerun
+                from myarm_hil.supervisor import viz
 
-            recording = open_rerun(args.rerun, [f"robots/{args.robot_id}"], model)
-            painter = viz.RemotePainter(recording, model, scene, cfg)
-            rid = args.robot_id
-            service.telemetry.listeners.append(lambda kind, msg: painter.listener(rid, kind, msg))
-            service.plan_listeners.append(lambda plan: painter.plan(rid, plan))
+                recording = open_rerun(args.rerun, [f"robots/{args.robot_id}"], model)
+                painter = viz.RemotePainter(recording, model, scene, cfg)
+                rid = args.robot_id
+                service.telemetry.listeners.append(lambda kind, msg: painter.listener(rid, kind, msg))
+                service.plan_listeners.append(lambda plan: painter.plan(rid, plan))
 
-        def on_signal(signum: int, _frame: object) -> None:
-            service.shutdown(signal.Signals(signum).name)
+            def on_signal(signum: int, _frame: object) -> None:
+                service.shutdown(signal.Signals(signum).name)
 
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
-        print(
-            json.dumps({"serving": f"myarm/{args.robot_id}", "listen": listen, "backend": args.backend}),
-            flush=True,
-        )
-        try:
-            service.run()
-        finally:
-            service.close()
-            if recording is not None:
-                painter.close()
-                viz.close_recording(recording)
+            signal.signal(signal.SIGINT, on_signal)
+            signal.signal(signal.SIGTERM, on_signal)
+            print(
+                json.dumps({"serving": f"myarm/{args.robot_id}", "listen": listen, "backend": args.backend}),
+                flush=True,
+            )
+            try:
+                service.run()
+            finally:
+                service.close()
+                if recording is not None:
+                    painter.close()
+                    viz.close_recording(recording)
     return 0
 
 
@@ -189,3 +197,63 @@ def log_to_stderr() -> None:
     root.propagate = False
     # The loop logs each FSM transition too; the service's mode lines already say it, once.
     logging.getLogger("myarm_hil.supervisor.loop").setLevel(logging.WARNING)
+
+
+def beyond_loopback(endpoint: str) -> bool:
+    """Whether a listen endpoint accepts connections from other machines: any host that is not
+    127.0.0.0/8, ``::1`` or ``localhost`` (``0.0.0.0`` and ``[::]`` are every interface)."""
+    proto, _, address = endpoint.partition("/")
+    if proto.startswith("unixsock") or proto == "vsock":
+        return False  # a socket file or a VM socket: this machine only
+    address = address.split("#", 1)[0].split("?", 1)[0]
+    host = address.rpartition(":")[0] if ":" in address else address
+    host = host.strip("[]")
+    if host.lower() == "localhost":
+        return False
+    try:
+        return not ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return True  # a host name: it may resolve to any interface
+
+
+def authenticated(conf: Any, endpoint: str) -> bool:
+    """Whether ``conf`` makes a session that connects to ``endpoint`` prove who it is: a
+    user/password dictionary, or mutual TLS on a TLS or QUIC endpoint."""
+    if json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file")):
+        return True
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    mutual = bool(tls.get("enable_mtls")) and bool(tls.get("root_ca_certificate"))
+    return mutual and endpoint.partition("/")[0] in ("tls", "quic")
+
+
+def check_exposure(conf: Any, source: str = "--listen") -> None:
+    """Refuse (:class:`ConfigError`) to listen beyond loopback without authentication: without
+    it, anyone who reaches the port may command the arm."""
+    from myarm_hil.supervisor.telemetry import endpoints
+
+    for endpoint in endpoints(conf, "listen"):
+        if beyond_loopback(endpoint) and not authenticated(conf, endpoint):
+            raise ConfigError(
+                source,
+                "listen endpoint",
+                endpoint,
+                "listens beyond loopback without authentication, so anyone who reaches it may "
+                "command the arm: add --zenoh config/zenoh-acl.json5 (passwords and access "
+                "control; see README, Security), listen on tcp/127.0.0.1:PORT, or pass --insecure",
+            )
+
+
+def refuse_duplicate(session: Any, robot_id: str, wait: float = DUPLICATE_WAIT_S) -> None:
+    """Refuse (:class:`ConfigError`) to serve a robot id whose liveliness token is already live
+    on the network: both supervisors would obey every command sent to that id."""
+    if not robot_id or any(c in robot_id for c in "/*$?#"):
+        return  # not a plain name: the service refuses it with its own message
+    key = f"myarm/{robot_id}/alive"
+    if any(reply.ok is not None for reply in session.liveliness().get(key, timeout=wait)):
+        raise ConfigError(
+            "--robot-id",
+            "robot id",
+            robot_id,
+            f"another serve already runs under this id ({key} is live on the network): stop it, "
+            "or give this arm another --robot-id",
+        )

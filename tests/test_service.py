@@ -542,21 +542,27 @@ def test_a_site_router_from_the_example_config_carries_two_clients() -> None:
     # The router is config/zenoh-router.json5 opened in this process (zenohd reads the same
     # schema), on a free loopback port; serve and monitor run as its clients.
     router_ep = f"tcp/127.0.0.1:{free_port()}"
-    client = str(ROOT / "config" / "zenoh-client.json5")
-    with zenoh.open(zenoh_config(file=str(ROOT / "config" / "zenoh-router.json5"), listen=[router_ep])):
+    client = str(ROOT / "config" / "zenoh-client.json5")  # serve's: it logs in as `robot`
+    monitor, operator = (str(ROOT / "config" / f"zenoh-{who}.json5") for who in ("monitor", "operator"))
+    router = zenoh_config(file=str(ROOT / "config" / "zenoh-router.json5"), listen=[router_ep])
+    # The file's dictionary path is relative to where zenohd runs; this process may run elsewhere.
+    router.insert_json5(
+        "transport/auth/usrpwd/dictionary_file", json.dumps(str(ROOT / "config" / "zenoh-users.txt"))
+    )
+    with zenoh.open(router):
         procs = [
             start_serve("--fast", "--zenoh", client, "--connect", router_ep, robot_id=rid, listen=False)[0]
             for rid in ("arm1", "arm2")
         ]
         try:
-            out = run_cli("monitor", "--all", "--zenoh", client, "--connect", router_ep, "--duration", "2.5")
+            out = run_cli("monitor", "--all", "--zenoh", monitor, "--connect", router_ep, "--duration", "2.5")
             assert out.returncode == 0, out.stderr
             for rid in ("arm1", "arm2"):
                 assert any(line.startswith(f"{rid} mode=idle") for line in out.stdout.splitlines()), (
                     out.stdout
                 )
             # And a command through the router reaches the one robot it names.
-            with zenoh.open(zenoh_config(file=client, connect=[router_ep])) as session:
+            with zenoh.open(zenoh_config(file=operator, connect=[router_ep])) as session:
                 replies = list(session.get("myarm/arm2/cmd/status", payload="{}", timeout=5.0))
                 assert [str(r.ok.key_expr) for r in replies] == ["myarm/arm2/cmd/status"]
             for p in procs:
