@@ -110,6 +110,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     serve.add_argument("--rerun", default=None, metavar="SPEC", help=RERUN_HELP)
     serve.add_argument(
+        "--journal",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="what ran and how it ended (default $XDG_STATE_HOME/myarm-hil/ID.json)",
+    )
+    serve.add_argument(
         "--insecure",
         action="store_true",
         help="allow listening beyond loopback without authentication (anyone who reaches it may command)",

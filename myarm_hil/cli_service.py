@@ -155,6 +155,7 @@ def serve_command(
                 args.robot_id,
                 clock=clock,
                 describe=f"backend {args.backend}, {where}",
+                journal=args.journal,
             )
             recording = None
             if args.rerun:

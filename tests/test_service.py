@@ -389,6 +389,7 @@ def test_home_gripper_and_commands_out_of_turn() -> None:
                 "result": "done",
                 "fault": None,
                 "ticks": status["last_result"]["ticks"],
+                "ended": status["last_result"]["ended"],  # the journal's wall time [s since epoch]
             }
             assert ask(session, "home")["at_home"] is True
             # Every state went out in order; the move went idle -> move -> done.
@@ -645,7 +646,10 @@ def test_a_second_serve_on_a_port_in_use_is_one_line_and_exit_2(
     ("args", "parts"),
     [
         # 192.0.2.0/24 is reserved for documentation: no interface here has it.
-        (("serve", "--listen", "tcp/192.0.2.1:7447"), ("tcp/192.0.2.1:7447", "cannot listen", "0.0.0.0")),
+        (
+            ("serve", "--listen", "tcp/192.0.2.1:7447", "--insecure"),
+            ("tcp/192.0.2.1:7447", "cannot listen", "0.0.0.0"),
+        ),
         (("serve", "--listen", "bogus"), ("--listen", "'bogus'", "tcp/")),
         (("serve", "--connect", "bogus"), ("--connect", "'bogus'", "tcp/")),
         (("monitor", "--connect", "bogus"), ("--connect", "'bogus'", "tcp/")),

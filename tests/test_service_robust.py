@@ -436,8 +436,15 @@ def state_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path
     yield tmp_path / "myarm-hil" / "r7.json"
 
 
-def test_a_restart_reports_the_interrupted_task(state_home: Path) -> None:
-    proc, endpoint = start_serve()
+def test_the_journal_defaults_to_the_state_home(state_home: Path) -> None:
+    from myarm_hil.supervisor.service import default_journal
+
+    assert default_journal("r7") == state_home
+
+
+def test_a_restart_reports_the_interrupted_task(tmp_path: Path) -> None:
+    journal_file = tmp_path / "journal" / "arm.json"
+    proc, endpoint = start_serve("--journal", str(journal_file))
     try:
         with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
             log = StateLog(session)
@@ -445,13 +452,13 @@ def test_a_restart_reports_the_interrupted_task(state_home: Path) -> None:
             assert ask(session, "start")["ok"] is True
             log.wait(lambda m: m["mode"] == "approach", 90, "task moving")
             log.close()
-        journal = json.loads(state_home.read_text())
+        journal = json.loads(journal_file.read_text())
         assert journal["running"]["motion"] == "task", journal
         proc.kill()  # no clean shutdown: the journal still says the task is running
         proc.wait(timeout=10)
     finally:
         finish(proc)
-    proc, endpoint = start_serve("--fast")
+    proc, endpoint = start_serve("--fast", "--journal", str(journal_file))
     try:
         with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as session:
             status = ask(session, "status")
@@ -463,7 +470,7 @@ def test_a_restart_reports_the_interrupted_task(state_home: Path) -> None:
             log.wait(lambda m: m["mode"] == "done", 90, "task done")
             log.close()
             assert ask(session, "status")["last_result"]["result"] == "done"
-        journal = json.loads(state_home.read_text())
+        journal = json.loads(journal_file.read_text())
         assert journal["running"] is None and journal["last_result"]["result"] == "done", journal
         assert any("up: myarm/r7" in line and "interrupted" in line for line in proc.log()), proc.log()[:5]
         proc.send_signal(signal.SIGTERM)
