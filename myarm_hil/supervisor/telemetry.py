@@ -164,8 +164,9 @@ def open_error_message(text: str, listen: Sequence[str], connect: Sequence[str])
         )
     if text.startswith("Unable to connect"):
         return (
-            f"cannot connect to {', '.join(connect)}: nothing answers there "
-            "(is the router or serve running? check the address and port)"
+            f"cannot connect to {', '.join(connect)}: nothing answers there, or it refused this "
+            "session's credentials (is the router or serve running? check the address, the port "
+            "and the user/password or certificate in the --zenoh file)"
         )
     hint = f" (endpoints {_ENDPOINT_FORM})" if "invalid" in text else ""
     return f"cannot open the Zenoh session ({describe_endpoints(listen, connect)}): {text}{hint}"
