@@ -1,8 +1,14 @@
-"""``myarm-hil monitor`` as a real process against real ``serve`` processes on loopback."""
+"""``myarm-hil monitor`` as a real process against real ``serve`` processes on loopback, and the
+Monitor in process against fake robots on real Zenoh sessions: RESTARTED, and a grammar
+fuzz of state, event and heartbeat payloads."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
+import random
+import re
 import signal
 import socket
 import subprocess
@@ -10,13 +16,17 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
+import numpy as np
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
 from test_service import ROOT, Serve, finish, free_port, run_cli, start_serve  # noqa: E402
 
-from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, zenoh_config  # noqa: E402
+from myarm_hil.backend import JointState  # noqa: E402
+from myarm_hil.supervisor.monitor import MAX_MESSAGE_BYTES, Monitor, RobotView  # noqa: E402
+from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, state_dict, zenoh_config  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -200,3 +210,328 @@ def test_no_status_line_is_printed_before_a_first_state(
         finally:
             watch.close()
             token.undeclare()
+
+
+# ------------------------------------------------- the Monitor against fake robots, in process
+
+
+class FakeClock:
+    """The Monitor's clock, moved by hand: arrivals and polls see exactly the times set."""
+
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def legit_state(seq: int, mode: str = "transport", **extra: object) -> dict[str, object]:
+    """A state as serve publishes it (the real schema function)."""
+    q = np.array([0.0, 0.1, 0.0, -1.5, 0.0, -1.5, 0.0])
+    measured = JointState(q, np.zeros(7), 0.0, 0.05 * seq)
+    msg = state_dict(
+        seq,
+        0.05 * seq,
+        mode,
+        measured,
+        q,
+        np.eye(4),
+        status="ok",
+        reasons=[],
+        cond=3.0,
+        fault=None,
+        margin=np.full(7, 0.2),
+    )
+    msg.update(extra)
+    return msg
+
+
+class Net:
+    """A publisher session (the fake robots) and a Monitor on a second session connected to it."""
+
+    def __init__(self, *, clock: Callable[[], float] = time.monotonic) -> None:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.pub = zenoh.open(zenoh_config(listen=[endpoint]))
+        self.sub = zenoh.open(zenoh_config(listen=[], connect=[endpoint]))
+        self.lines: list[str] = []
+        self.monitor = Monitor(self.sub, out=self.lines.append, clock=clock)
+        self.tokens: list[Any] = []
+        # Wait until all three subscriptions reach the publisher: a probe robot on each key.
+        deadline = time.monotonic() + 30
+        while not self._probe_seen():
+            assert time.monotonic() < deadline, "the monitor's subscriptions never arrived"
+            self.put("probe", "state", legit_state(1))
+            self.put("probe", "event", {"seq": 1, "kind": "probe"})
+            self.put("probe", "alive", {"seq": 1, "t": 0.0})
+            time.sleep(0.05)
+
+    def _probe_seen(self) -> bool:
+        view = self.monitor.robots.get("probe")
+        return view is not None and bool(view.states_seen and view.events_seen and view.beats_seen)
+
+    def put(self, rid: str, key: str, payload: object) -> None:
+        data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+        # BLOCK: on loopback every message arrives, so the test can count them all.
+        self.pub.put(f"myarm/{rid}/{key}", data, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def token(self, rid: str) -> None:
+        self.tokens.append(self.pub.liveliness().declare_token(f"myarm/{rid}/alive"))
+
+    def poll(self, *, status: bool = False) -> list[str]:
+        n = len(self.lines)
+        self.monitor.poll(status=status)
+        return [line for line in self.lines[n:] if not line.startswith("probe ")]
+
+    def close(self) -> None:
+        self.monitor.close()
+        for token in self.tokens:
+            token.undeclare()
+        self.sub.close()
+        self.pub.close()
+
+
+def wait_until(pred: Callable[[], bool], what: str, timeout: float = 30.0) -> None:
+    """A condition with a generous deadline (never a measured time)."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.005)
+
+
+def _view(net: Net, rid: str) -> RobotView | None:
+    return net.monitor.robots.get(rid)
+
+
+def _count(net: Net, rid: str, field: str) -> int:
+    view = _view(net, rid)
+    return 0 if view is None else int(getattr(view, field))
+
+
+@pytest.fixture
+def clock() -> FakeClock:
+    return FakeClock()
+
+
+@pytest.fixture
+def net(clock: FakeClock) -> Iterator[Net]:
+    n = Net(clock=clock)
+    try:
+        yield n
+    finally:
+        n.close()
+
+
+PERIOD = 0.125  # a fake robot's heartbeat period [s] (exact in binary: no drift in the sums)
+
+
+def _step(net: Net, clock: FakeClock, rid: str, *, state: dict[str, object] | None, beat: int) -> list[str]:
+    """One period of a fake robot: its heartbeat and, if given, a state; then a poll."""
+    clock.t += PERIOD
+    beats, states = _count(net, rid, "beats_seen"), _count(net, rid, "states_seen")
+    net.put(rid, "alive", {"seq": beat, "t": time.time()})
+    if state is not None:
+        net.put(rid, "state", state)
+    wait_until(lambda: _count(net, rid, "beats_seen") == beats + 1, "the heartbeat")
+    if state is not None:
+        wait_until(lambda: _count(net, rid, "states_seen") == states + 1, "the state")
+    return net.poll()
+
+
+def test_a_seq_that_goes_back_is_a_restart(net: Net, clock: FakeClock) -> None:
+    for k in range(1, 6):
+        _step(net, clock, "r5", state=legit_state(k), beat=k)
+    assert _step(net, clock, "r5", state=legit_state(1, mode="idle"), beat=1) == [
+        "r5 RESTARTED (seq 1 after 5)"
+    ]
+    [line] = net.poll(status=True)
+    assert line.startswith("r5 mode=idle seq=1 "), line
+    assert _step(net, clock, "r5", state=legit_state(2, mode="idle"), beat=2) == []
+
+
+# ------------------------------------------------------------------------------------ fuzz
+
+_BAD_VALUES: dict[str, list[object]] = {
+    "seq": [-1, 1.5, "1", True, None, [], {}, 1e400],
+    "mode": ["", 5, None, "x" * 65, "a b", "\x1b[2J", "\ud800", [], {"m": 1}],
+    "fault": ["x", 1, [], True, {"code": 5}, {"code": "a b"}, {"message": "m"}, {"code": "c", "message": 5}],
+    "joint_margin": ["x", [math.nan], [math.inf], ["1"], [True], [10**400], {"a": 1}, [0.1] * 65, None],
+    "paused": ["yes", 1, None],
+}
+_BAD_EVENT_VALUES: dict[str, list[object]] = {
+    "seq": _BAD_VALUES["seq"],
+    "kind": ["", 7, None, "a b", "x" * 65, "\u202e"],
+}
+_BAD_BEAT_VALUES: dict[str, list[object]] = {"seq": _BAD_VALUES["seq"], "t": ["x", math.nan, None, 10**400]}
+
+
+def _random_json(rng: random.Random, depth: int = 0) -> object:
+    """Any JSON value: numbers of every kind, odd strings, containers nested a random depth."""
+    kind = rng.randrange(9 if depth < 6 else 6)
+    if kind == 0:
+        return None
+    if kind == 1:
+        return rng.choice([True, False])
+    if kind == 2:
+        return rng.choice([0, -1, 2**63, 10**400, rng.randrange(-(10**6), 10**6)])
+    if kind == 3:
+        return rng.choice([math.nan, math.inf, -math.inf, 1e308, rng.uniform(-10, 10)])
+    if kind in (4, 5):
+        alphabet = 'ab \x00\x1b\r\n\t\u202e\ud800\udfff\u00e9\u4e2d\U0001f916"\\/{}[]'
+        return "".join(rng.choice(alphabet) for _ in range(rng.randrange(0, 40)))
+    if kind in (6, 7):
+        return [_random_json(rng, depth + 1) for _ in range(rng.randrange(0, 5))]
+    keys = ["seq", "mode", "fault", "kind", "status", "t", "q", "joint_margin", "paused", "stale", "x"]
+    return {rng.choice(keys): _random_json(rng, depth + 1) for _ in range(rng.randrange(0, 6))}
+
+
+def _right_shape(rng: random.Random, key: str) -> dict[str, object]:
+    if key == "state":
+        return legit_state(rng.randrange(0, 10**6), mode=rng.choice(["idle", "transport", "fault"]))
+    if key == "event":
+        return {
+            "seq": rng.randrange(10**6),
+            "kind": rng.choice(["transition", "service", "fault"]),
+            "status": "up",
+        }
+    return {"seq": rng.randrange(10**6), "t": rng.uniform(0, 2e9)}
+
+
+def _surely_bad(rng: random.Random, key: str) -> bytes:
+    """A payload the monitor must refuse, whatever else it holds."""
+    base = _right_shape(rng, key)
+    text = json.dumps(base).encode()
+    how = rng.randrange(8)
+    if how == 0:  # a field it uses, of the wrong type or out of range
+        table = {"state": _BAD_VALUES, "event": _BAD_EVENT_VALUES, "alive": _BAD_BEAT_VALUES}[key]
+        field = rng.choice(sorted(table))
+        return json.dumps({**base, field: rng.choice(table[field])}).encode()
+    if how == 1:  # a field it needs, missing
+        need = {"state": ["seq", "mode"], "event": ["seq", "kind"], "alive": ["seq"]}[key]
+        gone = rng.choice(need)
+        return json.dumps({k: v for k, v in base.items() if k != gone}).encode()
+    if how == 2:  # not UTF-8
+        i = rng.randrange(len(text))
+        return text[:i] + rng.choice([b"\xff", b"\xc3", b"\xed\xa0\x80", b"\x80\x80"]) + text[i:]
+    if how == 3:  # not JSON
+        return rng.choice(
+            [b"", b"{", text[: rng.randrange(1, len(text))], b"{'seq': 1}", b"NaN x", b"\x00" * 9]
+        )
+    if how == 4:  # JSON, not an object
+        return json.dumps(rng.choice([[base], 1, "state", None, True, [[[]]]])).encode()
+    if how == 5:  # nested past any parser's patience
+        n = rng.choice([1_000, 50_000, 400_000])
+        return b"[" * n + b"]" * n
+    if how == 6:  # the right shape with a deep extra field
+        d = rng.choice([17, 100, 3_000])
+        return text[:-1] + b', "extra": ' + b"[" * d + b"]" * d + b"}"
+    # Over the size bound (but under Zenoh's own limit, so it does arrive).
+    return json.dumps({**base, "pad": "x" * (MAX_MESSAGE_BYTES + rng.randrange(1, 500_000))}).encode()
+
+
+def _anything(rng: random.Random, key: str) -> bytes:
+    """Right shapes, wrong shapes, random JSON: for robots nobody watches for correctness."""
+    pick = rng.randrange(4)
+    if pick == 0:
+        return json.dumps(_right_shape(rng, key)).encode()
+    if pick == 1:
+        return json.dumps(_random_json(rng)).encode()
+    if pick == 2:  # the right shape with random values in its fields
+        base = _right_shape(rng, key)
+        for field in rng.sample(sorted(base), k=min(3, len(base))):
+            base[field] = _random_json(rng)
+        return json.dumps(base).encode()
+    return _surely_bad(rng, key)
+
+
+@pytest.mark.timeout(300)
+def test_fuzzed_messages_never_break_the_monitor_and_a_real_robot_still_shows_right() -> None:
+    rng = random.Random(15)
+    net = Net()  # the wall clock: a status line's rate is real here
+    seen: list[tuple[str, str, object]] = []
+    net.monitor.listeners.append(lambda rid, kind, msg: seen.append((rid, kind, msg)))
+    published: dict[str, int] = {}
+    good_bad = 0
+    keys = ("state", "event", "alive")
+    try:
+        net.token("good")
+        for rnd in range(1, 9):
+            for _ in range(60):
+                key = rng.choice(keys)
+                if rng.random() < 0.35:  # forged garbage on the real robot's own keys
+                    rid, payload = "good", _surely_bad(rng, key)
+                    good_bad += 1
+                else:
+                    rid, payload = f"fz{rng.randrange(4)}", _anything(rng, key)
+                net.put(rid, key, payload)
+                published[rid] = published.get(rid, 0) + 1
+            # The real robot, after the garbage.
+            net.put("good", "alive", {"seq": rnd, "t": time.time()})
+            net.put("good", "event", {"seq": rnd, "kind": "transition", "target": "transport"})
+            net.put("good", "state", legit_state(rnd))
+            published["good"] = published.get("good", 0) + 3
+
+            def accounted() -> bool:
+                # Every message is either taken or counted bad: none was lost to an exception.
+                return all(
+                    sum(_count(net, rid, f) for f in ("states_seen", "events_seen", "beats_seen", "bad")) == n
+                    for rid, n in published.items()
+                )
+
+            wait_until(accounted, f"round {rnd}: every message accounted for")
+            lines = net.poll(status=True)
+            good = [line for line in lines if line.startswith("good ")]
+            status = [line for line in good if " mode=" in line]
+            assert len(status) == 1, good
+            assert re.fullmatch(
+                rf"good mode=transport seq={rnd} rate=[0-9.]+Hz margin=11\.5°@J1 fault=none bad={good_bad}",
+                status[0],
+            ), status[0]
+            assert f'good event {{"seq": {rnd}, "kind": "transition", "target": "transport"}}' in good
+            assert not any("RESTARTED" in line or "LOST" in line for line in good), good
+            assert all(line.isprintable() for line in lines), [x for x in lines if not x.isprintable()]
+            view = _view(net, "good")
+            assert view is not None
+            assert (view.states_seen, view.events_seen, view.beats_seen, view.bad) == (
+                rnd,
+                rnd,
+                rnd,
+                good_bad,
+            )
+        assert good_bad > 50 and sum(_count(net, f"fz{i}", "bad") for i in range(4)) > 50
+        # Listeners get only what passed the checks.
+        assert all(isinstance(msg, dict) for _, _, msg in seen)
+    finally:
+        net.close()
+
+
+def test_the_monitor_process_survives_a_fault_that_is_a_string() -> None:
+    # The report's reproduction: one state with "fault": "x" ended `myarm-hil monitor`.
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config(listen=[endpoint])) as pub:
+        watch = Watch("--connect", endpoint)
+        try:
+            seq = 0
+
+            def publish_until(pred: Callable[[list[str]], bool], what: str) -> None:
+                nonlocal seq
+                deadline = time.monotonic() + 30
+                while not pred(watch.out):
+                    assert watch.proc.poll() is None, f"{what}: monitor exited: {watch.err[-5:]}"
+                    assert time.monotonic() < deadline, (what, watch.out[-5:], watch.err[-3:])
+                    seq += 1
+                    pub.put("myarm/good/state", json.dumps(legit_state(seq)))
+                    pub.put("myarm/good/alive", json.dumps({"seq": seq, "t": time.time()}))
+                    time.sleep(0.05)
+
+            publish_until(lambda lines: bool(status_lines(lines, "good")), "a first status line")
+            pub.put("myarm/evil/state", json.dumps(legit_state(1, fault="x")))
+            publish_until(
+                lambda lines: any(line.startswith("evil a bad message") for line in lines), "the bad message"
+            )
+            n = len(status_lines(watch.out, "good"))
+            publish_until(lambda lines: len(status_lines(lines, "good")) >= n + 2, "two more status lines")
+            assert "evil a bad message (state: fault is neither null nor an object; 1 in all)" in watch.out
+            assert not status_lines(watch.out, "evil")
+            assert watch.proc.poll() is None
+        finally:
+            watch.close()

@@ -3,15 +3,22 @@
 Subscribes to ``myarm/<id>/state``, ``/event`` and ``/alive`` (heartbeat and liveliness) for one
 robot or all (``*``), keeps the latest state per robot, and reports a supervisor as lost when
 its heartbeat stops for ``lost_after`` seconds or its liveliness token disappears — well under
-the 10 s Zenoh lease — and as ``down`` when it said it was stopping (a clean shutdown). Zenoh
-callbacks only record; :meth:`Monitor.poll` turns that into lines.
+the 10 s Zenoh lease — and as ``down`` when it said it was stopping (a clean shutdown). A robot
+whose state ``seq`` goes back is a ``RESTARTED`` supervisor.
+
+Nothing on the network is trusted: every payload is bounded in size and depth and every field
+the monitor (or a listener) relies on is checked before it is kept; anything else is counted as
+a bad message, reported once per status cycle, and otherwise ignored. Zenoh callbacks only
+record; :meth:`Monitor.poll` turns that into lines.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
+import re
 import threading
 import time
 from collections import deque
@@ -21,7 +28,16 @@ from typing import Any
 
 from myarm_hil.errors import ArmError
 
+log = logging.getLogger(__name__)
+
 RATE_WINDOW = 3.0  # the status line's rate counts the states of the last this many seconds [s]
+# serve's messages are a few kB (a fault event with its tick log a few tens): far below these.
+MAX_MESSAGE_BYTES = 1 << 20
+MAX_DEPTH = 16  # container nesting; the state schema needs 3
+# Modes and fault codes are printed on every status line: short plain words only (no escape
+# sequences, no unpaired surrogates a terminal's encoder would choke on).
+_WORD = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
+_MAX_JOINTS = 64
 
 
 @dataclass
@@ -38,6 +54,12 @@ class RobotView:
     lost: bool = False
     alive: bool = True
     down: bool = False  # stopped cleanly: silence is expected, not a loss
+    last_seq: int | None = None
+    events_seen: int = 0
+    beats_seen: int = 0
+    bad: int = 0  # messages rejected, in all
+    bad_new: int = 0  # ... since the last status cycle
+    bad_reason: str = ""  # why the latest one was
 
     def rate(self, now: float) -> float:
         """States per second over the last :data:`RATE_WINDOW` (0 once they stop)."""
@@ -62,11 +84,13 @@ class Monitor:
         *,
         lost_after: float = 0.3,
         out: Callable[[str], None] = lambda _line: None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.session = session
         self.robot_id = robot_id
         self.lost_after = lost_after
         self.out = out
+        self.clock = clock  # arrivals and poll() share it (tests drive it by hand)
         self.robots: dict[str, RobotView] = {}
         # Called from Zenoh's threads with (robot id, "state" | "event", message): the Rerun view.
         self.listeners: list[Callable[[str, str, dict[str, Any]], None]] = []
@@ -86,7 +110,14 @@ class Monitor:
     @staticmethod
     def _robot_of(key: object) -> str:
         parts = str(key).split("/")
-        return parts[1] if len(parts) > 2 else str(key)
+        return _printable(parts[1] if len(parts) > 2 else str(key))
+
+    def _reject(self, rid: str, reason: str) -> None:
+        # With the lock held. Reported at the next status cycle, in one line per robot.
+        view = self._view(rid)
+        view.bad += 1
+        view.bad_new += 1
+        view.bad_reason = reason
 
     def _view(self, rid: str) -> RobotView:
         view = self.robots.get(rid)
@@ -95,42 +126,48 @@ class Monitor:
         return view
 
     def _on_state(self, sample: Any) -> None:
-        try:
-            msg = json.loads(sample.payload.to_string())
-        except ValueError:
-            return
-        if not isinstance(msg, dict):
-            return
-        now = time.monotonic()
+        rid = self._robot_of(sample.key_expr)
+        msg, why = _decode(sample)
+        if msg is not None:
+            why = _state_problem(msg)
+        now = self.clock()
         with self._lock:
-            view = self._view(self._robot_of(sample.key_expr))
+            if msg is None or why:
+                self._reject(rid, f"state: {why}")
+                return
+            view = self._view(rid)
+            seq = msg["seq"]
+            if view.last_seq is not None and seq < view.last_seq:
+                self._lines.append(f"{rid} RESTARTED (seq {seq} after {view.last_seq})")
+            view.last_seq = seq
             view.state = msg
             view.last_state = now
             view.states_seen += 1
             view.arrivals.append(now)
             if math.isnan(view.first_state):
                 view.first_state = now
-            rid = view.robot_id
         for listener in self.listeners:
             listener(rid, "state", msg)
 
     def _on_event(self, sample: Any) -> None:
         rid = self._robot_of(sample.key_expr)
-        text = sample.payload.to_string()
-        try:
-            msg = json.loads(text)
-        except ValueError:
-            msg = None
+        msg, why = _decode(sample)
+        if msg is not None:
+            why = _event_problem(msg)
         with self._lock:
-            self._lines.append(f"{rid} event {text}")
-            if isinstance(msg, dict) and msg.get("kind") == "service":
+            if msg is None or why:
+                self._reject(rid, f"event: {why}")
+                return
+            self._view(rid).events_seen += 1
+            # The text as it came (the JSON serve wrote), minus anything a terminal would obey.
+            self._lines.append(f"{rid} event {_printable(sample.payload.to_bytes().decode('utf-8'))}")
+            if msg["kind"] == "service":
                 if msg.get("status") == "down":
                     self._mark_down(rid)
                 elif msg.get("status") == "up":
                     self._mark_up(rid)
-        if isinstance(msg, dict):
-            for listener in self.listeners:
-                listener(rid, "event", msg)
+        for listener in self.listeners:
+            listener(rid, "event", msg)
 
     def _mark_down(self, rid: str) -> None:
         view = self._view(rid)
@@ -153,9 +190,17 @@ class Monitor:
                 self._mark_down(self._robot_of(sample.key_expr))
 
     def _on_beat(self, sample: Any) -> None:
-        now = time.monotonic()
+        rid = self._robot_of(sample.key_expr)
+        msg, why = _decode(sample)
+        if msg is not None:
+            why = _beat_problem(msg)
+        now = self.clock()
         with self._lock:
-            view = self._view(self._robot_of(sample.key_expr))
+            if msg is None or why:
+                self._reject(rid, f"heartbeat: {why}")  # and no sign of life
+                return
+            view = self._view(rid)
+            view.beats_seen += 1
             view.last_beat = now
             if view.lost:
                 view.lost = False
@@ -176,7 +221,7 @@ class Monitor:
 
     def poll(self, *, status: bool = False) -> None:
         """Report what happened since the last call (and, with ``status``, one line per robot)."""
-        now = time.monotonic()
+        now = self.clock()
         with self._lock:
             for view in self.robots.values():
                 if view.lost or view.down:
@@ -187,6 +232,11 @@ class Monitor:
                         f"{view.robot_id} LOST (no heartbeat for {now - view.last_beat:.2f} s)"
                     )
             if status:
+                for view in self.robots.values():
+                    if view.bad_new:
+                        what = "a bad message" if view.bad_new == 1 else f"{view.bad_new} bad messages"
+                        self._lines.append(f"{view.robot_id} {what} ({view.bad_reason}; {view.bad} in all)")
+                        view.bad_new = 0
                 # Nothing to say of a robot until its first state (no "mode=?" placeholders).
                 for view in self.robots.values():
                     if view.states_seen:
@@ -203,13 +253,20 @@ class Monitor:
 
     @staticmethod
     def _status_line(view: RobotView, now: float) -> str:
+        # Every field used here was checked on arrival (_state_problem).
         st = view.state
         fault = st.get("fault")
-        flag = "down " if view.down else "LOST " if view.lost else ""
-        mode = str(st.get("mode", "?")) + (" (paused)" if st.get("paused") else "")
+        if view.down:
+            flag = "down "
+        elif view.lost:
+            flag = "LOST "
+        else:
+            flag = ""
+        mode = str(st["mode"]) + (" (paused)" if st.get("paused") else "")
+        bad = f" bad={view.bad}" if view.bad else ""
         return (
-            f"{view.robot_id} {flag}mode={mode} seq={st.get('seq', '-')} rate={view.rate(now):.1f}Hz "
-            f"margin={_margin_text(st.get('joint_margin'))} fault={fault['code'] if fault else 'none'}"
+            f"{view.robot_id} {flag}mode={mode} seq={st['seq']} rate={view.rate(now):.1f}Hz "
+            f"margin={_margin_text(st.get('joint_margin'))} fault={fault['code'] if fault else 'none'}{bad}"
         )
 
     def send(self, robot_id: str, command: str, payload: str = "{}", timeout: float = 5.0) -> dict[str, Any]:
@@ -232,7 +289,104 @@ class Monitor:
 
 def _margin_text(margin: object) -> str:
     """The tightest joint's distance to its limit, e.g. ``8.9°@J4`` (``?`` when not known)."""
-    if not isinstance(margin, list) or not margin or not all(isinstance(x, (int, float)) for x in margin):
+    if not isinstance(margin, list) or not margin or not all(_finite(x) for x in margin):
         return "?"
     i = min(range(len(margin)), key=lambda j: margin[j])
     return f"{math.degrees(margin[i]):.1f}°@J{i + 1}"
+
+
+def _printable(text: str) -> str:
+    """``text`` with every character a terminal would act on (escapes, CR, ...) spelled out."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
+
+
+def _decode(sample: Any) -> tuple[dict[str, Any] | None, str]:
+    """The JSON object a sample carries, or None and why not."""
+    try:
+        data = bytes(sample.payload.to_bytes())
+    except Exception:  # zenoh's own error types: a payload it cannot hand over
+        return None, "unreadable payload"
+    if len(data) > MAX_MESSAGE_BYTES:
+        return None, f"{len(data)} bytes (at most {MAX_MESSAGE_BYTES})"
+    try:
+        msg = json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        return None, "not UTF-8"
+    except RecursionError:  # json recurses per bracket
+        return None, f"nested deeper than {MAX_DEPTH}"
+    except ValueError:
+        return None, "not JSON"
+    if not isinstance(msg, dict):
+        return None, "not a JSON object"
+    if _too_deep(msg):
+        return None, f"nested deeper than {MAX_DEPTH}"
+    return msg, ""
+
+
+def _too_deep(value: object) -> bool:
+    # Iteratively: a listener or a str() of the message must not recurse into it either.
+    stack = [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict | list):
+            if depth > MAX_DEPTH:
+                return True
+            stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
+    return False
+
+
+def _finite(x: object) -> bool:
+    """A JSON number (not a bool) that is finite as a float (10**400 is not)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
+def _seq_problem(msg: dict[str, Any]) -> str:
+    seq = msg.get("seq")
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        return "seq is not a non-negative integer"
+    return ""
+
+
+def _state_problem(msg: dict[str, Any]) -> str:
+    """Why a state message cannot be shown ("" when it can): the fields the monitor uses."""
+    if why := _seq_problem(msg):
+        return why
+    if not isinstance(msg.get("mode"), str) or not _WORD.fullmatch(msg["mode"]):
+        return "mode is not a short word"
+    fault = msg.get("fault")
+    if fault is not None:
+        if not isinstance(fault, dict):
+            return "fault is neither null nor an object"
+        if not isinstance(fault.get("code"), str) or not _WORD.fullmatch(fault["code"]):
+            return "fault code is not a short word"
+        if not isinstance(fault.get("message", ""), str):
+            return "fault message is not a string"
+    if not isinstance(msg.get("paused", False), bool):
+        return "paused is not true or false"
+    margin = msg.get("joint_margin", [])
+    if not isinstance(margin, list) or len(margin) > _MAX_JOINTS or not all(_finite(x) for x in margin):
+        return "joint_margin is not a list of finite numbers"
+    return ""
+
+
+def _event_problem(msg: dict[str, Any]) -> str:
+    if why := _seq_problem(msg):
+        return why
+    if not isinstance(msg.get("kind"), str) or not _WORD.fullmatch(msg["kind"]):
+        return "kind is not a short word"
+    return ""
+
+
+def _beat_problem(msg: dict[str, Any]) -> str:
+    if why := _seq_problem(msg):
+        return why
+    if "t" in msg and not _finite(msg["t"]):
+        return "t is not a finite number"
+    return ""
