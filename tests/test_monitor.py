@@ -1,5 +1,5 @@
 """``myarm-hil monitor`` as a real process against real ``serve`` processes on loopback, and the
-Monitor in process against fake robots on real Zenoh sessions: RESTARTED, and a grammar
+Monitor in process against fake robots on real Zenoh sessions: STALE, RESTARTED, and a grammar
 fuzz of state, event and heartbeat payloads."""
 
 from __future__ import annotations
@@ -337,6 +337,72 @@ def _step(net: Net, clock: FakeClock, rid: str, *, state: dict[str, object] | No
     return net.poll()
 
 
+def test_a_robot_whose_state_stops_while_its_heartbeat_goes_on_is_stale(net: Net, clock: FakeClock) -> None:
+    net.token("r1")
+    for k in range(1, 21):
+        assert _step(net, clock, "r1", state=legit_state(k), beat=k) == []
+    [line] = net.poll(status=True)
+    assert line.startswith("r1 mode=transport seq=20 "), line
+    # Only the state stops. A state each 0.125 s: the threshold is max(1 s, 5 x 0.125 s) = 1 s.
+    for k in range(21, 29):
+        assert _step(net, clock, "r1", state=None, beat=k) == [], f"stale too early at beat {k}"
+    assert _step(net, clock, "r1", state=None, beat=29) == ["r1 STALE (no state for 1.1 s)"]
+    for k in range(30, 34):
+        assert _step(net, clock, "r1", state=None, beat=k) == []  # said once
+    [line] = net.poll(status=True)
+    assert line.startswith("r1 STALE (no state for 1.6 s) mode=transport seq=20 "), line
+    assert not [line for line in net.lines if line.startswith("r1 LOST")]
+    # The state resumes: back to normal.
+    assert _step(net, clock, "r1", state=legit_state(21), beat=34) == ["r1 state resumed after 1.8 s"]
+    [line] = net.poll(status=True)
+    assert line.startswith("r1 mode=transport seq=21 "), line
+
+
+def test_a_slow_state_stream_is_stale_only_after_five_of_its_periods(net: Net, clock: FakeClock) -> None:
+    # A state every 5 beats (0.625 s): stale after 5 x 0.625 = 3.125 s, not the 1 s floor.
+    beat = 0
+    for k in range(1, 8):
+        for i in range(5):
+            beat += 1
+            _step(net, clock, "r2", state=legit_state(k) if i == 4 else None, beat=beat)
+    said: list[str] = []
+    for _ in range(25):
+        beat += 1
+        said += _step(net, clock, "r2", state=None, beat=beat)
+    assert said == []
+    beat += 1
+    assert _step(net, clock, "r2", state=None, beat=beat) == ["r2 STALE (no state for 3.2 s)"]
+
+
+def test_a_robot_whose_heartbeat_stops_too_is_lost_not_stale(net: Net, clock: FakeClock) -> None:
+    for k in range(1, 11):
+        _step(net, clock, "r3", state=legit_state(k), beat=k)
+    clock.t += 0.5
+    assert net.poll() == ["r3 LOST (no heartbeat for 0.50 s)"]
+    clock.t += 5.0
+    assert net.poll() == []
+    [line] = net.poll(status=True)
+    assert line.startswith("r3 LOST mode=transport"), line
+
+
+def test_a_state_marked_stale_by_serve_shows_as_stale(net: Net, clock: FakeClock) -> None:
+    _step(net, clock, "r4", state=legit_state(1), beat=1)
+    said = _step(net, clock, "r4", state=legit_state(2, mode="fault", stale=True), beat=2)
+    assert said == ["r4 STALE (the arm does not answer)"]
+    [line] = net.poll(status=True)
+    assert line.startswith("r4 STALE (the arm does not answer) mode=fault seq=2 "), line
+    # Then the stale states stop too: the status line says for how long.
+    for k in range(3, 13):
+        assert _step(net, clock, "r4", state=None, beat=k) == []
+    [line] = net.poll(status=True)
+    assert line.startswith("r4 STALE (no state for 1.2 s) mode=fault seq=2 "), line
+    assert _step(net, clock, "r4", state=legit_state(3, mode="idle"), beat=13) == [
+        "r4 state resumed after 1.4 s"
+    ]
+    [line] = net.poll(status=True)
+    assert line.startswith("r4 mode=idle seq=3 "), line
+
+
 def test_a_seq_that_goes_back_is_a_restart(net: Net, clock: FakeClock) -> None:
     for k in range(1, 6):
         _step(net, clock, "r5", state=legit_state(k), beat=k)
@@ -356,6 +422,7 @@ _BAD_VALUES: dict[str, list[object]] = {
     "fault": ["x", 1, [], True, {"code": 5}, {"code": "a b"}, {"message": "m"}, {"code": "c", "message": 5}],
     "joint_margin": ["x", [math.nan], [math.inf], ["1"], [True], [10**400], {"a": 1}, [0.1] * 65, None],
     "paused": ["yes", 1, None],
+    "stale": ["no", 0, []],
 }
 _BAD_EVENT_VALUES: dict[str, list[object]] = {
     "seq": _BAD_VALUES["seq"],

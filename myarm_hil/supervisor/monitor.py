@@ -4,7 +4,8 @@ Subscribes to ``myarm/<id>/state``, ``/event`` and ``/alive`` (heartbeat and liv
 robot or all (``*``), keeps the latest state per robot, and reports a supervisor as lost when
 its heartbeat stops for ``lost_after`` seconds or its liveliness token disappears — well under
 the 10 s Zenoh lease — and as ``down`` when it said it was stopping (a clean shutdown). A robot
-whose state ``seq`` goes back is a ``RESTARTED`` supervisor.
+whose heartbeat goes on but whose state has stopped (or says ``stale``: its arm does not answer)
+is ``STALE``; a state ``seq`` that goes back is a ``RESTARTED`` supervisor.
 
 Nothing on the network is trusted: every payload is bounded in size and depth and every field
 the monitor (or a listener) relies on is checked before it is kept; anything else is counted as
@@ -15,10 +16,12 @@ record; :meth:`Monitor.poll` turns that into lines.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import logging
 import math
 import re
+import statistics
 import threading
 import time
 from collections import deque
@@ -31,6 +34,9 @@ from myarm_hil.errors import ArmError
 log = logging.getLogger(__name__)
 
 RATE_WINDOW = 3.0  # the status line's rate counts the states of the last this many seconds [s]
+# A state this much older than the recent state period (and at least STALE_MIN_S) is stale.
+STALE_PERIODS = 5.0
+STALE_MIN_S = 1.0  # [s]
 # serve's messages are a few kB (a fault event with its tick log a few tens): far below these.
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_DEPTH = 16  # container nesting; the state schema needs 3
@@ -55,11 +61,20 @@ class RobotView:
     alive: bool = True
     down: bool = False  # stopped cleanly: silence is expected, not a loss
     last_seq: int | None = None
+    stale: bool = False  # the heartbeat goes on, the state has stopped
     events_seen: int = 0
     beats_seen: int = 0
     bad: int = 0  # messages rejected, in all
     bad_new: int = 0  # ... since the last status cycle
     bad_reason: str = ""  # why the latest one was
+
+    def state_period(self) -> float | None:
+        """The median interval of the recent states [s] (None before two)."""
+        n = len(self.arrivals)
+        recent = [self.arrivals[i] for i in range(max(0, n - 21), n)]  # deque: cheap at its ends
+        if n < 2:
+            return None
+        return statistics.median(b - a for a, b in itertools.pairwise(recent))
 
     def rate(self, now: float) -> float:
         """States per second over the last :data:`RATE_WINDOW` (0 once they stop)."""
@@ -83,12 +98,14 @@ class Monitor:
         robot_id: str | None = None,
         *,
         lost_after: float = 0.3,
+        stale_min: float = STALE_MIN_S,
         out: Callable[[str], None] = lambda _line: None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.session = session
         self.robot_id = robot_id
         self.lost_after = lost_after
+        self.stale_min = stale_min
         self.out = out
         self.clock = clock  # arrivals and poll() share it (tests drive it by hand)
         self.robots: dict[str, RobotView] = {}
@@ -139,6 +156,12 @@ class Monitor:
             seq = msg["seq"]
             if view.last_seq is not None and seq < view.last_seq:
                 self._lines.append(f"{rid} RESTARTED (seq {seq} after {view.last_seq})")
+            if view.stale and not msg.get("stale"):
+                view.stale = False
+                self._lines.append(f"{rid} state resumed after {now - view.last_state:.1f} s")
+            elif not view.stale and msg.get("stale"):
+                view.stale = True
+                self._lines.append(f"{rid} STALE (the arm does not answer)")
             view.last_seq = seq
             view.state = msg
             view.last_state = now
@@ -231,6 +254,11 @@ class Monitor:
                     self._lines.append(
                         f"{view.robot_id} LOST (no heartbeat for {now - view.last_beat:.2f} s)"
                     )
+                    continue
+                age = now - view.last_state
+                if view.states_seen and not view.stale and age > self._stale_after(view):
+                    view.stale = True
+                    self._lines.append(f"{view.robot_id} STALE (no state for {age:.1f} s)")
             if status:
                 for view in self.robots.values():
                     if view.bad_new:
@@ -245,21 +273,30 @@ class Monitor:
         for line in lines:
             self.out(line)
 
+    def _stale_after(self, view: RobotView) -> float:
+        """How old a robot's latest state may be before it is stale [s]."""
+        period = view.state_period()
+        return max(self.stale_min, STALE_PERIODS * period) if period is not None else self.stale_min
+
     @property
     def seen(self) -> bool:
         """Whether any robot's state has arrived."""
         with self._lock:
             return any(view.states_seen for view in self.robots.values())
 
-    @staticmethod
-    def _status_line(view: RobotView, now: float) -> str:
+    def _status_line(self, view: RobotView, now: float) -> str:
         # Every field used here was checked on arrival (_state_problem).
         st = view.state
         fault = st.get("fault")
+        age = now - view.last_state
         if view.down:
             flag = "down "
         elif view.lost:
             flag = "LOST "
+        elif view.stale and age > self._stale_after(view):
+            flag = f"STALE (no state for {age:.1f} s) "
+        elif view.stale:
+            flag = "STALE (the arm does not answer) "  # serve says so in the state itself
         else:
             flag = ""
         mode = str(st["mode"]) + (" (paused)" if st.get("paused") else "")
@@ -368,8 +405,9 @@ def _state_problem(msg: dict[str, Any]) -> str:
             return "fault code is not a short word"
         if not isinstance(fault.get("message", ""), str):
             return "fault message is not a string"
-    if not isinstance(msg.get("paused", False), bool):
-        return "paused is not true or false"
+    for flag in ("paused", "stale"):
+        if not isinstance(msg.get(flag, False), bool):
+            return f"{flag} is not true or false"
     margin = msg.get("joint_margin", [])
     if not isinstance(margin, list) or len(margin) > _MAX_JOINTS or not all(_finite(x) for x in margin):
         return "joint_margin is not a list of finite numbers"
