@@ -25,6 +25,7 @@ zenoh = pytest.importorskip("zenoh")
 from test_service import ROOT, Serve, finish, free_port, run_cli, start_serve  # noqa: E402
 
 from myarm_hil.backend import JointState  # noqa: E402
+from myarm_hil.errors import ArmError  # noqa: E402
 from myarm_hil.supervisor.monitor import MAX_MESSAGE_BYTES, Monitor, RobotView  # noqa: E402
 from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, state_dict, zenoh_config  # noqa: E402
 
@@ -602,3 +603,27 @@ def test_the_monitor_process_survives_a_fault_that_is_a_string() -> None:
             assert watch.proc.poll() is None
         finally:
             watch.close()
+
+
+def test_send_tells_the_service_how_long_it_waits(net: Net) -> None:
+    # The service answers a command still queued after the client's timeout_s "expired".
+    def echo(query: Any) -> None:
+        body = query.payload.to_string() if query.payload is not None else ""
+        query.reply(query.key_expr, json.dumps({"ok": True, "got": body}))
+
+    queryable = net.pub.declare_queryable("myarm/echo/cmd/*", echo)
+    try:
+        deadline = time.monotonic() + 30
+        while True:  # until the queryable's declaration has reached the monitor's session
+            try:
+                first = net.monitor.send("echo", "gripper", '{"action": "open"}', timeout=4.0)
+                break
+            except ArmError:  # no reply yet
+                assert time.monotonic() < deadline, "the echo queryable never answered"
+        assert json.loads(first["got"]) == {"action": "open", "timeout_s": 4.0}
+        own = net.monitor.send("echo", "start", '{"timeout_s": 1.5}', timeout=4.0)
+        assert json.loads(own["got"]) == {"timeout_s": 1.5}  # the payload's own is kept
+        raw = net.monitor.send("echo", "start", "not json", timeout=4.0)
+        assert raw["got"] == "not json"  # sent as it is: the service says bad_payload
+    finally:
+        queryable.undeclare()

@@ -117,15 +117,19 @@ def test_a_port_that_never_answers_is_refused_before_planning(silent_viewer: str
 
 
 @pytest.fixture
-def viewer() -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
-    """rerun-sdk's own gRPC server, headless, on a free port: (its URL, the process)."""
+def viewer() -> Iterator[str]:
+    """rerun-sdk's own gRPC server, headless, on a free port: its URL. The ``rerun`` launcher
+    runs the viewer binary as its child: both live in a process group of their own, ended whole."""
     from myarm_hil.errors import ConfigError
     from myarm_hil.supervisor.viz import check_spec
 
     port = _free_port()
     exe = Path(sys.executable).parent / "rerun"
     proc = subprocess.Popen(
-        [str(exe), "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [str(exe), "--serve-grpc", "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     try:
@@ -138,15 +142,14 @@ def viewer() -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
                 if time.monotonic() > deadline or proc.poll() is not None:
                     raise
                 time.sleep(0.2)
-        yield url, proc
+        yield url
     finally:
-        proc.send_signal(signal.SIGCONT)
-        proc.kill()
+        os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=60)
 
 
-def test_a_live_viewer_takes_the_run_without_a_warning(viewer: tuple[str, subprocess.Popen[bytes]]) -> None:
-    url, _ = viewer
+def test_a_live_viewer_takes_the_run_without_a_warning(viewer: str) -> None:
+    url = viewer
     done = _cli("run", "--json", "--rerun", f"connect:{url}")
     assert done.returncode == 0, done.stderr[-2000:]
     assert json.loads(done.stdout.splitlines()[-1])["result"] == "done"

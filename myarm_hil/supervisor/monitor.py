@@ -307,7 +307,16 @@ class Monitor:
         )
 
     def send(self, robot_id: str, command: str, payload: str = "{}", timeout: float = 5.0) -> dict[str, Any]:
-        """Send a command; the reply as a dict (error replies included)."""
+        """Send a command; the reply as a dict (error replies included).
+
+        The payload carries ``timeout_s`` (unless it has its own): a command still queued when
+        this client has given up is answered ``expired`` by the service, not run late."""
+        try:
+            body_in = json.loads(payload)
+        except ValueError:
+            body_in = None  # sent as it is: the service answers bad_payload
+        if isinstance(body_in, dict) and "timeout_s" not in body_in:
+            payload = json.dumps({**body_in, "timeout_s": timeout})
         replies = list(self.session.get(f"myarm/{robot_id}/cmd/{command}", payload=payload, timeout=timeout))
         if not replies:
             raise ArmError(f"no reply from myarm/{robot_id} to {command!r} within {timeout} s")
