@@ -455,7 +455,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
             if recording is not None:
                 from myarm_hil.supervisor import viz
 
-                viewer_reached = viz.close_recording(recording)
+                viewer_reached = viz.close_recording(recording, timeout_s=viz.flush_timeout(args.rerun))
         # Backends that can say what their link saw (serial://, emulator://) add it.
         report = backend.report() if hasattr(backend, "report") else None
     if not viewer_reached:

@@ -110,7 +110,7 @@ def monitor_command(args: argparse.Namespace) -> int:
             monitor.close()
             if painter is not None:
                 painter.close()
-                viz.close_recording(recording)
+                viz.close_recording(recording, timeout_s=viz.flush_timeout(args.rerun))
     return 0
 
 
@@ -183,7 +183,7 @@ def serve_command(
                 service.close()
                 if recording is not None:
                     painter.close()
-                    viz.close_recording(recording)
+                    viz.close_recording(recording, timeout_s=viz.flush_timeout(args.rerun))
     return 0
 
 

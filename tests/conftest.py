@@ -6,7 +6,9 @@
 
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
 from typing import Any
 
 import pytest
@@ -18,6 +20,12 @@ from myarm_hil.kinematics.arm import ArmModel
 # The same examples on every run (CI included): a property test fails for a reason, not by luck.
 settings.register_profile("myarm-hil", derandomize=True, database=None)
 settings.load_profile("myarm-hil")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # Before any test module is imported (some copy os.environ at import): no serve started by
+    # the suite ever keeps its journal in the user's home.
+    os.environ["XDG_STATE_HOME"] = tempfile.mkdtemp(prefix="myarm-hil-state-")
 
 
 @pytest.fixture(autouse=True)

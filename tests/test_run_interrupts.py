@@ -281,3 +281,11 @@ def test_ctrl_c_while_planning_exits_as_in_motion() -> None:
     # Almost always still planning; on a fast machine the motion may have begun: same exit code.
     assert summary["result"] in ("interrupted", "stopped"), summary
     assert "Traceback" not in stderr
+
+
+def test_a_saved_file_is_always_completed_and_only_a_viewer_is_given_up_on() -> None:
+    from myarm_hil.supervisor.viz import FLUSH_TIMEOUT_S, flush_timeout
+
+    assert flush_timeout("save:run.rrd") is None  # a local write: wait until the file is whole
+    for spec in ("connect", "connect:rerun+http://10.0.0.2:9876/proxy", "spawn", "serve"):
+        assert flush_timeout(spec) == FLUSH_TIMEOUT_S

@@ -244,6 +244,8 @@ def test_monitor_and_serve_turn_a_served_run_into_recordings(tmp_path: Path) -> 
     serve = _start(
         [
             *("serve", "--backend", "sim://", "--fast", "--robot-id", "r7", "--listen", endpoint),
+            # Its own journal: a last result from another serve of r7 would end the wait below.
+            *("--journal", str(tmp_path / "journal.json")),
             *("--rerun", f"save:{served_rrd}"),
         ]
     )

@@ -219,13 +219,24 @@ def open_recording(spec: str, bp: Any, *, app_id: str = "myarm-hil") -> tuple[An
     return rec, f"rerun: web viewer at {url} (gRPC {uri})"
 
 
-def close_recording(rec: Any, *, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+def flush_timeout(spec: str) -> float | None:
+    """How long closing the recording ``spec`` asks for may wait: a file as long as it takes to be
+    complete (a local write does not hang), a viewer at most :data:`FLUSH_TIMEOUT_S`."""
+    return None if parse_spec(spec).kind == "save" else FLUSH_TIMEOUT_S
+
+
+def close_recording(rec: Any, *, timeout_s: float | None = None) -> bool:
     """Flush what is buffered and close the sink (a saved file is complete after this).
 
-    Waits at most ``timeout_s`` and in short slices, so Ctrl-C is heard; False when the sink
-    could not take everything (a viewer gone or never there): the caller says so and does not
-    wait for it again. A sink that did not flush is left as it is: closing it waits seconds more.
+    With ``timeout_s`` (a viewer's sink), wait at most that long and in short slices, so Ctrl-C
+    is heard; False when the sink could not take everything (a viewer gone or never there): the
+    caller says so and does not wait for it again. A sink that did not flush is left as it is:
+    closing it would wait seconds more.
     """
+    if timeout_s is None:
+        rec.flush()
+        rec.disconnect()
+        return True
     deadline = time.monotonic() + timeout_s
     while True:
         remaining = deadline - time.monotonic()
