@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -33,6 +34,18 @@ def _state_home(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.Mo
     # serve keeps a journal under $XDG_STATE_HOME: each test its own, none in the user's home
     # (and no test sees an earlier test's interrupted task). Subprocesses inherit it.
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path_factory.mktemp("state")))
+
+
+@pytest.fixture
+def served() -> Iterator[tuple[Any, str]]:
+    """A ``serve --fast`` on sim:// and its endpoint (tests/test_service.py's helpers)."""
+    from test_service import finish, start_serve
+
+    proc, endpoint = start_serve("--fast")
+    try:
+        yield proc, endpoint
+    finally:
+        finish(proc)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -99,15 +99,6 @@ def status_lines(lines: list[str], rid: str) -> list[str]:
     return [line for line in lines if line.startswith(f"{rid} ") and " mode=" in line]
 
 
-@pytest.fixture
-def served() -> Iterator[tuple[Serve, str]]:
-    proc, endpoint = start_serve("--fast")
-    try:
-        yield proc, endpoint
-    finally:
-        finish(proc)
-
-
 def test_a_bare_monitor_finds_serve_on_its_default_address() -> None:
     port = int(DEFAULT_LISTEN.rsplit(":", 1)[1])
     with socket.socket() as s:

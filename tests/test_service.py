@@ -104,15 +104,6 @@ def finish(proc: subprocess.Popen[str]) -> None:
 
 
 @pytest.fixture
-def served() -> Iterator[tuple[Serve, str]]:
-    proc, endpoint = start_serve("--fast")
-    try:
-        yield proc, endpoint
-    finally:
-        finish(proc)
-
-
-@pytest.fixture
 def served_realtime() -> Iterator[tuple[Serve, str]]:
     proc, endpoint = start_serve()
     try:
