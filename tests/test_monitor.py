@@ -377,6 +377,40 @@ def test_a_robot_whose_heartbeat_stops_too_is_lost_not_stale(net: Net, clock: Fa
     assert line.startswith("r3 LOST mode=transport"), line
 
 
+def test_a_down_that_arrives_after_the_token_went_is_still_a_clean_shutdown(
+    net: Net, clock: FakeClock
+) -> None:
+    # The order CI once saw: the alive token's end overtook serve's "down" event.
+    net.token("r4")
+    wait_until(lambda: _view(net, "r4") is not None, "the token")
+    for k in range(1, 4):
+        _step(net, clock, "r4", state=legit_state(k), beat=k)
+    net.tokens.pop().undeclare()
+    wait_until(lambda: _view(net, "r4").alive is False, "the token's end")  # type: ignore[union-attr]
+    clock.t += 0.1  # less than lost_after (0.3 s): no verdict yet
+    assert net.poll() == []
+    net.put("r4", "event", {"seq": 9, "kind": "service", "status": "down", "mode": "idle"})
+    wait_until(lambda: _count(net, "r4", "events_seen") == 1, "the down event")
+    clock.t += 5.0
+    said = net.poll()
+    assert said[-1] == "r4 down", said
+    assert not any("LOST" in line for line in said + net.poll(status=True)), net.lines
+
+
+def test_a_token_that_goes_without_a_down_is_lost_after_lost_after(net: Net, clock: FakeClock) -> None:
+    net.token("r5")
+    wait_until(lambda: _view(net, "r5") is not None, "the token")
+    _step(net, clock, "r5", state=legit_state(1), beat=1)
+    net.tokens.pop().undeclare()
+    wait_until(lambda: _view(net, "r5").alive is False, "the token's end")  # type: ignore[union-attr]
+    clock.t += 0.25
+    assert net.poll() == []  # the heartbeat and the token's end are 0.25 s old: not yet
+    clock.t += 0.125
+    assert net.poll() == ["r5 LOST (liveliness token gone)"]
+    clock.t += 5.0
+    assert net.poll() == []  # said once
+
+
 def test_a_state_marked_stale_by_serve_shows_as_stale(net: Net, clock: FakeClock) -> None:
     _step(net, clock, "r4", state=legit_state(1), beat=1)
     said = _step(net, clock, "r4", state=legit_state(2, mode="fault", stale=True), beat=2)

@@ -60,6 +60,7 @@ class RobotView:
     lost: bool = False
     alive: bool = True
     down: bool = False  # stopped cleanly: silence is expected, not a loss
+    token_gone: float = math.nan  # when the liveliness token went (a loss unless "down" follows)
     last_seq: int | None = None
     stale: bool = False  # the heartbeat goes on, the state has stopped
     events_seen: int = 0
@@ -237,10 +238,13 @@ class Monitor:
             view = self._view(rid)
             view.alive = sample.kind == zenoh.SampleKind.PUT
             if view.alive:
+                view.token_gone = math.nan
                 self._mark_up(rid)  # a new session of a robot that went down
             elif not view.lost and not view.down:
-                view.lost = True
-                self._lines.append(f"{rid} LOST (liveliness token gone)")
+                # Not LOST yet: a clean shutdown's "down" is sent before the token goes, but the
+                # token's end may overtake it (seen when the session closes at once). poll()
+                # decides after lost_after.
+                view.token_gone = self.clock()
 
     def poll(self, *, status: bool = False) -> None:
         """Report what happened since the last call (and, with ``status``, one line per robot)."""
@@ -248,6 +252,11 @@ class Monitor:
         with self._lock:
             for view in self.robots.values():
                 if view.lost or view.down:
+                    continue
+                if now - view.token_gone >= self.lost_after:  # NaN (token present): False
+                    view.lost = True
+                    view.token_gone = math.nan
+                    self._lines.append(f"{view.robot_id} LOST (liveliness token gone)")
                     continue
                 if view.last_beat > -math.inf and now - view.last_beat > self.lost_after:
                     view.lost = True
