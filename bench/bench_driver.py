@@ -222,7 +222,7 @@ def rate_ours(model: ArmModel, s: Settings, *, query_delay: float, motion_ack: b
                 ok = False
             t = time.perf_counter() - t0
             q, dq = traj(t)
-            backend.write(JointCommand(q, dq, valid_for=0.1, t=backend.clock.now()))
+            backend.write(JointCommand(q, dq, valid_for=0.1, t=backend.clock.now(), period=0.05))
             return ok
 
         return measure(cycle, s.duration, max_cycles=10**9, warmup=5)

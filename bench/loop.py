@@ -21,9 +21,10 @@ from myarm_hil.backend import SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.sim_backend.kinematic import KinematicSim
-from myarm_hil.supervisor.loop import Supervisor, TickRecord
+from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.records import TickRecord
 
 
 def plan_row(

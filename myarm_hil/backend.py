@@ -50,13 +50,16 @@ class JointCommand:
 
     q: position target [rad] (where dq leads in one period, for position-streaming hardware);
     dq: the joint velocity that produced it [rad/s]; valid_for: how long it may be applied [s];
-    t: when it was issued [s], on the backend's clock.
+    t: when it was issued [s], on the backend's clock; period: the control period of the stream
+    [s] (the next command is due this much later: a backend that leads its position target
+    derives how far from it).
     """
 
     q: Array
     dq: Array
     valid_for: float
     t: float
+    period: float
 
 
 @runtime_checkable

@@ -37,9 +37,10 @@ from myarm_hil.errors import ArmError, PlanError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import log3
 from myarm_hil.supervisor.fsm import Transition
-from myarm_hil.supervisor.loop import RunResult, Supervisor, TickRecord
+from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.records import RunResult, TickRecord
 
 EXIT_INTERRUPTED = 130  # Ctrl-C, during planning or motion alike (128 + SIGINT, as shells report it)
 RERUN_HELP = "show it in Rerun: save:PATH.rrd, spawn, connect[:URL] or serve (web viewer)"

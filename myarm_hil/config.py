@@ -22,6 +22,7 @@ import numpy as np
 from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel, ChainPoint
 from myarm_hil.kinematics.lie import Array, make_T, rpy_to_R
+from myarm_hil.task import STEP_NAMES
 
 # The shipped files live inside the package, so an installed wheel finds its defaults from any
 # directory; the checkout's config/ is a link to the same folder (one copy of each file).
@@ -407,19 +408,6 @@ def load_can_arm(path: str | Path, model: ArmModel) -> CanArmConfig:
 
 # ------------------------------------------------------------------------------------ scene
 
-SEGMENTS = (
-    "home",
-    "hover",
-    "pregrasp",
-    "grasp",
-    "lift",
-    "depart",
-    "semi_final",
-    "place",
-    "retreat",
-    "return",
-)
-
 
 @dataclass(frozen=True, eq=False)
 class SceneConfig:
@@ -527,7 +515,7 @@ def load_scene(path: str | Path = DEFAULT_SCENE) -> SceneConfig:
         "retreat": 2.0,
         "return": 5.0,
     }
-    durations = {k: timing.number(k, defaults[k], lo=0.05, hi=600.0, unit="s") for k in SEGMENTS}
+    durations = {k: timing.number(k, defaults[k], lo=0.05, hi=600.0, unit="s") for k in STEP_NAMES}
     timing.finish()
     top.finish()
     return SceneConfig(

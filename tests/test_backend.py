@@ -45,7 +45,7 @@ def _sim(model: ArmModel, clock: SimClock, **kwargs: Any) -> KinematicSim:
 
 
 def _cmd(q: np.ndarray, dq: np.ndarray, valid_for: float, t: float) -> JointCommand:
-    return JointCommand(q + dq * valid_for, dq, valid_for, t)
+    return JointCommand(q + dq * valid_for, dq, valid_for, t, period=0.05)
 
 
 # ------------------------------------------------------------------ open_backend and URLs
@@ -477,7 +477,7 @@ def test_bad_gripper_value_raises(model: ArmModel, clock: SimClock, opening: flo
 def test_bad_command_raises_and_is_not_applied(model: ArmModel, clock: SimClock, dq: np.ndarray) -> None:
     sim = _sim(model, clock)
     with pytest.raises(BackendError, match="finite"):
-        sim.write(JointCommand(model.home_q, dq, 0.1, 0.0))
+        sim.write(JointCommand(model.home_q, dq, 0.1, 0.0, period=0.05))
     assert sim.commands_received == 0
     clock.t = 0.05
     np.testing.assert_array_equal(sim.read().q, model.home_q)
@@ -498,7 +498,7 @@ def test_joint_values_are_frozen() -> None:
     assert not s.healthy
     with pytest.raises(AttributeError):
         s.t = 1.0  # type: ignore[misc]
-    c = JointCommand(np.zeros(7), np.zeros(7), 0.1, 0.0)
+    c = JointCommand(np.zeros(7), np.zeros(7), 0.1, 0.0, period=0.05)
     with pytest.raises(AttributeError):
         c.valid_for = 1.0  # type: ignore[misc]
 

@@ -28,8 +28,9 @@ from myarm_hil.driver.can_backend import CanArmBackend
 from myarm_hil.errors import BackendError, ConfigError, LinkTimeout, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.sim_backend.dm_emulator import DmBusEmulator
-from myarm_hil.supervisor.loop import Supervisor, TickRecord
+from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.records import TickRecord
 
 ROOT = Path(__file__).resolve().parent.parent
 CAN_ROBOT = DATA_DIR / "robot-can-arm.toml"
@@ -79,7 +80,7 @@ def _stream(backend: CanArmBackend, clock: SimClock, dq: np.ndarray, seconds: fl
     """The supervisor's pattern: read, then the target one period ahead, every period."""
     for _ in range(round(seconds / DT)):
         s = backend.read()
-        backend.write(JointCommand(s.q + dq * DT, dq, 2 * DT, clock.now()))
+        backend.write(JointCommand(s.q + dq * DT, dq, 2 * DT, clock.now(), period=DT))
         clock.sleep_until(clock.now() + DT)
 
 
@@ -161,7 +162,7 @@ def test_a_command_sent_late_leads_from_when_it_is_sent(arm: CanArmBackend, cloc
     for late, lead in ((0.02, 0.02), (0.3, 0.1)):
         s = arm.read()
         clock.sleep_until(clock.now() + late)
-        arm.write(JointCommand(s.q + dq * DT, dq, 2 * DT, clock.now()))
+        arm.write(JointCommand(s.q + dq * DT, dq, 2 * DT, clock.now(), period=DT))
         got = np.array([t.q for t in _em(arm).targets[-7:]])
         np.testing.assert_allclose(got, s.q + dq * (DT + lead), atol=STEP)
 
@@ -226,9 +227,9 @@ def test_bad_commands_raise_and_send_nothing(arm: CanArmBackend, clock: SimClock
     before = len(_em(arm).targets)
     q = arm.read().q
     for cmd in (
-        JointCommand(q, np.full(7, math.nan), DT, clock.now()),
-        JointCommand(q[:6], np.zeros(6), DT, clock.now()),
-        JointCommand(np.full(7, math.inf), np.zeros(7), DT, clock.now()),
+        JointCommand(q, np.full(7, math.nan), DT, clock.now(), period=DT),
+        JointCommand(q[:6], np.zeros(6), DT, clock.now(), period=DT),
+        JointCommand(np.full(7, math.inf), np.zeros(7), DT, clock.now(), period=DT),
     ):
         with pytest.raises(BackendError, match="finite"):
             arm.write(cmd)

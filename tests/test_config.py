@@ -19,7 +19,6 @@ from myarm_hil.config import (
     DEFAULT_ROBOT,
     DEFAULT_SCENE,
     DEFAULT_SUPERVISOR,
-    SEGMENTS,
     SceneConfig,
     SupervisorConfig,
     load_robot,
@@ -29,6 +28,7 @@ from myarm_hil.config import (
 from myarm_hil.errors import ArmError, ConfigError
 from myarm_hil.kinematics import ArmModel
 from myarm_hil.kinematics.lie import rot_x, rot_y
+from myarm_hil.task import STEP_NAMES
 
 VENDOR = DATA_DIR / "robot-vendor-urdf.toml"
 Loader = Callable[[Path], Any]
@@ -138,7 +138,7 @@ def test_load_scene_default() -> None:
     assert s.min_insertion_depth == pytest.approx(0.01)
     assert s.insertion_margin == pytest.approx(math.radians(2.0))
     assert s.lift == pytest.approx(0.12)
-    assert set(s.durations) == set(SEGMENTS)
+    assert set(s.durations) == set(STEP_NAMES)
     assert s.durations["depart"] == pytest.approx(6.0)
 
 

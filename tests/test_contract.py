@@ -46,7 +46,7 @@ class Rig:
         s = self.backend.read()
         t_end = self.clock.now() + seconds
         while self.clock.now() < t_end - 1e-9:
-            self.backend.write(JointCommand(s.q + dq * DT, dq, 2 * DT, self.clock.now()))
+            self.backend.write(JointCommand(s.q + dq * DT, dq, 2 * DT, self.clock.now(), period=DT))
             self.wait(DT)
             s = self.backend.read()
         return s
@@ -93,7 +93,7 @@ def test_it_is_a_backend_and_refuses_work_before_connect(unconnected: Rig) -> No
     with pytest.raises(NotConnected):
         b.read()
     with pytest.raises(NotConnected):
-        b.write(JointCommand(unconnected.model.home_q, np.zeros(b.n_joints), DT, 0.0))
+        b.write(JointCommand(unconnected.model.home_q, np.zeros(b.n_joints), DT, 0.0, period=DT))
     with pytest.raises(NotConnected):
         b.set_gripper(0.5)
 
@@ -165,9 +165,9 @@ def test_bad_commands_raise_and_the_arm_does_not_move(rig: Rig) -> None:
     n = rig.model.n
     q = rig.backend.read().q
     for cmd in (
-        JointCommand(q, np.full(n, math.nan), DT, 0.0),
-        JointCommand(np.full(n, math.inf), np.zeros(n), DT, 0.0),
-        JointCommand(q[:-1], np.zeros(n - 1), DT, 0.0),
+        JointCommand(q, np.full(n, math.nan), DT, 0.0, period=DT),
+        JointCommand(np.full(n, math.inf), np.zeros(n), DT, 0.0, period=DT),
+        JointCommand(q[:-1], np.zeros(n - 1), DT, 0.0, period=DT),
     ):
         with pytest.raises(BackendError):
             rig.backend.write(cmd)
@@ -183,7 +183,7 @@ def test_a_target_beyond_the_limits_stops_at_the_limit(rig: Rig) -> None:
     far = s.q.copy()
     far[0] = rig.model.q_max[0] + 1.0  # a whole radian past the limit
     for _ in range(round(4.0 / DT)):
-        rig.backend.write(JointCommand(far, dq, 2 * DT, rig.clock.now()))
+        rig.backend.write(JointCommand(far, dq, 2 * DT, rig.clock.now(), period=DT))
         rig.wait(DT)
         s = rig.backend.read()
     assert rig.truth()[0] <= rig.model.q_max[0] + 2 * rig.tol

@@ -332,7 +332,7 @@ def test_probe_sets_fresh_mode_and_takes_the_narrower_limits() -> None:
             q = backend.read().q
             target = q.copy()
             target[3] = math.radians(-110)
-            backend.write(JointCommand(target, np.zeros(7), 0.1, 0.0))
+            backend.write(JointCommand(target, np.zeros(7), 0.1, 0.0, period=0.05))
             time.sleep(0.05)
         sent = em.targets[-1].q
         assert sent[3] >= math.radians(-100.0) - math.radians(0.01)
@@ -369,10 +369,10 @@ def test_backend_never_sends_a_target_outside_the_limits() -> None:
     with backend:
         q = backend.read().q
         for bad in (MODEL.q_max + 0.5, MODEL.q_min - 0.5):
-            backend.write(JointCommand(bad, np.full(7, 10.0), 0.1, 0.0))
+            backend.write(JointCommand(bad, np.full(7, 10.0), 0.1, 0.0, period=0.05))
         with pytest.raises(BackendError):
-            backend.write(JointCommand(np.full(7, np.nan), np.zeros(7), 0.1, 0.0))
-        backend.write(JointCommand(q, np.zeros(7), 0.1, 0.0))
+            backend.write(JointCommand(np.full(7, np.nan), np.zeros(7), 0.1, 0.0, period=0.05))
+        backend.write(JointCommand(q, np.zeros(7), 0.1, 0.0, period=0.05))
         time.sleep(0.05)
         n_targets = len(em.targets)
     assert n_targets == 3
@@ -387,7 +387,7 @@ def test_backend_estimates_velocity_and_reports_faults() -> None:
         target[6] += 0.3
         dq = np.zeros(7)
         dq[6] = 0.5
-        backend.write(JointCommand(target, dq, 0.1, 0.0))
+        backend.write(JointCommand(target, dq, 0.1, 0.0, period=0.05))
         time.sleep(0.1)
         backend.read()
         time.sleep(0.05)
@@ -441,7 +441,7 @@ def test_pymycobot_backend_on_the_emulator(emulator: FirmwareEmulator) -> None:
             np.testing.assert_allclose(st.q, emulator.q, atol=math.radians(0.02))
             target = st.q.copy()
             target[6] += 0.1
-            backend.write(JointCommand(target, np.full(7, 0.5), 0.1, 0.0))
+            backend.write(JointCommand(target, np.full(7, 0.5), 0.1, 0.0, period=0.05))
             time.sleep(0.5)
             # It streams the same led target as our driver: one more period of 0.5 rad/s.
             assert emulator.q[6] == pytest.approx(target[6] + 0.5 * DEFAULT_LEAD, abs=math.radians(0.05))

@@ -27,9 +27,10 @@ from myarm_hil.kinematics.arm import ArmModel, fk
 from myarm_hil.sim_backend.emulated import EmulatedArmBackend
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.fsm import State
-from myarm_hil.supervisor.loop import RunResult, Supervisor, TickRecord
+from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_move_plan, make_plan
+from myarm_hil.supervisor.records import RunResult, TickRecord
 from myarm_hil.supervisor.trajectory import Hold, Segment, Trajectory
 
 K0 = 40
@@ -366,7 +367,7 @@ def test_the_emulated_arm_halts_by_itself_when_commands_stop(model: ArmModel, le
         dq[0] = 0.5
         for _ in range(10):  # 0.5 s of streaming at 20 Hz
             q = backend.read().q
-            backend.write(JointCommand(q, dq, 0.1, rig.clock.now()))
+            backend.write(JointCommand(q, dq, 0.1, rig.clock.now(), period=0.05))
             time.sleep(0.05)
         q_last = backend.emulator.q
         time.sleep(1.0)  # the supervisor is gone

@@ -25,9 +25,10 @@ from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.figures import FIGURES, draw_figures, write_figures
 from myarm_hil.supervisor.fsm import State
-from myarm_hil.supervisor.loop import Supervisor, TickRecord
+from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.records import TickRecord
 from myarm_hil.supervisor.scene import hole_half_length, insertion_axis
 
 pytestmark = pytest.mark.timeout(180)

@@ -26,9 +26,10 @@ from myarm_hil.kinematics import ArmModel, fk
 from myarm_hil.kinematics.lie import make_T, pose_error
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.fsm import Event, State, Transition
-from myarm_hil.supervisor.loop import RunResult, Supervisor, TickRecord
+from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.records import RunResult, TickRecord
 
 TASK_STATES = [
     "idle",

@@ -19,8 +19,9 @@ from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
-from myarm_hil.supervisor.scene import WAYPOINTS, centred_depth, task_poses
+from myarm_hil.supervisor.scene import centred_depth, task_poses
 from myarm_hil.supervisor.trajectory import peak_rate
+from myarm_hil.task import WAYPOINTS
 
 pytestmark = pytest.mark.timeout(240)
 

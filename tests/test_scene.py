@@ -16,7 +16,6 @@ import pytest
 from myarm_hil.config import SceneConfig
 from myarm_hil.kinematics.lie import exp3, inv_T, make_T, rot_x, rot_y, rot_z
 from myarm_hil.supervisor.scene import (
-    WAYPOINTS,
     box_distance,
     centred_depth,
     cube_in_hole,
@@ -28,6 +27,7 @@ from myarm_hil.supervisor.scene import (
     insertion_axis,
     task_poses,
 )
+from myarm_hil.task import WAYPOINTS
 
 Y = np.array([0.0, 1.0, 0.0])
 Z = np.array([0.0, 0.0, 1.0])

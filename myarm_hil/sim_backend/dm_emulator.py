@@ -365,9 +365,9 @@ class DmBusEmulator:
         duration = max(period, float(np.max(np.abs(err) / self._vmax)))
         t = self.clock.now()
         if float(np.max(np.abs(err))) <= 1e-12:
-            self.sim.write(JointCommand(q, np.zeros_like(q), 0.0, t))
+            self.sim.write(JointCommand(q, np.zeros_like(q), 0.0, t, period=0.0))
             return
-        self.sim.write(JointCommand(q + err, err / duration, duration, t))
+        self.sim.write(JointCommand(q + err, err / duration, duration, t, period=duration))
 
     # -- for reports
     def report(self) -> dict[str, Any]:

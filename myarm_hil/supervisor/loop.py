@@ -17,7 +17,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -26,10 +26,11 @@ from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
 from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
-from myarm_hil.supervisor.controller import ControlOutput, Gains, control
+from myarm_hil.supervisor.controller import Gains, control
 from myarm_hil.supervisor.fsm import MOTION_STATES, Event, State, TaskFSM, Transition
 from myarm_hil.supervisor.plan import Plan
-from myarm_hil.supervisor.safety import Limit, SafetyContext, SafetyResult, limit_command
+from myarm_hil.supervisor.records import FAULT_LOG_TICKS, Fault, RunResult, RunStats, Sink, TickRecord
+from myarm_hil.supervisor.safety import Limit, SafetyContext, limit_command
 from myarm_hil.supervisor.trajectory import Hold, Reference
 
 log = logging.getLogger(__name__)
@@ -44,152 +45,6 @@ _STALE_PERIODS = 3.0
 # 1.5 × the joint's speed limit over the time between readings (at least one period), plus 1°.
 _JUMP_SPEED_FACTOR = 1.5
 _JUMP_SLACK = math.radians(1.0)
-# Tick records a latched fault keeps.
-FAULT_LOG_TICKS = 20
-
-
-@dataclass(frozen=True, eq=False)
-class TickRecord:
-    """Everything one tick saw and did (what every sink receives)."""
-
-    k: int
-    t: float
-    state: State
-    measured: JointState
-    T: Array
-    reference: Reference
-    control: ControlOutput
-    sent: SafetyResult
-    position_error: float
-    rotation_error: float
-    T_s_cube: Array
-    attached: bool
-    margin: Array  # each joint's distance to its nearer limit, measured [rad]
-    speed: float  # playback speed of the reference (1 running, 0 paused) [-]
-    paused: bool
-
-
-Sink = Callable[[TickRecord], None]
-
-
-@dataclass(frozen=True)
-class Fault:
-    """A latched fault: a stable code, a readable message and, like libfranka's
-    ControlException, the last tick records before it (oldest first)."""
-
-    code: str
-    message: str
-    log: tuple[TickRecord, ...] = ()
-
-
-@dataclass
-class RunResult:
-    """What a run did; :meth:`summary` gives the CLI's JSON fields."""
-
-    result: str
-    fault: Fault | None
-    backend: str
-    ticks: int
-    rate_hz: float
-    sim_time: float
-    wall_time: float
-    T_s_cube_final: Array
-    T_s_cube_goal: Array
-    peak_position_error: float
-    peak_rotation_error: float
-    min_joint_margin: float
-    max_joint_speed: float
-    transitions: list[Transition]
-    safety_interventions: dict[str, int]
-    segment_stats: dict[str, dict[str, float]] = field(default_factory=dict)
-
-    @property
-    def states(self) -> list[str]:
-        if not self.transitions:
-            return [State.IDLE.value]
-        return [self.transitions[0].source.value, *(t.target.value for t in self.transitions)]
-
-    def summary(self) -> dict[str, object]:
-        ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube_final)
-        t_motion = self.transitions[0].t if self.transitions else 0.0
-        return {
-            "result": self.result,
-            "fault": None
-            if self.fault is None
-            else {"code": self.fault.code, "message": self.fault.message, "last_ticks": len(self.fault.log)},
-            "backend": self.backend,
-            "ticks": self.ticks,
-            "rate_hz": self.rate_hz,
-            "sim_time_s": round(self.sim_time, 6),
-            "wall_time_s": round(self.wall_time, 3),
-            "cube_position_error_m": ep,
-            "cube_orientation_error_rad": er,
-            "cube_final_position_m": [float(x) for x in self.T_s_cube_final[:3, 3]],
-            "cube_goal_position_m": [float(x) for x in self.T_s_cube_goal[:3, 3]],
-            "peak_position_error_m": self.peak_position_error,
-            "peak_orientation_error_rad": self.peak_rotation_error,
-            "min_joint_margin_rad": self.min_joint_margin,
-            "max_joint_speed_rad_s": self.max_joint_speed,
-            "states": self.states,
-            "events": [
-                {
-                    "t": round(tr.t - t_motion, 6),  # from the start of motion, as printed
-                    "from": tr.source.value,
-                    "event": tr.event.value,
-                    "to": tr.target.value,
-                    "detail": tr.detail,
-                }
-                for tr in self.transitions
-            ],
-            "safety_interventions": dict(self.safety_interventions),
-        }
-
-
-@dataclass
-class _Stats:
-    """Run-wide and per-segment figures, accumulated tick by tick."""
-
-    model: ArmModel
-    peak_position: float = 0.0
-    peak_rotation: float = 0.0
-    min_margin: float = math.inf
-    max_speed: float = 0.0
-    interventions: dict[str, int] = field(default_factory=dict)
-    segments: dict[str, dict[str, float]] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self._q_min = self.model.q_min.tolist()
-        self._q_max = self.model.q_max.tolist()
-        self._dq_max = self.model.dq_max.tolist()
-
-    def add(self, rec: TickRecord) -> None:
-        # Python's min/max over tolist(): for 7 numbers, cheaper than numpy's reductions.
-        self.peak_position = max(self.peak_position, rec.position_error)
-        self.peak_rotation = max(self.peak_rotation, rec.rotation_error)
-        self.min_margin = min(self.min_margin, min(rec.margin.tolist()))
-        self.max_speed = max(self.max_speed, max(map(abs, rec.measured.dq.tolist())))
-        for reason in rec.sent.reasons:
-            self.interventions[reason.value] = self.interventions.get(reason.value, 0) + 1
-        st = self.segments.get(rec.reference.segment)
-        if st is None:
-            st = self.segments[rec.reference.segment] = {
-                "position_error": 0.0,
-                "rotation_error": 0.0,
-                "min_margin": math.inf,
-                "speed_share": 0.0,
-                "interventions": 0.0,
-            }
-        st["position_error"] = max(st["position_error"], rec.position_error)
-        st["rotation_error"] = max(st["rotation_error"], rec.rotation_error)
-        q_sent = rec.sent.q_target.tolist()
-        st["min_margin"] = min(
-            st["min_margin"],
-            min(q - lo for q, lo in zip(q_sent, self._q_min, strict=True)),
-            min(hi - q for q, hi in zip(q_sent, self._q_max, strict=True)),
-        )
-        share = max(abs(v) / m for v, m in zip(rec.control.dq.tolist(), self._dq_max, strict=True))
-        st["speed_share"] = max(st["speed_share"], share)
-        st["interventions"] += float(bool(rec.sent.reasons))
 
 
 class Supervisor:
@@ -274,7 +129,7 @@ class Supervisor:
         wall0 = time.perf_counter()
         dt = self.cfg.dt
         t0 = self.clock.now()
-        stats = _Stats(self.model)
+        stats = RunStats(self.model)
         k = 0
         # Asked to stop or pause before the first tick: the arm is at rest, so no ramp.
         self._speed = 0.0 if self._stop_requested or self._pause_requested else 1.0
@@ -435,7 +290,9 @@ class Supervisor:
             self._dq_prev = np.zeros(self.model.n)
             self._latch(t, sent.violation.code, sent.violation.message)
             return rec
-        self.backend.write(JointCommand(sent.q_target, sent.dq, self.cfg.command_timeout, t))
+        self.backend.write(
+            JointCommand(sent.q_target, sent.dq, self.cfg.command_timeout, t, period=self.cfg.dt)
+        )
         self._dq_prev = sent.dq
         self._last_reasons = sent.reasons
         self._tau = tau + speed * dt

@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from myarm_hil import task
 from myarm_hil.backend import SimClock
-from myarm_hil.config import SEGMENTS, SceneConfig, SupervisorConfig
+from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError, UnreachableError
 from myarm_hil.kinematics.arm import (
     ArmModel,
@@ -41,8 +42,9 @@ from myarm_hil.kinematics.arm import (
 from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.fsm import State
-from myarm_hil.supervisor.loop import RunResult, Supervisor
+from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan, Waypoint
+from myarm_hil.supervisor.records import RunResult
 from myarm_hil.supervisor.safety import (
     Limit,
     SafetyContext,
@@ -51,8 +53,9 @@ from myarm_hil.supervisor.safety import (
     in_clearance,
     leaves_clearance,
 )
-from myarm_hil.supervisor.scene import WAYPOINTS, TaskPoses, centred_depth, task_poses
+from myarm_hil.supervisor.scene import TaskPoses, centred_depth, task_poses
 from myarm_hil.supervisor.trajectory import Segment, Trajectory, peak_rate
+from myarm_hil.task import STEP_NAMES, WAYPOINTS, step, steps_of
 
 log = logging.getLogger(__name__)
 
@@ -62,16 +65,10 @@ _GRASP_SIDE = ("hover", "pregrasp", "grasp", "lift")
 _PLACE_SIDE = ("place", "semi_final", "depart", "retreat")
 _PLACE_SEED = {"place": "", "semi_final": "place", "depart": "semi_final", "retreat": "place"}
 # Which motion state plays which segments, in order (segment = the waypoint it ends at).
-PHASES: dict[State, tuple[str, ...]] = {
-    State.APPROACH: ("home", "hover", "pregrasp", "grasp"),
-    State.TRANSPORT: ("lift", "depart", "semi_final"),
-    State.INSERT: ("place",),
-    State.RETREAT: ("retreat",),
-    State.RETURN: ("return",),
-}
+PHASES: dict[State, tuple[str, ...]] = {State(phase): steps_of(phase) for phase in task.PHASES}
 _MAX_ROUNDS = 10
 # Segments inside the hole's channel: their tool path must stay the straight line.
-_STRAIGHT = ("place", "retreat")
+_STRAIGHT = tuple(s.name for s in task.STEPS if s.in_channel)
 
 
 @dataclass(frozen=True)
@@ -369,8 +366,8 @@ def make_plan(
     waypoints = []
     for name in WAYPOINTS:
         q = qs[name]
-        held = poses.T_ee_cube if name in ("lift", "depart", "semi_final", "place") else None
-        problem = check_geometry(ctx, joint_transforms(model, q), held, name in ("place", "retreat"))
+        held = poses.T_ee_cube if step(name).held else None
+        problem = check_geometry(ctx, joint_transforms(model, q), held, step(name).in_channel)
         if problem is not None:
             raise PlanError(name, problem[1])
         waypoints.append(_waypoint(model, name, poses.tool[name], q))
@@ -385,7 +382,7 @@ def make_plan(
     for a, name in itertools.pairwise(order):
         scaling = cfg.time_scaling
         dur = _nominal_duration(model, cfg, q_of[a], q_of[name], scene.durations[name])
-        if name in ("home", "return"):
+        if step(name).joint_space:
             # Joint-space paths: the start may be singular (q = 0), and home must come back on
             # the same branch (the report's return ended with J3/J5 near 180°).
             if name == "home" and float(np.max(np.abs(q_start - model.home_q))) < 1e-3:
@@ -549,7 +546,7 @@ def _refine(
 
 def _rechain(model: ArmModel, segments: dict[str, Segment], name: str) -> None:
     """The segment after ``name`` starts where ``name`` now ends (its joints may have moved)."""
-    order = [n for n in SEGMENTS if n in segments]
+    order = [n for n in STEP_NAMES if n in segments]
     i = order.index(name)
     if i + 1 >= len(order):
         return
@@ -586,21 +583,17 @@ def _judge(result: RunResult, cfg: SupervisorConfig) -> _Verdicts:
     bad: dict[str, str] = {}
     slow: dict[str, float] = {}
     for name, st in result.segment_stats.items():
-        share = st["speed_share"] / cfg.velocity_share
+        share = st.speed_share / cfg.velocity_share
         if share > 1.0:
             slow[name] = share
-        if (
-            st["position_error"] > cfg.plan_max_position_error
-            or st["rotation_error"] > cfg.plan_max_rotation_error
-        ):
+        if st.position_error > cfg.plan_max_position_error or st.rotation_error > cfg.plan_max_rotation_error:
             bad[name] = (
-                f"tracking error {st['position_error'] * 1000:.2f} mm / "
-                f"{st['rotation_error'] * 1000:.1f} mrad"
+                f"tracking error {st.position_error * 1000:.2f} mm / {st.rotation_error * 1000:.1f} mrad"
             )
-        elif st["min_margin"] < cfg.plan_min_joint_margin:
-            bad[name] = f"joint margin {math.degrees(st['min_margin']):.2f}°"
-        elif st["interventions"] > 0:
-            bad[name] = f"the safety layer changed {int(st['interventions'])} commands"
+        elif st.min_margin < cfg.plan_min_joint_margin:
+            bad[name] = f"joint margin {math.degrees(st.min_margin):.2f}°"
+        elif st.interventions > 0:
+            bad[name] = f"the safety layer changed {st.interventions} commands"
     order = list(result.segment_stats)
     if result.fault is not None and order:
         bad[order[-1]] = f"{result.fault.code}: {result.fault.message}"

@@ -17,14 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from myarm_hil.config import SEGMENTS, SceneConfig
+from myarm_hil.config import SceneConfig
 from myarm_hil.kinematics.lie import Array, exp3, inv_T, make_T, rot_z
 
 Mask = NDArray[np.bool_]
 
 # The derived waypoints, in task order: the timed segments less the two joint-space moves
 # (start → home, retreat → home).
-WAYPOINTS = SEGMENTS[1:-1]
 
 
 def insertion_axis(scene: SceneConfig) -> Array:

@@ -40,7 +40,7 @@ import numpy as np
 from myarm_hil.backend import JointState
 from myarm_hil.errors import ConfigError, NetworkError
 from myarm_hil.supervisor.fsm import Transition
-from myarm_hil.supervisor.loop import TickRecord
+from myarm_hil.supervisor.records import TickRecord
 
 log = logging.getLogger(__name__)
 

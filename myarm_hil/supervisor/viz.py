@@ -42,8 +42,8 @@ from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel, link_points
 from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.fsm import Transition
-from myarm_hil.supervisor.loop import TickRecord
 from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.records import TickRecord
 from myarm_hil.supervisor.scene import hole_half_length
 from myarm_hil.supervisor.telemetry import quaternion_xyzw
 

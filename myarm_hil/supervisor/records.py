@@ -1,0 +1,173 @@
+"""What a run leaves behind: one record per tick, the latched fault, the run's result and its
+statistics. The loop writes these; the CLI, the service, telemetry, the viewer and the figures
+read them (they import this module, not the loop).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from myarm_hil.backend import JointState
+from myarm_hil.kinematics.arm import ArmModel
+from myarm_hil.kinematics.lie import Array, pose_error
+from myarm_hil.supervisor.controller import ControlOutput
+from myarm_hil.supervisor.fsm import State, Transition
+from myarm_hil.supervisor.safety import SafetyResult
+from myarm_hil.supervisor.trajectory import Reference
+
+# Tick records a latched fault keeps.
+FAULT_LOG_TICKS = 20
+
+
+@dataclass(frozen=True, eq=False)
+class TickRecord:
+    """Everything one tick saw and did (what every sink receives)."""
+
+    k: int
+    t: float
+    state: State
+    measured: JointState
+    T: Array
+    reference: Reference
+    control: ControlOutput
+    sent: SafetyResult
+    position_error: float
+    rotation_error: float
+    T_s_cube: Array
+    attached: bool
+    margin: Array  # each joint's distance to its nearer limit, measured [rad]
+    speed: float  # playback speed of the reference (1 running, 0 paused) [-]
+    paused: bool
+
+
+Sink = Callable[[TickRecord], None]
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A latched fault: a stable code, a readable message and, like libfranka's
+    ControlException, the last tick records before it (oldest first). The one shape of a fault
+    in the loop, the service and the CLI."""
+
+    code: str
+    message: str
+    log: tuple[TickRecord, ...] = ()
+
+    def summary(self) -> dict[str, object]:
+        """The JSON form (``--json``, the service's answers and events)."""
+        return {"code": self.code, "message": self.message, "last_ticks": len(self.log)}
+
+
+@dataclass
+class SegmentStats:
+    """How one segment of the plan ran: the peaks the planner's dry run judges."""
+
+    position_error: float = 0.0  # peak tracking error [m]
+    rotation_error: float = 0.0  # peak [rad]
+    min_margin: float = math.inf  # smallest distance of a sent target to a joint limit [rad]
+    speed_share: float = 0.0  # largest commanded joint speed over that joint's limit [-]
+    interventions: int = 0  # ticks the safety layer changed the command
+
+
+@dataclass
+class RunResult:
+    """What a run did; :meth:`summary` gives the CLI's JSON fields."""
+
+    result: str
+    fault: Fault | None
+    backend: str
+    ticks: int
+    rate_hz: float
+    sim_time: float
+    wall_time: float
+    T_s_cube_final: Array
+    T_s_cube_goal: Array
+    peak_position_error: float
+    peak_rotation_error: float
+    min_joint_margin: float
+    max_joint_speed: float
+    transitions: list[Transition]
+    safety_interventions: dict[str, int]
+    segment_stats: dict[str, SegmentStats] = field(default_factory=dict)
+
+    @property
+    def states(self) -> list[str]:
+        if not self.transitions:
+            return [State.IDLE.value]
+        return [self.transitions[0].source.value, *(t.target.value for t in self.transitions)]
+
+    def summary(self) -> dict[str, object]:
+        ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube_final)
+        t_motion = self.transitions[0].t if self.transitions else 0.0
+        return {
+            "result": self.result,
+            "fault": None if self.fault is None else self.fault.summary(),
+            "backend": self.backend,
+            "ticks": self.ticks,
+            "rate_hz": self.rate_hz,
+            "sim_time_s": round(self.sim_time, 6),
+            "wall_time_s": round(self.wall_time, 3),
+            "cube_position_error_m": ep,
+            "cube_orientation_error_rad": er,
+            "cube_final_position_m": [float(x) for x in self.T_s_cube_final[:3, 3]],
+            "cube_goal_position_m": [float(x) for x in self.T_s_cube_goal[:3, 3]],
+            "peak_position_error_m": self.peak_position_error,
+            "peak_orientation_error_rad": self.peak_rotation_error,
+            "min_joint_margin_rad": self.min_joint_margin,
+            "max_joint_speed_rad_s": self.max_joint_speed,
+            "states": self.states,
+            "events": [
+                {
+                    "t": round(tr.t - t_motion, 6),  # from the start of motion, as printed
+                    "from": tr.source.value,
+                    "event": tr.event.value,
+                    "to": tr.target.value,
+                    "detail": tr.detail,
+                }
+                for tr in self.transitions
+            ],
+            "safety_interventions": dict(self.safety_interventions),
+        }
+
+
+@dataclass
+class RunStats:
+    """Run-wide and per-segment figures, accumulated tick by tick."""
+
+    model: ArmModel
+    peak_position: float = 0.0
+    peak_rotation: float = 0.0
+    min_margin: float = math.inf
+    max_speed: float = 0.0
+    interventions: dict[str, int] = field(default_factory=dict)
+    segments: dict[str, SegmentStats] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._q_min = self.model.q_min.tolist()
+        self._q_max = self.model.q_max.tolist()
+        self._dq_max = self.model.dq_max.tolist()
+
+    def add(self, rec: TickRecord) -> None:
+        # Python's min/max over tolist(): for 7 numbers, cheaper than numpy's reductions.
+        self.peak_position = max(self.peak_position, rec.position_error)
+        self.peak_rotation = max(self.peak_rotation, rec.rotation_error)
+        self.min_margin = min(self.min_margin, min(rec.margin.tolist()))
+        self.max_speed = max(self.max_speed, max(map(abs, rec.measured.dq.tolist())))
+        for reason in rec.sent.reasons:
+            self.interventions[reason.value] = self.interventions.get(reason.value, 0) + 1
+        st = self.segments.get(rec.reference.segment)
+        if st is None:
+            st = self.segments[rec.reference.segment] = SegmentStats()
+        st.position_error = max(st.position_error, rec.position_error)
+        st.rotation_error = max(st.rotation_error, rec.rotation_error)
+        q_sent = rec.sent.q_target.tolist()
+        st.min_margin = min(
+            st.min_margin,
+            min(q - lo for q, lo in zip(q_sent, self._q_min, strict=True)),
+            min(hi - q for q, hi in zip(q_sent, self._q_max, strict=True)),
+        )
+        share = max(abs(v) / m for v, m in zip(rec.control.dq.tolist(), self._dq_max, strict=True))
+        st.speed_share = max(st.speed_share, share)
+        st.interventions += bool(rec.sent.reasons)
