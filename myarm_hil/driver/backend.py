@@ -27,17 +27,12 @@ import numpy as np
 from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, VelocityEstimate, WallClock
 from myarm_hil.driver.link import BAUD, SerialLink
 from myarm_hil.driver.myarm import MyArm
+from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, speed_percent
 from myarm_hil.errors import BackendError, ConfigError, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import Array
 
 log = logging.getLogger(__name__)
 
-# Full-scale joint speed at 100 % [rad/s]: unpublished for the myArm 300 (the M&C FAQ says
-# 180°/s); a configuration value until measured on hardware (`myarm-hil check --move`).
-DEFAULT_FULL_SPEED = math.radians(180.0)
-# Speed percentage headroom over the fastest requested joint speed.
-_SPEED_HEADROOM = 1.0
 # How much further than the supervisor's one-period target to aim [s]: a servo that plans
 # a rest-to-rest move to each target slows down before it, so a target only one period ahead
 # makes it stop and start every tick (measured on the emulator: 10° of lag on a 0.8 rad/s
@@ -47,12 +42,6 @@ DEFAULT_LEAD = 0.05
 POWER_CHECK_EVERY = 10
 # The gripper is read back for this long after its stroke time following a command [s].
 _GRIPPER_WATCH = 3.0
-
-
-def speed_percent(dq: Array, full_speed: float) -> int:
-    """The speed byte (1–100 %) that lets the fastest joint move at |dq| [rad/s]."""
-    peak = float(np.max(np.abs(dq))) if dq.size else 0.0
-    return int(min(100, max(1, math.ceil(100.0 * _SPEED_HEADROOM * peak / full_speed))))
 
 
 def _split_serial_url(url: str) -> tuple[str, dict[str, str]]:

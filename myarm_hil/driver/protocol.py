@@ -15,7 +15,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from myarm_hil.errors import ProtocolError
@@ -173,6 +173,22 @@ def _centideg(deg: float, what: str) -> bytes:
     if not math.isfinite(deg):
         raise ProtocolError(f"{what} is not finite: {deg}")
     return _i16(int(deg * 100), what)  # int() truncates toward zero, as pymycobot does
+
+
+# Full-scale joint speed at speed byte 100 [rad/s]: unpublished for the myArm 300 (the maker's
+# FAQ says 180°/s); a configuration value until measured on the arm (`myarm-hil check --move`).
+DEFAULT_FULL_SPEED = math.radians(180.0)
+
+
+def speed_percent(dq: Iterable[float], full_speed: float) -> int:
+    """The speed byte (1–100 %) that lets the fastest joint move at |dq| [rad/s]."""
+    peak = max((abs(float(x)) for x in dq), default=0.0)
+    return int(min(100, max(1, math.ceil(100.0 * peak / full_speed))))
+
+
+def speed_of_percent(percent: int, full_speed: float) -> float:
+    """The joint speed [rad/s] a speed byte asks for (out-of-range bytes clamped to 1–100 %)."""
+    return max(1, min(100, percent)) / 100.0 * full_speed
 
 
 def _speed(speed: int) -> bytes:

@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 
 from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, VelocityEstimate, WallClock
-from myarm_hil.driver.backend import DEFAULT_FULL_SPEED, DEFAULT_LEAD, speed_percent
+from myarm_hil.driver.backend import DEFAULT_LEAD
+from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, speed_percent
 from myarm_hil.errors import (
     BackendError,
     BackendNotFound,

@@ -13,8 +13,9 @@ import math
 from typing import Self
 
 from myarm_hil.backend import Clock, parse_url
-from myarm_hil.driver.backend import DEFAULT_FULL_SPEED, MyArmBackend
+from myarm_hil.driver.backend import MyArmBackend
 from myarm_hil.driver.link import SerialLink
+from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED
 from myarm_hil.errors import ArmError, ConfigError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.sim_backend.emulator import FirmwareEmulator

@@ -62,7 +62,16 @@ from typing import Any, Self
 import numpy as np
 from numpy.typing import NDArray
 
-from myarm_hil.driver.protocol import N_JOINTS, OPTIONAL_ACK, Command, Frame, FrameParser, frame
+from myarm_hil.driver.protocol import (
+    DEFAULT_FULL_SPEED,
+    N_JOINTS,
+    OPTIONAL_ACK,
+    Command,
+    Frame,
+    FrameParser,
+    frame,
+    speed_of_percent,
+)
 from myarm_hil.errors import ArmError, BackendError, ConfigError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array
@@ -384,7 +393,7 @@ class FirmwareEmulator:
         *,
         query_delay: float = 0.02,
         motion_ack: bool = False,
-        full_speed: float = math.radians(180),
+        full_speed: float = DEFAULT_FULL_SPEED,
         max_accel: float = math.radians(600),
         fresh_mode: int = 1,
         power_on: bool = True,
@@ -852,7 +861,7 @@ class FirmwareEmulator:
         return x.copy(), vmax.copy()
 
     def _speed(self, sp: int) -> float:
-        return max(1, min(100, sp)) / 100.0 * self.full_speed
+        return speed_of_percent(sp, self.full_speed)
 
     def _take_target(self, cmd: Command, q_req: Array, vmax: Array, speed: int, joint: int | None) -> None:
         lo, hi = self.model.q_min, self.model.q_max
