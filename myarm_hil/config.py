@@ -597,6 +597,10 @@ class SupervisorConfig:
         """Control period [s]."""
         return 1.0 / self.rate_hz
 
+    def joint_speed_bound(self, dq_max: Array) -> Array:
+        """The joint speeds a plan may ask for [rad/s]: ``velocity_share`` of each limit."""
+        return np.asarray(dq_max * self.velocity_share, dtype=np.float64)
+
 
 def load_supervisor(
     path: str | Path = DEFAULT_SUPERVISOR, *, rate_hz: float | None = None

@@ -239,7 +239,7 @@ def _draw(
         keys(fig, axes[0].get_lines()[:3], key_labels)
 
     # ---------------------------------------------------------------- joint velocities
-    bound = model.dq_max * cfg.velocity_share
+    bound = cfg.joint_speed_bound(model.dq_max)
     dq_cmd = np.array([r.sent.dq for r in records])
     dq_meas = np.array([r.measured.dq for r in records])
     per_joint(

@@ -344,7 +344,7 @@ def _nominal_duration(
     model: ArmModel, cfg: SupervisorConfig, q_a: Array, q_b: Array, nominal: float
 ) -> float:
     need = peak_rate(cfg.time_scaling) * float(
-        np.max(np.abs(q_b - q_a) / (cfg.velocity_share * model.dq_max))
+        np.max(np.abs(q_b - q_a) / cfg.joint_speed_bound(model.dq_max))
     )
     return max(nominal, math.ceil(need * 10.0) / 10.0)
 

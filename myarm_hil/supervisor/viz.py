@@ -448,7 +448,7 @@ class Painter:
 
 def model_bound(model: ArmModel, cfg: SupervisorConfig) -> Array:
     """The joint-velocity saturation bound the reference respects [rad/s]."""
-    return np.asarray(model.dq_max * cfg.velocity_share, dtype=np.float64)
+    return cfg.joint_speed_bound(model.dq_max)
 
 
 class RerunSink:
