@@ -41,13 +41,15 @@ import serial
 
 from myarm_hil.backend import JointCommand
 from myarm_hil.config import load_robot
-from myarm_hil.driver.backend import DEFAULT_FULL_SPEED, MyArmBackend, speed_percent
+from myarm_hil.driver.backend import MyArmBackend
 from myarm_hil.driver.link import BAUD, SerialLink
 from myarm_hil.driver.protocol import (
+    DEFAULT_FULL_SPEED,
     Command,
     encode_angles_reply_deg,
     encode_query,
     encode_send_angles_deg,
+    speed_percent,
 )
 from myarm_hil.errors import LinkTimeout
 from myarm_hil.kinematics import ArmModel

@@ -1,6 +1,7 @@
 """Damiao DM-J motors on CAN, MIT mode, as a pure codec: no I/O, no clocks.
 
-Frames (8 data bytes, standard 11-bit ids; see reference/myarm-serial-protocol.md §6):
+Frames (8 data bytes, standard 11-bit ids), as Damiao documents them for its DM-J motors and
+pymycobot's ``DM_CAN`` module packs them (``tests/test_damiao.py`` holds both to the same bytes):
 
 - MIT command, to the motor's CAN id: ``q`` u16 over ±PMAX, ``dq`` u12 over ±VMAX, ``kp`` u12 over
   0…500, ``kd`` u12 over 0…5, ``τ`` u12 over ±TMAX, packed
