@@ -22,9 +22,10 @@ import numpy as np
 import pytest
 
 from myarm_hil.backend import JointCommand, JointState, SimClock, in_process, open_backend
-from myarm_hil.config import DATA_DIR, CanArmConfig, load_can_arm, load_robot, load_scene, load_supervisor
+from myarm_hil.config import DATA_DIR, load_robot, load_scene, load_supervisor
 from myarm_hil.driver import damiao
 from myarm_hil.driver.can_backend import CanArmBackend
+from myarm_hil.driver.can_config import CanArmConfig, load_can_arm
 from myarm_hil.errors import BackendError, ConfigError, LinkTimeout, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.sim_backend.dm_emulator import DmBusEmulator

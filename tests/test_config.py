@@ -6,6 +6,7 @@ Each bad file is the default file's text with exactly one edit (a unique string 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -25,6 +26,7 @@ from myarm_hil.config import (
     load_scene,
     load_supervisor,
 )
+from myarm_hil.driver.can_config import load_can_arm
 from myarm_hil.errors import ArmError, ConfigError
 from myarm_hil.kinematics import ArmModel
 from myarm_hil.kinematics.lie import rot_x, rot_y
@@ -177,6 +179,59 @@ def test_an_empty_supervisor_file_gives_the_defaults(tmp_path: Path) -> None:
 
 def dataclass_values(obj: object, skip: set[str]) -> dict[str, Any]:
     return {k: v for k, v in vars(obj).items() if k not in skip}
+
+
+MINIMAL_SCENE = """
+[table]
+[cube]
+size = 0.05
+position = [0.175, 0.025, 0.025]
+[box]
+position = [0.10, 0.125, 0.10]
+size = [0.20, 0.05, 0.20]
+[hole]
+position = [0.10, 0.125, 0.10]
+size = 0.05
+[grasp]
+[motion]
+"""
+
+
+def test_a_scene_file_with_only_its_required_keys_gives_the_dataclass_defaults(tmp_path: Path) -> None:
+    path = tmp_path / "scene.toml"
+    path.write_text(MINIMAL_SCENE, encoding="utf-8")
+    s = load_scene(path)
+    given = {"source", "cube_size", "T_s_cube", "T_s_box", "box_size", "T_s_hole", "hole_size"}
+    defaults = {f.name: f for f in dataclasses.fields(SceneConfig) if f.name not in given}
+    assert all(
+        f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        for f in defaults.values()
+    )
+    for name, f in defaults.items():
+        want = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        got = getattr(s, name)
+        if isinstance(want, np.ndarray):
+            np.testing.assert_array_equal(got, want, err_msg=name)
+        else:
+            assert got == want, name
+    assert set(s.durations) == set(STEP_NAMES)
+    np.testing.assert_array_equal(s.T_s_cube[:3, :3], np.eye(3))
+
+
+def test_the_shipped_scenes_keep_the_cube_off_the_box_face() -> None:
+    # The report's standoff of 0 puts the cube's face on the box's, inside the keep-out
+    # clearance: the default and the shipped files agree on 5 mm.
+    (standoff,) = (f.default for f in dataclasses.fields(SceneConfig) if f.name == "semi_final_standoff")
+    assert load_scene().semi_final_standoff == standoff == pytest.approx(0.005)
+    assert load_scene(DATA_DIR / "scene-vendor.toml").semi_final_standoff == pytest.approx(0.005)
+
+
+@pytest.mark.parametrize("text", ["timeout = 5e-05", "timeout = 0", "timeout = 1.5"])
+def test_the_can_timeout_has_the_bounds_of_the_url_option(tmp_path: Path, text: str) -> None:
+    path = _edit(tmp_path, DATA_DIR / "robot-can-arm.toml", "timeout = 0.01", text)
+    _fails(
+        lambda p: load_can_arm(p, load_robot(p)), path, "can.timeout", text.split(" = ")[1], "[0.0001, 1.0] s"
+    )
 
 
 # ------------------------------------------------------------------------------ file level

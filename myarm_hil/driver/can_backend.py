@@ -37,8 +37,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, WallClock, in_process, parse_url
-from myarm_hil.config import CanArmConfig, CanGripper, CanMotor, load_can_arm
 from myarm_hil.driver import damiao
+from myarm_hil.driver.can_config import CanArmConfig, CanGripper, CanMotor, load_can_arm
 from myarm_hil.driver.damiao import MitCommand, ParamOp, Rid, Special
 from myarm_hil.errors import ArmError, BackendError, ConfigError, ConnectionFailed, LinkTimeout, NotConnected
 from myarm_hil.kinematics.arm import ArmModel

@@ -38,8 +38,8 @@ import can
 import numpy as np
 
 from myarm_hil.backend import Clock, JointCommand, SimClock
-from myarm_hil.config import CanArmConfig
 from myarm_hil.driver import damiao
+from myarm_hil.driver.can_config import CanArmConfig
 from myarm_hil.driver.damiao import Feedback, ParamOp, Rid, Special
 from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel
