@@ -203,7 +203,7 @@ def test_no_target_outside_the_tables_limits_reaches_the_bus(
     model = load_robot(robot)
     backend = open_backend(_url(), model=model, clock=clock)
     assert isinstance(backend, CanArmBackend)
-    assert backend.q_max[0] == pytest.approx(math.radians(10.0))
+    assert backend.limits.q_max[0] == pytest.approx(math.radians(10.0))
     with backend:
         _stream(backend, clock, np.array([1.0, 0, 0, 0, 0, 0, 0]), 1.0)
         q1 = [t.q for t in _em(backend).targets if t.joint == 0]

@@ -23,13 +23,13 @@ import serial
 from myarm_hil.backend import Backend, JointCommand, WallClock, open_backend
 from myarm_hil.config import load_robot
 from myarm_hil.driver import protocol as p
-from myarm_hil.driver.backend import DEFAULT_LEAD, MyArmBackend, speed_percent
+from myarm_hil.driver.backend import LEAD_PERIODS, MyArmBackend, speed_percent
 from myarm_hil.driver.bringup import bring_up_report
 from myarm_hil.driver.link import SerialLink
 from myarm_hil.driver.myarm import MyArm
 from myarm_hil.driver.protocol import Command
 from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout, NotConnected
-from myarm_hil.sim_backend.emulated import EmulatedArmBackend
+from myarm_hil.rigs import EmulatedArmBackend
 from myarm_hil.sim_backend.emulator import FirmwareEmulator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -326,8 +326,8 @@ def test_probe_sets_fresh_mode_and_takes_the_narrower_limits() -> None:
         assert isinstance(backend, Backend)
         with backend:
             assert em.fresh_mode == 1
-            assert backend.q_min[3] == pytest.approx(math.radians(-100.0))
-            assert backend.q_min[0] == pytest.approx(MODEL.q_min[0])
+            assert backend.limits.q_min[3] == pytest.approx(math.radians(-100.0))
+            assert backend.limits.q_min[0] == pytest.approx(MODEL.q_min[0])
             # A command past the narrower limit reaches the wire clipped to it.
             q = backend.read().q
             target = q.copy()
@@ -444,7 +444,8 @@ def test_pymycobot_backend_on_the_emulator(emulator: FirmwareEmulator) -> None:
             backend.write(JointCommand(target, np.full(7, 0.5), 0.1, 0.0, period=0.05))
             time.sleep(0.5)
             # It streams the same led target as our driver: one more period of 0.5 rad/s.
-            assert emulator.q[6] == pytest.approx(target[6] + 0.5 * DEFAULT_LEAD, abs=math.radians(0.05))
+            lead = LEAD_PERIODS * 0.05  # [s] at the command's period
+            assert emulator.q[6] == pytest.approx(target[6] + 0.5 * lead, abs=math.radians(0.05))
             emulator.inject("drop", count=3)
             with pytest.raises(LinkTimeout):
                 backend.read()  # pymycobot's -1 becomes a typed error

@@ -24,7 +24,7 @@ import pytest
 from myarm_hil.backend import Clock, SimClock, WallClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics.arm import ArmModel, fk
-from myarm_hil.sim_backend.emulated import EmulatedArmBackend
+from myarm_hil.rigs import EmulatedArmBackend
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import Supervisor
@@ -259,7 +259,7 @@ def test_fault_matrix(
             # The backend halted by itself during the stall: at most one command's worth of motion.
             moved = float(np.max(np.abs(q_now - rig.stall_q)))  # type: ignore[attr-defined]
             fastest = max(float(np.max(np.abs(r.sent.dq))) for r in records[-3:])
-            lead = cfg.command_timeout if kind == "sim" else rig.backend.lead + 0.1
+            lead = cfg.command_timeout if kind == "sim" else rig.backend.lead_periods * cfg.dt + 0.1
             assert moved <= fastest * lead + 0.01, (moved, fastest)
         # Nothing unsafe ever reached the arm.
         assert rig.out_of_limit() == 0
@@ -361,7 +361,7 @@ def test_the_emulated_arm_halts_by_itself_when_commands_stop(model: ArmModel, le
     rig = make_rig("emulator", model, model.home_q)
     try:
         backend = rig.backend
-        backend.lead = lead
+        backend.lead_periods = lead / 0.05  # [s] → periods of the 20 Hz stream below
         q0 = backend.read().q
         dq = np.zeros(model.n)
         dq[0] = 0.5

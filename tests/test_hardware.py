@@ -30,6 +30,7 @@ def test_bring_up(arm: MyArmBackend, request: pytest.FixtureRequest) -> None:
         q = arm.read().q
     assert report["powered"] and report["fresh_mode"] == 1
     assert report["read_rate_hz"] > 5
-    assert np.all(q >= arm.q_min - math.radians(1)) and np.all(q <= arm.q_max + math.radians(1))
+    lo, hi = arm.limits.q_min, arm.limits.q_max
+    assert np.all(q >= lo - math.radians(1)) and np.all(q <= hi + math.radians(1))
     if move:
         assert "error" not in report["wiggle"]

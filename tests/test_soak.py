@@ -27,7 +27,7 @@ from myarm_hil.backend import Clock, SimClock, WallClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics.arm import ArmModel, fk
 from myarm_hil.kinematics.lie import exp3
-from myarm_hil.sim_backend.emulated import EmulatedArmBackend
+from myarm_hil.rigs import EmulatedArmBackend
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.planner import make_plan

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from myarm_hil.backend import Backend
 from myarm_hil.driver.backend import MyArmBackend
 from myarm_hil.errors import BackendError, LinkTimeout
 from myarm_hil.kinematics.lie import Array
@@ -45,9 +46,22 @@ _OUTLIER = 3.5  # residuals beyond this many robust standard deviations are drop
 _WIRE_STEP = math.radians(0.01)  # [rad] the wire's angle resolution
 
 
+def bring_up(backend: Backend, *, move: bool = False) -> dict[str, Any]:
+    """Connect, take :func:`bring_up_report`, close. Raises BackendError, before connecting, for
+    a backend that is not our serial driver (``serial://``, ``emulator://``): the report asks
+    the firmware itself."""
+    if not isinstance(backend, MyArmBackend):
+        raise BackendError(
+            f"check talks to an arm through our driver (serial:// or emulator://), not {backend.url}"
+        )
+    with backend:
+        return bring_up_report(backend, move=move)
+
+
 def bring_up_report(backend: MyArmBackend, *, move: bool = False, samples: int = 30) -> dict[str, Any]:
     """Probe a connected backend; with ``move`` wiggle the last joint ±2° and measure it."""
     arm = backend.arm
+    limits = backend.limits
     report: dict[str, Any] = {"backend": backend.url}
     report["system_version"] = backend.firmware.get("system_version")
     report["powered"] = arm.is_powered()
@@ -62,7 +76,7 @@ def bring_up_report(backend: MyArmBackend, *, move: bool = False, samples: int =
                 round(math.degrees(backend.model.q_min[j]), 1),
                 round(math.degrees(backend.model.q_max[j]), 1),
             ],
-            "used": [round(math.degrees(backend.q_min[j]), 1), round(math.degrees(backend.q_max[j]), 1)],
+            "used": [round(math.degrees(limits.q_min[j]), 1), round(math.degrees(limits.q_max[j]), 1)],
         }
         for j in range(backend.n_joints)
     ]
@@ -118,7 +132,7 @@ def _wiggle(backend: MyArmBackend) -> dict[str, Any]:
 
     def move_to(offset: float) -> bool:
         target = q0.copy()
-        target[j] = float(np.clip(q0[j] + offset * WIGGLE, backend.q_min[j], backend.q_max[j]))
+        target[j] = float(np.clip(q0[j] + offset * WIGGLE, backend.limits.q_min[j], backend.limits.q_max[j]))
         move = _Move(moves[-1].target if moves else float(q0[j]), float(target[j]))
         moves.append(move)
         arm.send_angles(target, WIGGLE_SPEED)

@@ -4,10 +4,11 @@ URL: ``can://<interface>/<channel>?bitrate=1000000&timeout=0.01&retries=1&refres
 e.g. ``can://socketcan/can0``, ``can://slcan//dev/ttyACM0``, ``can://virtual/arm0``. The interface
 is any of python-can's; the motor table is the ``[can]`` table of the robot file (``--robot``), or
 of ``motors=<file>``; the query overrides its bus settings. ``can://virtual/<channel>`` is
-python-can's in-process virtual bus, with the DM motor emulator
-(:mod:`myarm_hil.sim_backend.dm_emulator`) answering on it unless ``emulator=0``; with the emulator
-in this process, a request waits until the emulator's thread has heard it rather than ``timeout``,
-so a loaded machine never makes a motor look silent.
+python-can's in-process virtual bus, with the DM motor emulator answering on it unless
+``emulator=0`` (the emulator is injected: :mod:`myarm_hil.rigs` wires it in, and
+:func:`~myarm_hil.backend.open_backend` opens such a URL there); with the emulator in this
+process, a request waits until the emulator's thread has heard it rather than ``timeout``, so a
+loaded machine never makes a motor look silent.
 
 Start-up: every motor (and the gripper's) is switched to MIT mode and the mode read back,
 enabled, and must answer with the enabled state; then each is told to hold where it is.
@@ -17,8 +18,8 @@ the silent ones ``retries`` times within that read: a motor that still has not a
 read raise :class:`~myarm_hil.errors.LinkTimeout` naming it, never an old value. A motor whose
 state is not "enabled" (an error code, or disabled behind our back) is a fault of the reading.
 ``write`` sends one MIT frame per joint: the position target (where the commanded velocity leads
-one period from now: moved on by the time since the reading, clipped to the table's limits:
-nothing outside them reaches the bus), the velocity as feed-forward, and the table's kp / kd.
+one period from now: moved on by the time since the reading, at most two periods, clipped to the
+table's limits: nothing outside them reaches the bus), the velocity as feed-forward, and the table's kp / kd.
 A position target cannot run away: if the stream stops, each motor stops at its last target.
 ``hold`` sends targets at the last measured position with zero velocity; ``close`` disables
 every motor (they go limp: park the arm first).
@@ -32,11 +33,11 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol, Self
 
 import numpy as np
 
-from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, WallClock, in_process, parse_url
+from myarm_hil.backend import BackendBase, Clock, JointCommand, JointLimits, JointState, UrlOptions, WallClock
 from myarm_hil.config import CanArmConfig, CanGripper, CanMotor, load_can_arm
 from myarm_hil.driver import damiao
 from myarm_hil.driver.damiao import MitCommand, ParamOp, Rid, Special
@@ -47,14 +48,39 @@ from myarm_hil.kinematics.lie import Array
 if TYPE_CHECKING:
     import can
 
-    from myarm_hil.sim_backend.dm_emulator import DmBusEmulator
-
+# Over ~500 lines as one module on purpose: the frame exchange (_roundtrip, _accept) fills the
+# motors' per-exchange state (feedback, last frames) that the Backend methods read; split, that
+# state would cross a module boundary.
 log = logging.getLogger(__name__)
 
 CAN_ERR_BUSOFF = 0x40  # error class bit of a SocketCAN error frame (linux/can/error.h)
-_MAX_LEAD = 0.1  # [s]: a command computed longer ago than this is not moved on further
+# A command computed longer ago than this many of its periods (0.1 s at 20 Hz) is not moved on
+# further: the lead past it would be a guess.
+_MAX_LATE_PERIODS = 2.0
 _SETTLE = 5.0  # [s, wall]: how long an in-process emulator's thread may take to hear a frame
 _OPTIONS = ("bitrate", "timeout", "retries", "refresh", "motors", "emulator")
+
+
+class BusEmulator(Protocol):
+    """The motors, emulated in this process on the same (virtual) bus: started before the bus
+    is opened, waited for instead of a bus timeout, closed with the backend."""
+
+    def start(self) -> None: ...
+    def close(self) -> None: ...
+    def wait_heard(self, count: int, timeout: float) -> bool:
+        """Whether ``count`` frames since ``start`` were dealt with within ``timeout`` [s, wall]."""
+        ...
+
+    def report(self) -> dict[str, Any]: ...
+    def joint_state(self) -> tuple[Array, Array]:
+        """The emulated arm's joint positions [rad] and velocities [rad/s] now."""
+        ...
+
+
+class EmulatorFactory(Protocol):
+    """Makes the emulator of a virtual bus for a motor table (on the backend's clock)."""
+
+    def __call__(self, model: ArmModel, arm: CanArmConfig, *, channel: str, clock: Clock) -> BusEmulator: ...
 
 
 class _Motor:
@@ -95,7 +121,10 @@ def _gripper_motor(g: CanGripper) -> _Motor:
 
 
 class CanArmBackend(BackendBase):
-    """A 6–7-joint arm of CAN servo motors behind the Backend seam."""
+    """A 6–7-joint arm of CAN servo motors behind the Backend seam (``emulator``: the motors'
+    emulator on a virtual bus, or None for real motors)."""
+
+    leads_by_period = True
 
     def __init__(
         self,
@@ -106,14 +135,20 @@ class CanArmBackend(BackendBase):
         channel: str,
         clock: Clock | None = None,
         url: str = "",
-        emulator: DmBusEmulator | None = None,
+        emulator: BusEmulator | None = None,
     ) -> None:
-        self.url = url or f"can://{interface}/{channel}"
+        # The narrower of the robot's and the table's limits (the table's are within the
+        # robot's); no joint moves faster than its motor's top speed (VMAX).
+        limits = JointLimits(
+            np.array([m.q_min for m in arm.motors]),
+            np.array([m.q_max for m in arm.motors]),
+            np.array([m.vmax for m in arm.motors]),
+        )
+        super().__init__(url or f"can://{interface}/{channel}", model.n, limits)
         self.interface = interface
         self.channel = channel
         self.model = model
         self.arm = arm
-        self.n_joints = model.n
         self.clock: Clock = clock if clock is not None else WallClock()
         self.emulator = emulator
         self.motors = [_joint_motor(m) for m in arm.motors]
@@ -122,11 +157,7 @@ class CanArmBackend(BackendBase):
         self._by_master = {m.master_id: m for m in self._all}
         self.direction = np.array([m.direction for m in arm.motors], dtype=np.float64)
         self.zero = np.array([m.zero_offset for m in arm.motors])
-        # The narrower of the robot's and the table's limits (the table's are within the robot's).
-        self.q_min = np.array([m.q_min for m in arm.motors])
-        self.q_max = np.array([m.q_max for m in arm.motors])
         self._bus: can.BusABC | None = None
-        self._connected = False
         self._q_motor: Array | None = None  # last measured motor angles [rad]
         self._gripper_angle: float | None = None
         self._t_read: float | None = None  # when the last reading was taken [s]
@@ -135,17 +166,21 @@ class CanArmBackend(BackendBase):
 
     # -- construction from a URL
     @classmethod
-    def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> CanArmBackend:
+    def from_url(
+        cls,
+        url: str,
+        *,
+        model: ArmModel,
+        clock: Clock | None = None,
+        emulator_factory: EmulatorFactory | None = None,
+    ) -> Self:
+        """``can://<interface>/<channel>?...`` (module docstring). ``emulator_factory`` makes
+        the emulator of a virtual bus (unless ``emulator=0``); without one, a virtual bus with
+        the emulator is refused. Raises ConfigError for a bad URL or motor table."""
         import can
 
-        clock = clock if clock is not None else WallClock()  # the emulator's too
-        _, path, query = parse_url(url)
-        interface, _, channel = path.partition("/")
-        for key in query:
-            if key not in _OPTIONS:
-                raise ConfigError(
-                    "--backend", key, query[key], f"unknown can:// option; allowed: {sorted(_OPTIONS)}"
-                )
+        options = UrlOptions(url, _OPTIONS)
+        interface, _, channel = options.target.partition("/")
         if interface not in can.VALID_INTERFACES:
             raise ConfigError(
                 "--backend",
@@ -155,36 +190,33 @@ class CanArmBackend(BackendBase):
             )
         if not channel:
             raise ConfigError("--backend", "channel", url, "needs a channel, e.g. can://socketcan/can0")
-        source = query.get("motors", model.source)
+        source = options.text("motors", model.source)
         if not Path(source).is_file():
             raise ConfigError(
                 "--backend", "motors", source, "no such motor table file (the robot file by default)"
             )
-        arm = load_can_arm(source, model)
-        arm = _override(arm, query)
+        arm = _bus_settings(load_can_arm(source, model), options)
+        clock = clock if clock is not None else WallClock()  # the emulator's too
         emulator = None
-        if in_process(url):
-            from myarm_hil.sim_backend.dm_emulator import DmBusEmulator
-
-            emulator = DmBusEmulator(model, arm, channel=channel, clock=clock)
-        elif "emulator" in query and interface != "virtual":
-            raise ConfigError(
-                "--backend", "emulator", query["emulator"], "only a virtual bus has the emulator"
-            )
+        if _wants_emulator(options, interface, emulator_factory is not None):
+            assert emulator_factory is not None
+            emulator = emulator_factory(model, arm, channel=channel, clock=clock)
         return cls(model, arm, interface=interface, channel=channel, clock=clock, url=url, emulator=emulator)
 
     @property
     def simulated(self) -> bool:
-        """True when the whole bus is this process's (the emulator on a virtual bus): it then
-        follows whatever clock it is given, simulated time included."""
+        """True when the motors are the emulator's (on a virtual bus, in this process)."""
         return self.emulator is not None
 
+    def truth(self) -> tuple[Array, Array]:
+        if self.emulator is None:
+            return super().truth()
+        return self.emulator.joint_state()
+
     # -- lifecycle
-    def connect(self) -> None:
+    def _connect(self) -> None:
         import can
 
-        if self._connected:
-            return
         if self.emulator is not None:
             self.emulator.start()
         try:
@@ -202,7 +234,6 @@ class CanArmBackend(BackendBase):
             self._shutdown_bus()
             self._stop_emulator()
             raise
-        self._connected = True
 
     def _start_motors(self) -> None:
         # MIT mode and the table's ranges, each written and its answer checked: a motor whose
@@ -224,7 +255,7 @@ class CanArmBackend(BackendBase):
                 )
             )
         self._store_positions()
-        self.hold()
+        self._hold()
 
     def _write_register(self, rid: Rid, value_of: Callable[[_Motor], float]) -> None:
         def send(m: _Motor) -> None:
@@ -239,7 +270,7 @@ class CanArmBackend(BackendBase):
                     f"{self.url}: {m.label} reads back {rid.name} = {r.value:g}, not {value_of(m):g}"
                 )
 
-    def close(self) -> None:
+    def _close(self) -> None:
         if self._bus is not None:
             with contextlib.suppress(ArmError):
                 self._roundtrip(
@@ -248,7 +279,6 @@ class CanArmBackend(BackendBase):
                     self._all,
                     strict=False,
                 )
-        self._connected = False
         self._shutdown_bus()
         self._stop_emulator()
 
@@ -260,10 +290,6 @@ class CanArmBackend(BackendBase):
     def _stop_emulator(self) -> None:
         if self.emulator is not None:
             self.emulator.close()
-
-    def _need(self) -> None:
-        if not self._connected or self._bus is None:
-            raise NotConnected(f"{self.url}: not connected (call connect() first)")
 
     def report(self) -> dict[str, object]:
         """Bus counters and the last feedback of each motor (temperatures, torque)."""
@@ -283,7 +309,7 @@ class CanArmBackend(BackendBase):
     def set_zero(self) -> None:
         """Make every motor's present position its zero (at bring-up; the table's zero offsets
         then describe the new zeros). The motors are disabled for it and enabled again."""
-        self._need()
+        self.require_connected()
         for kind in (Special.DISABLE, Special.SET_ZERO, Special.ENABLE):
             frame = damiao.special(kind)
 
@@ -292,11 +318,10 @@ class CanArmBackend(BackendBase):
 
             self._roundtrip(kind.name.lower(), send, self._all)
         self._store_positions()
-        self.hold()
+        self._hold()
 
     # -- the Backend protocol
-    def read(self) -> JointState:
-        self._need()
+    def _read(self) -> JointState:
         # The motors sample their state as the request reaches them: the reading's time is the
         # request's, not the last answer's (8 answers take a millisecond or more on a real bus).
         t = self.clock.now()
@@ -317,43 +342,33 @@ class CanArmBackend(BackendBase):
             gripper = min(1.0, max(0.0, (self._gripper_angle - g.closed) / (g.open - g.closed)))
         return JointState(q, dq, gripper, t, faults)
 
-    def write(self, command: JointCommand) -> None:
-        self._need()
-        q = np.asarray(command.q, dtype=np.float64)
-        dq = np.asarray(command.dq, dtype=np.float64)
-        if (
-            q.shape != (self.n_joints,)
-            or dq.shape != (self.n_joints,)
-            or not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq)))
-        ):
-            raise BackendError(f"{self.url}: command must be {self.n_joints} finite targets and velocities")
+    def _write(self, command: JointCommand) -> None:
+        dq = command.dq
         # The target leads one period from the reading it was computed from; the motors start
         # toward it only now: moved on by the time since that reading (the bus round trip and
         # the supervisor's computation), it leads one period from now. Without this, the arm
         # runs that share of every period late (measured on the emulator in wall time: 27 mrad
         # of rotation error behind a 1.1 rad/s wrist, 3 ms late per 50 ms).
-        lead = min(max(self.clock.now() - self._t_read, 0.0), _MAX_LEAD) if self._t_read is not None else 0.0
+        late = 0.0
+        if self._t_read is not None:
+            late = min(max(self.clock.now() - self._t_read, 0.0), _MAX_LATE_PERIODS * command.period)
         # The last line of defence: the bus never carries a target outside the limits.
-        target = np.clip(q + dq * lead, self.q_min, self.q_max)
+        target = self.limits.clip(command.q + dq * late)
         p_motor = dict(zip(self.motors, (self.direction * target + self.zero).tolist(), strict=True))
         v_motor = dict(zip(self.motors, (self.direction * dq).tolist(), strict=True))
         # Each motor answers its command: a motor that did not hear it is a fault now.
         self._roundtrip("commanding", lambda m: self._command(m, p_motor[m], v_motor[m]), self.motors)
 
-    def hold(self) -> None:
+    def _hold(self) -> None:
         """Every joint's motor told to stay at its last measured position (a silent motor does
         not keep the others from being held)."""
-        self._need_bus()
         if self._q_motor is None:
             return
         p_motor = dict(zip(self.motors, self._q_motor.tolist(), strict=True))
         held = [m for m in self.motors if math.isfinite(p_motor[m])]
         self._roundtrip("holding", lambda m: self._command(m, p_motor[m], 0.0), held, strict=False)
 
-    def set_gripper(self, opening: float) -> None:
-        self._need()
-        if not (math.isfinite(opening) and 0.0 <= opening <= 1.0):
-            raise BackendError(f"{self.url}: gripper opening must be in [0, 1], got {opening}")
+    def _set_gripper(self, opening: float) -> None:
         gm, g = self.gripper, self.arm.gripper
         if gm is None or g is None:
             raise BackendError(f"{self.url}: the motor table has no gripper ([can.gripper])")
@@ -493,28 +508,37 @@ class CanArmBackend(BackendBase):
             self._gripper_angle = self.gripper.feedback.q
 
 
-def _override(arm: CanArmConfig, query: dict[str, str]) -> CanArmConfig:
-    """The motor table's bus settings, with the URL's query on top."""
+def _bus_settings(arm: CanArmConfig, options: UrlOptions) -> CanArmConfig:
+    """The motor table's bus settings (the defaults), with the URL's options on top."""
     import dataclasses
 
-    def number(key: str, lo: float, hi: float) -> float:
-        try:
-            x = float(query[key])
-        except ValueError:
-            raise ConfigError("--backend", key, query[key], "must be a number") from None
-        if not (math.isfinite(x) and lo <= x <= hi):
-            raise ConfigError("--backend", key, x, f"must be in [{lo}, {hi}]")
-        return x
+    return dataclasses.replace(
+        arm,
+        bitrate=options.integer("bitrate", arm.bitrate, 10_000, 1_000_000),
+        timeout=options.number("timeout", arm.timeout, 1e-4, 1.0, "s"),
+        retries=options.integer("retries", arm.retries, 0, 10),
+        refresh=options.choice("refresh", arm.refresh, ("cc", "resend")),
+    )
 
-    changes: dict[str, Any] = {}
-    if "bitrate" in query:
-        changes["bitrate"] = int(number("bitrate", 10_000, 1_000_000))
-    if "timeout" in query:
-        changes["timeout"] = number("timeout", 1e-4, 1.0)
-    if "retries" in query:
-        changes["retries"] = int(number("retries", 0, 10))
-    if "refresh" in query:
-        if query["refresh"] not in ("cc", "resend"):
-            raise ConfigError("--backend", "refresh", query["refresh"], "must be cc or resend")
-        changes["refresh"] = query["refresh"]
-    return dataclasses.replace(arm, **changes) if changes else arm
+
+def _wants_emulator(options: UrlOptions, interface: str, have_factory: bool) -> bool:
+    """Whether the URL's bus gets the motor emulator: a virtual one does unless ``emulator=0``;
+    ConfigError for the option on another bus, or a virtual bus with no emulator to wire in."""
+    wanted = options.flag("emulator", None)
+    if interface != "virtual":
+        if wanted is not None:
+            raise ConfigError(
+                "--backend", "emulator", options.text("emulator", ""), "only a virtual bus has the emulator"
+            )
+        return False
+    if wanted is False:
+        return False
+    if not have_factory:
+        raise ConfigError(
+            "--backend",
+            "emulator",
+            options.text("emulator", "1"),
+            "the motor emulator of a virtual bus is wired in by open_backend (myarm_hil.rigs); "
+            "emulator=0 for a bare virtual bus",
+        )
+    return True

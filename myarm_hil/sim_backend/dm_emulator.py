@@ -44,7 +44,7 @@ from myarm_hil.driver.damiao import Feedback, ParamOp, Rid, Special
 from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array
-from myarm_hil.sim_backend.kinematic import KinematicSim
+from myarm_hil.sim_backend.kinematic import GRIPPER_TIME, KinematicSim
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ class DmBusEmulator:
         channel: str,
         clock: Clock | None = None,
         q0: Array | None = None,
-        gripper_time: float = 0.5,
+        gripper_time: float = GRIPPER_TIME,
     ) -> None:
         self.model = model
         self.arm = arm

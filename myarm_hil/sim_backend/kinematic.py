@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from myarm_hil.backend import BackendBase, Clock, JointCommand, JointState, SimClock, parse_url
-from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout, NotConnected
+from myarm_hil.backend import BackendBase, Clock, JointCommand, JointLimits, JointState, SimClock, UrlOptions
+from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import Array, all_finite
+from myarm_hil.kinematics.lie import Array
 
 FAULTS: dict[str, set[str]] = {
     "disconnect": set(),
@@ -42,6 +42,11 @@ FAULTS: dict[str, set[str]] = {
     "power_loss": set(),
     "gripper_stuck": set(),
 }
+# The simulated servos' defaults [s]: no velocity lag, no command latency, a 0.5 s gripper stroke.
+LAG = 0.0
+LATENCY = 0.0
+GRIPPER_TIME = 0.5
+_MAX_TIME_OPTION = 10.0  # [s] the most lag, latency or gripper_time a URL may ask for
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,14 +65,14 @@ class KinematicSim(BackendBase):
         *,
         clock: Clock | None = None,
         q0: Array | None = None,
-        lag: float = 0.0,
-        latency: float = 0.0,
-        gripper_time: float = 0.5,
+        lag: float = LAG,
+        latency: float = LATENCY,
+        gripper_time: float = GRIPPER_TIME,
         url: str = "sim://",
     ) -> None:
-        self.url = url
+        # The integrator clamps to the model's limits and follows any velocity.
+        super().__init__(url, model.n, JointLimits(model.q_min, model.q_max, np.full(model.n, np.inf)))
         self.model = model
-        self.n_joints = model.n
         self.clock: Clock = clock if clock is not None else SimClock()
         q_init = model.home_q if q0 is None else np.asarray(q0, dtype=np.float64)
         if q_init.shape != (model.n,):
@@ -84,7 +89,6 @@ class KinematicSim(BackendBase):
         self._t = self.clock.now()
         self._queue: deque[_Pending] = deque()
         self._active: _Pending | None = None
-        self._connected = False
         self.commands_received = 0
         # Bounded, so a long-running sim:// (serve) does not grow: the latest 100 000 commands.
         self.targets: deque[tuple[float, Array, Array]] = deque(maxlen=100_000)
@@ -96,62 +100,20 @@ class KinematicSim(BackendBase):
 
     @classmethod
     def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> KinematicSim:
-        _, _, query = parse_url(url)
-        allowed = {"q0", "lag", "latency", "gripper_time", "inject"}
-        for key in query:
-            if key not in allowed:
-                raise ConfigError(
-                    "--backend",
-                    key,
-                    query[key],
-                    f"unknown sim:// option; allowed: {sorted(allowed)}",
-                )
-        q0: Array | None = None
-        spec = query.get("q0", "home")
-        if spec == "zero":
-            q0 = np.zeros(model.n)
-        elif spec != "home":
-            try:
-                q0 = np.radians([float(x) for x in spec.split(",")])
-            except ValueError:
-                raise ConfigError(
-                    "--backend", "q0", spec, "must be home, zero or n comma-separated degrees"
-                ) from None
-            if q0.shape != (model.n,):
-                raise ConfigError("--backend", "q0", spec, f"needs {model.n} comma-separated degrees")
-
-        def seconds(key: str, default: float) -> float:
-            try:
-                x = float(query.get(key, default))
-            except ValueError:
-                raise ConfigError("--backend", key, query[key], "must be a number of seconds") from None
-            if not (math.isfinite(x) and 0.0 <= x <= 10.0):
-                raise ConfigError("--backend", key, x, "must be in [0, 10] s")
-            return x
-
+        """``sim://?q0=...&lag=S&latency=S&gripper_time=S&inject=KIND@S`` (module docstring);
+        ConfigError for an unknown option or a bad value."""
+        options = UrlOptions(url, ("q0", "lag", "latency", "gripper_time", "inject"))
         sim = cls(
             model,
             clock=clock,
-            q0=q0,
-            lag=seconds("lag", 0.0),
-            latency=seconds("latency", 0.0),
-            gripper_time=seconds("gripper_time", 0.5),
+            q0=_q0(options.text("q0", "home"), model),
+            lag=options.number("lag", LAG, 0.0, _MAX_TIME_OPTION, "s"),
+            latency=options.number("latency", LATENCY, 0.0, _MAX_TIME_OPTION, "s"),
+            gripper_time=options.number("gripper_time", GRIPPER_TIME, 0.0, _MAX_TIME_OPTION, "s"),
             url=url,
         )
-        if "inject" in query:
-            kind, sep, at = query["inject"].partition("@")
-            try:
-                t_at = float(at)
-            except ValueError:
-                t_at = math.nan
-            if not sep or kind not in FAULTS or not (math.isfinite(t_at) and t_at >= 0.0):
-                raise ConfigError(
-                    "--backend",
-                    "inject",
-                    query["inject"],
-                    f"must be KIND@SECONDS, KIND one of {', '.join(FAULTS)}",
-                )
-            sim.schedule(kind, t_at)
+        if "inject" in options:
+            sim.schedule(*_injection(options.text("inject", "")))
         return sim
 
     # -- faults
@@ -189,24 +151,25 @@ class KinematicSim(BackendBase):
             del self._faults[kind]
         return p
 
+    @property
+    def simulated(self) -> bool:
+        return True
+
     # -- lifecycle
-    def connect(self) -> None:
+    def _connect(self) -> None:
         self._t = self._t_connect = self.clock.now()
         # Reconnecting clears the link's faults and restores power (what a reset does on the
         # arm); a stuck gripper stays stuck.
         self._faults = {k: v for k, v in self._faults.items() if k == "gripper_stuck"}
-        self._connected = True
 
-    def close(self) -> None:
+    def _close(self) -> None:
         # A reconnect must start from rest, never from the command written before the close.
         self._queue.clear()
         self._active = None
         self._dq = np.zeros(self.n_joints)
-        self._connected = False
 
-    def _need(self) -> None:
-        if not self._connected:
-            raise NotConnected(f"{self.url}: not connected (call connect() first)")
+    def _due(self) -> None:
+        """Inject the scheduled faults now due; ConnectionFailed while ``disconnect`` is injected."""
         if self._scheduled:
             now = self.clock.now() - self._t_connect
             due = [kind for at, kind in self._scheduled if at <= now]
@@ -223,8 +186,8 @@ class KinematicSim(BackendBase):
         return self._q.copy(), self._dq.copy()
 
     # -- the Backend protocol
-    def read(self) -> JointState:
-        self._need()
+    def _read(self) -> JointState:
+        self._due()
         self._advance(self.clock.now())
         q = self._q.copy()
         faults: tuple[str, ...] = ()
@@ -245,17 +208,12 @@ class KinematicSim(BackendBase):
         self._last_state = state
         return state
 
-    def write(self, command: JointCommand) -> None:
-        self._need()
+    def _write(self, command: JointCommand) -> None:
+        self._due()
         now = self.clock.now()
         self._advance(now)
-        dq = np.asarray(command.dq, dtype=np.float64)
-        q_target = np.asarray(command.q, dtype=np.float64)
-        if dq.shape != (self.n_joints,) or not all_finite(dq):
-            raise BackendError(f"{self.url}: command dq must be {self.n_joints} finite numbers")
-        # The target is not integrated here, but a command with a broken one is broken.
-        if q_target.shape != (self.n_joints,) or not all_finite(q_target):
-            raise BackendError(f"{self.url}: command q must be {self.n_joints} finite numbers")
+        # The target is not integrated here (it is recorded), the velocity is.
+        dq, q_target = command.dq, command.q
         self.targets.append((now, q_target.copy(), dq.copy()))
         if ((q_target < self._q_lo) | (q_target > self._q_hi)).any():
             self.out_of_limit_targets += 1
@@ -264,17 +222,15 @@ class KinematicSim(BackendBase):
             return  # no power: the servos ignore it
         self._queue.append(_Pending(now + self.latency, dq, now + self.latency + command.valid_for))
 
-    def hold(self) -> None:
-        self._need()
+    def _hold(self) -> None:
+        self._due()
         self._advance(self.clock.now())
         self._queue.clear()
         self._active = None
         self._dq = np.zeros(self.n_joints)
 
-    def set_gripper(self, opening: float) -> None:
-        self._need()
-        if not (math.isfinite(opening) and 0.0 <= opening <= 1.0):
-            raise BackendError(f"{self.url}: gripper opening must be in [0, 1], got {opening}")
+    def _set_gripper(self, opening: float) -> None:
+        self._due()
         self._advance(self.clock.now())
         if "gripper_stuck" in self._faults or "power_loss" in self._faults:
             return
@@ -317,3 +273,33 @@ class KinematicSim(BackendBase):
             self._gripper += max(-step, min(step, self._gripper_target - self._gripper))
         else:
             self._gripper = self._gripper_target
+
+
+def _q0(spec: str, model: ArmModel) -> Array | None:
+    """The ``q0`` option: ``home`` (None: the model's home), ``zero``, or n degrees."""
+    if spec == "home":
+        return None
+    if spec == "zero":
+        return np.zeros(model.n)
+    try:
+        q0 = np.radians([float(x) for x in spec.split(",")])
+    except ValueError:
+        raise ConfigError(
+            "--backend", "q0", spec, "must be home, zero or n comma-separated degrees"
+        ) from None
+    if q0.shape != (model.n,):
+        raise ConfigError("--backend", "q0", spec, f"needs {model.n} comma-separated degrees")
+    return q0
+
+
+def _injection(spec: str) -> tuple[str, float]:
+    """The ``inject`` option ``KIND@SECONDS``: (kind, seconds after connecting)."""
+    kind, sep, at = spec.partition("@")
+    try:
+        t_at = float(at)
+    except ValueError:
+        t_at = math.nan
+    if not sep or kind not in FAULTS or not (math.isfinite(t_at) and t_at >= 0.0):
+        kinds = ", ".join(FAULTS)
+        raise ConfigError("--backend", "inject", spec, f"must be KIND@SECONDS, KIND one of {kinds}")
+    return kind, t_at
