@@ -228,17 +228,10 @@ def _files(copy_to: Path | None) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from myarm_hil.driver.backend import MyArmBackend
-    from myarm_hil.driver.bringup import bring_up_report
+    from myarm_hil.driver.bringup import bring_up
 
     model = load_robot(args.robot)
-    backend = open_backend(args.backend, model=model, clock=WallClock())
-    if not isinstance(backend, MyArmBackend):
-        raise ArmError(
-            f"check talks to an arm through our driver (serial:// or emulator://), not {args.backend}"
-        )
-    with backend:
-        report = bring_up_report(backend, move=args.move)
+    report = bring_up(open_backend(args.backend, model=model, clock=WallClock()), move=args.move)
     if args.json:
         print(json.dumps(report))
         return 0
@@ -457,8 +450,8 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
                 from myarm_hil.supervisor import viz
 
                 viewer_reached = viz.close_recording(recording, timeout_s=viz.flush_timeout(args.rerun))
-        # Backends that can say what their link saw (serial://, emulator://) add it.
-        report = backend.report() if hasattr(backend, "report") else None
+        # What the backend's link saw (serial://, emulator://, can://); sim:// says nothing.
+        report = backend.report() or None
     if not viewer_reached:
         print(
             f"myarm-hil: warning: --rerun {args.rerun}: the viewer did not take the recording within "

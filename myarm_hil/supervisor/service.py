@@ -427,12 +427,7 @@ class Service:
             raise _Refused("busy", "a motion is running: stop it first")
         if self.fault is not None and self.fault["code"] in _RECONNECT_ON:
             # The link or the power went: connect again (the start-up probe powers the arm on).
-            reconnect = getattr(self.backend, "reconnect", None)
-            if reconnect is not None:
-                reconnect()
-            else:
-                self.backend.close()
-                self.backend.connect()
+            self.backend.reconnect()
         # Re-enabled from where the arm is: hold the measured position.
         self.backend.hold()
         q = self.backend.read().q
