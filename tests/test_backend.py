@@ -18,9 +18,12 @@ import pytest
 from myarm_hil.backend import (
     BACKENDS,
     Backend,
+    BackendBase,
     JointCommand,
+    JointLimits,
     JointState,
     SimClock,
+    UrlOptions,
     WallClock,
     open_backend,
     parse_url,
@@ -566,3 +569,142 @@ def test_in_process_tells_which_urls_may_run_on_simulated_time(url: str, inside:
     from myarm_hil.backend import in_process
 
     assert in_process(url) is inside
+
+
+# ------------------------------------------------------------------ the template and the URL options
+
+
+class _Leading(BackendBase):
+    """A backend whose targets lead by the period: records what reaches its ``_write``."""
+
+    leads_by_period = True
+
+    def __init__(self, model: ArmModel) -> None:
+        super().__init__("test://", model.n, JointLimits(model.q_min, model.q_max, model.dq_max))
+        self.written: list[JointCommand] = []
+        self.closes = 0
+
+    def _connect(self) -> None:
+        pass
+
+    def _close(self) -> None:
+        self.closes += 1
+
+    def _write(self, command: JointCommand) -> None:
+        self.written.append(command)
+
+
+@pytest.mark.parametrize(
+    ("valid_for", "period", "match"),
+    [
+        (math.nan, 0.05, "valid_for"),
+        (-0.1, 0.05, "valid_for"),
+        (0.1, math.inf, "period"),
+        (0.1, 0.0, "period"),
+        (0.1, -0.05, "period"),
+    ],
+)
+def test_the_template_refuses_bad_timing_before_the_backend_sees_it(
+    model: ArmModel, valid_for: float, period: float, match: str
+) -> None:
+    b = _Leading(model)
+    with b:
+        with pytest.raises(BackendError, match=match):
+            b.write(JointCommand(model.home_q, np.zeros(7), valid_for, 0.0, period=period))
+        b.write(JointCommand(model.home_q.tolist(), np.zeros(7), 0.1, 0.0, period=0.05))  # type: ignore[arg-type]
+    assert len(b.written) == 1 and b.written[0].q.dtype == np.float64
+    b.close()
+    assert b.closes == 2  # every close reaches the backend; the second one is harmless
+
+
+def test_a_simulator_takes_a_zero_period_and_validity(model: ArmModel, clock: SimClock) -> None:
+    # (the DM motor emulator stops its arm so: nothing leads by the period there)
+    sim = _sim(model, clock)
+    sim.write(JointCommand(model.home_q, np.zeros(7), 0.0, 0.0, period=0.0))
+    assert sim.commands_received == 1
+
+
+def test_limits_simulated_and_truth_are_in_the_protocol(model: ArmModel, clock: SimClock) -> None:
+    sim = _sim(model, clock)
+    assert sim.simulated
+    np.testing.assert_array_equal(sim.limits.q_min, model.q_min)
+    np.testing.assert_array_equal(sim.limits.q_max, model.q_max)
+    assert np.all(np.isinf(sim.limits.dq_max))  # the integrator follows any velocity
+    with pytest.raises(ValueError):
+        sim.limits.q_min[0] = 0.0  # read-only
+    q, dq = sim.truth()
+    np.testing.assert_array_equal(q, model.home_q)
+    np.testing.assert_array_equal(dq, np.zeros(7))
+    assert sim.report() == {}
+    real = _Leading(model)
+    assert not real.simulated
+    with pytest.raises(BackendError, match="truth"):
+        real.truth()
+
+
+def test_joint_limits_narrow_and_refuse_an_empty_range(model: ArmModel) -> None:
+    limits = JointLimits(model.q_min, model.q_max, model.dq_max)
+    narrow = limits.narrowed(model.q_min + 0.1, model.q_max + 1.0)
+    np.testing.assert_array_equal(narrow.q_min, model.q_min + 0.1)
+    np.testing.assert_array_equal(narrow.q_max, model.q_max)
+    np.testing.assert_array_equal(narrow.clip(model.q_min), model.q_min + 0.1)
+    with pytest.raises(ValueError):
+        limits.narrowed(model.q_max + 0.1, model.q_max + 1.0)
+    with pytest.raises(ValueError):
+        JointLimits(model.q_min, model.q_max[:6], model.dq_max)
+
+
+def test_reconnect_is_close_then_connect(model: ArmModel, clock: SimClock) -> None:
+    sim = _sim(model, clock)
+    sim.inject("disconnect")
+    with pytest.raises(ArmError, match="link lost"):
+        sim.read()
+    sim.reconnect()
+    assert sim.read().healthy
+
+
+def test_an_option_given_twice_is_refused(model: ArmModel) -> None:
+    with pytest.raises(ConfigError, match="given twice") as info:
+        open_backend("sim://?lag=0.1&lag=0.2", model=model)
+    assert info.value.key == "lag"
+
+
+def test_the_unknown_option_error_names_the_backend_and_the_allowed_keys(model: ArmModel) -> None:
+    with pytest.raises(ConfigError) as info:
+        open_backend("serial:///dev/ttyAMA0?lead=0.05", model=model)
+    msg = str(info.value)
+    assert info.value.key == "lead" and "unknown serial:// option" in msg
+    for allowed in ("baud", "timeout", "retries", "full_speed_deg_s", "lead_periods"):
+        assert allowed in msg
+
+
+def test_url_options_types_bounds_and_defaults() -> None:
+    o = UrlOptions("x://target?n=1e3&i=7&f=yes&c=b&t=text", ("n", "i", "f", "c", "t", "absent"))
+    assert (o.scheme, o.target) == ("x", "target")
+    assert o.number("n", 0.0, 0.0, 1e4, "s") == 1000.0
+    assert o.integer("n", 0, 0, 10_000) == 1000
+    assert o.integer("i", 0, 0, 10) == 7
+    assert o.flag("f", False) is True
+    assert o.choice("c", "a", ("a", "b")) == "b"
+    assert o.text("t", "") == "text"
+    assert o.number("absent", 2.5, 0.0, 1.0) == 2.5  # the owner's default, as given
+    assert o.number("absent", None, 0.0, 1.0) is None
+    assert "absent" not in o and "n" in o
+    for call, key in (
+        (lambda: o.number("n", 0.0, 0.0, 10.0, "s"), "n"),
+        (lambda: o.integer("t", 0, 0, 10), "t"),
+        (lambda: o.flag("t", False), "t"),
+        (lambda: o.choice("t", "a", ("a", "b")), "t"),
+    ):
+        with pytest.raises(ConfigError) as info:
+            call()
+        assert info.value.key == key and info.value.file == "--backend"
+    with pytest.raises(ConfigError, match="whole number"):
+        UrlOptions("x://?i=1.5", ("i",)).integer("i", 0, 0, 10)
+
+
+def test_in_process_refuses_a_malformed_emulator_flag() -> None:
+    from myarm_hil.backend import in_process
+
+    with pytest.raises(ConfigError, match="emulator"):
+        in_process("can://virtual/arm0?emulator=maybe")

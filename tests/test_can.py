@@ -167,6 +167,17 @@ def test_a_command_sent_late_leads_from_when_it_is_sent(arm: CanArmBackend, cloc
         np.testing.assert_allclose(got, s.q + dq * (DT + lead), atol=STEP)
 
 
+def test_the_catch_up_is_capped_at_two_of_the_commands_periods(arm: CanArmBackend, clock: SimClock) -> None:
+    dq = np.full(7, 0.2)
+    period = 0.1  # a 10 Hz stream: up to 0.2 s of catch-up (0.1 s at 20 Hz, above)
+    for late, lead in ((0.15, 0.15), (0.5, 0.2)):
+        s = arm.read()
+        clock.sleep_until(clock.now() + late)
+        arm.write(JointCommand(s.q + dq * period, dq, 2 * period, clock.now(), period=period))
+        got = np.array([t.q for t in _em(arm).targets[-7:]])
+        np.testing.assert_allclose(got, s.q + dq * (period + lead), atol=STEP)
+
+
 def test_a_stream_that_stops_leaves_each_joint_at_its_last_target(
     arm: CanArmBackend, clock: SimClock
 ) -> None:

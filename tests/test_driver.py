@@ -379,6 +379,23 @@ def test_backend_never_sends_a_target_outside_the_limits() -> None:
     assert em.out_of_limit_targets == []
 
 
+def test_the_lead_is_lead_periods_of_the_commands_period() -> None:
+    backend = open_backend("emulator://?query_delay=0.002", model=MODEL, clock=WallClock())
+    assert isinstance(backend, EmulatedArmBackend)
+    dq = np.zeros(7)
+    dq[6] = 0.4
+    with backend:
+        q = backend.read().q
+        for period in (0.05, 0.1):  # 20 Hz: 0.05 s of lead, as it always was; 10 Hz: 0.1 s
+            backend.write(JointCommand(q, dq, 0.1, 0.0, period=period))
+            time.sleep(0.05)
+            sent = backend.emulator.targets[-1].q
+            # the wire carries hundredths of a degree
+            assert sent[6] == pytest.approx(q[6] + 0.4 * LEAD_PERIODS * period, abs=math.radians(0.011))
+        with pytest.raises(BackendError, match="period"):
+            backend.write(JointCommand(q, dq, 0.1, 0.0, period=0.0))
+
+
 def test_backend_estimates_velocity_and_reports_faults() -> None:
     backend = open_backend("emulator://?query_delay=0.002", model=MODEL, clock=WallClock())
     with backend:
