@@ -9,16 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from myarm_hil.backend import SimClock
+from myarm_hil.backend import Backend, Clock, SimClock
 from myarm_hil.config import DATA_DIR, load_robot, load_scene, load_supervisor
 from myarm_hil.errors import PlanError, UnreachableError
-from myarm_hil.kinematics import fk, joint_margin
+from myarm_hil.kinematics import ArmModel, fk, joint_margin
 from myarm_hil.kinematics.lie import pose_error
 from myarm_hil.sim_backend.kinematic import KinematicSim
+from myarm_hil.supervisor.dry_run import sim_backend
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.poses import GRASP_SIDE, PLACE_SIDE
 from myarm_hil.supervisor.scene import centred_depth, task_poses
 from myarm_hil.supervisor.trajectory import peak_rate
 from myarm_hil.task import WAYPOINTS
@@ -230,3 +232,22 @@ def test_a_mended_segment_in_the_hole_stays_on_its_line() -> None:
     result = run(p, scene=scene)
     assert result.result == "done", result.fault
     assert result.peak_position_error < 1e-3
+
+
+def test_waypoints_are_solved_out_from_home_then_out_from_the_place() -> None:
+    # The task table's seeds: by the cube in task order, then the place first, its ends from it.
+    assert GRASP_SIDE == ("hover", "pregrasp", "grasp", "lift")
+    assert PLACE_SIDE == ("place", "semi_final", "depart", "retreat")
+
+
+def test_the_dry_run_plays_on_the_backend_the_factory_builds() -> None:
+    starts: list[np.ndarray] = []
+
+    def factory(model: ArmModel, clock: Clock, q0: np.ndarray) -> Backend:
+        starts.append(q0.copy())
+        return sim_backend(model, clock, q0)
+
+    q0 = MODEL.home_q + np.radians([5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    plan = make_plan(MODEL, SCENE, CFG, q0, backend_factory=factory)
+    assert starts and all(np.array_equal(q, q0) for q in starts)
+    np.testing.assert_array_equal(plan.q_start, q0)

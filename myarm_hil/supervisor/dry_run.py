@@ -1,0 +1,198 @@
+"""The planner's dry run: the whole plan on a backend with the real controller and safety layer,
+each segment judged against the planning bounds, and the failing segments mended until it passes.
+
+A segment that fails is replaced by a path through FK samples of the joint-space path between
+its end IK solutions (still screw pieces in SE(3)), with more samples each round; in the hole's
+channel the line is kept and its joints are continued by IK instead. A segment that asks too
+much speed or acceleration is slowed down.
+
+The backend comes from a factory (:data:`BackendFactory`); the default is the in-process
+``sim://`` backend opened through :func:`myarm_hil.backend.open_backend`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from myarm_hil.backend import Backend, Clock, SimClock, open_backend
+from myarm_hil.config import SceneConfig, SupervisorConfig
+from myarm_hil.errors import PlanError
+from myarm_hil.kinematics.arm import ArmModel
+from myarm_hil.kinematics.lie import Array
+from myarm_hil.supervisor.loop import Supervisor
+from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.records import RunResult
+from myarm_hil.supervisor.segments import JOINT_PATH_PIECES, cartesian_segment, joint_path_segment, rechain
+from myarm_hil.supervisor.trajectory import Segment
+from myarm_hil.task import STEPS
+
+# The backend a dry run plays on: built (not connected) for the model, following the clock, with
+# the arm at the given joint position [rad].
+BackendFactory = Callable[[ArmModel, Clock, Array], Backend]
+Build = Callable[[dict[str, Segment]], Plan]
+Say = Callable[[str], None]
+
+_MAX_ROUNDS = 10
+# Segments inside the hole's channel: their tool path must stay the straight line.
+_IN_CHANNEL = frozenset(s.name for s in STEPS if s.in_channel)
+
+
+def sim_backend(model: ArmModel, clock: Clock, q0: Array) -> Backend:
+    """The default dry-run backend: ``sim://`` at q0 (given in degrees on its URL, to the last
+    digit of the float)."""
+    degrees = ",".join(repr(float(x)) for x in np.degrees(q0))
+    return open_backend(f"sim://?q0={degrees}", model=model, clock=clock)
+
+
+@dataclass
+class Verdicts:
+    """Per-segment outcome of a dry run, in the order the segments ran."""
+
+    order: list[str]
+    bad: dict[str, str]
+    slow: dict[str, float]
+
+    def first_failures(self) -> list[tuple[str, str]]:
+        """The failures whose predecessor passed (errors carry into the segments after one)."""
+        out, previous_bad = [], False
+        for name in self.order:
+            if name in self.bad and not previous_bad:
+                out.append((name, self.bad[name]))
+            previous_bad = name in self.bad
+        return out
+
+
+def judge(result: RunResult, cfg: SupervisorConfig) -> Verdicts:
+    """Each segment's statistics against the planning bounds: what failed and what asked too much
+    speed (by how much over the velocity share); a fault fails the segment it ended."""
+    bad: dict[str, str] = {}
+    slow: dict[str, float] = {}
+    for name, st in result.segment_stats.items():
+        share = st.speed_share / cfg.velocity_share
+        if share > 1.0:
+            slow[name] = share
+        if st.position_error > cfg.plan_max_position_error or st.rotation_error > cfg.plan_max_rotation_error:
+            bad[name] = (
+                f"tracking error {st.position_error * 1000:.2f} mm / {st.rotation_error * 1000:.1f} mrad"
+            )
+        elif st.min_margin < cfg.plan_min_joint_margin:
+            bad[name] = f"joint margin {math.degrees(st.min_margin):.2f}°"
+        elif st.interventions > 0:
+            bad[name] = f"the safety layer changed {st.interventions} commands"
+    order = list(result.segment_stats)
+    if result.fault is not None and order:
+        bad[order[-1]] = f"{result.fault.code}: {result.fault.message}"
+    return Verdicts(order, bad, slow)
+
+
+def dry_run(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    plan: Plan,
+    backend_factory: BackendFactory,
+) -> RunResult:
+    """Run ``plan`` from its start on a fresh backend, in simulated time."""
+    clock = SimClock()
+    with backend_factory(model, clock, plan.q_start) as backend:
+        return Supervisor(backend, model, scene, cfg, plan, clock=clock).run()
+
+
+def refine(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    segments: dict[str, Segment],
+    build: Build,
+    notes: list[str],
+    say: Say,
+    backend_factory: BackendFactory,
+) -> Plan:
+    """Dry-run the plan ``build(segments)`` and mend its segments until it passes; the notes gain
+    what was mended. Raises PlanError when a segment cannot be mended or after too many rounds."""
+    nominal = {n: seg.duration for n, seg in segments.items()}
+    refined: dict[str, int] = {}
+    for round_ in range(_MAX_ROUNDS):
+        result = dry_run(model, scene, cfg, build(segments), backend_factory)
+        verdicts = judge(result, cfg)
+        # Speed is judged on segments that track: a failing one asks for speed to catch up.
+        slow = {n: min(f, 2.0) for n, f in verdicts.slow.items() if n in segments and n not in verdicts.bad}
+        if not verdicts.bad and not slow and result.result == "done":
+            say(
+                f"dry run passed (round {round_ + 1}): peak {result.peak_position_error * 1000:.3f} mm, "
+                f"{result.peak_rotation_error * 1000:.2f} mrad, min margin "
+                f"{math.degrees(result.min_joint_margin):.1f}°"
+            )
+            notes.extend(
+                f"{name}: {pieces} screw pieces through FK samples of the joint-space path"
+                for name, pieces in refined.items()
+            )
+            for n, seg in segments.items():
+                want = scene.durations.get(n, nominal[n])
+                if seg.duration > want + 1e-9:
+                    notes.append(f"{n}: stretched to {seg.duration:.1f} s (nominal {want:.1f} s)")
+            return build(segments)
+        for name, factor in slow.items():
+            segments[name] = segments[name].with_duration(
+                math.ceil(segments[name].duration * factor * 11.0) / 10.0
+            )
+        # Errors carry into the segments after the one that caused them: mend only failures
+        # whose predecessor passed, then run again.
+        said = _in_round(say, round_ + 1)
+        for name, why in verdicts.first_failures():
+            if name not in segments:
+                raise PlanError(name, f"dry run: {why}")
+            pieces = _mend(
+                model, cfg, segments, name, why, 4.0 * scene.durations.get(name, nominal[name]), said
+            )
+            if pieces:
+                refined[name] = pieces
+    raise PlanError("dry run", f"still outside the bounds after {_MAX_ROUNDS} rounds")
+
+
+def _in_round(say: Say, n: int) -> Say:
+    return lambda message: say(f"dry run round {n}: {message}")
+
+
+def _mend(
+    model: ArmModel,
+    cfg: SupervisorConfig,
+    segments: dict[str, Segment],
+    name: str,
+    why: str,
+    longest: float,
+    say: Say,
+) -> int:
+    """Mend the segment ``name`` that failed for ``why``: cut it finer, or once it has as many
+    pieces as allowed, slow it down (to ``longest`` [s] at most), saying which. Returns its new
+    number of pieces (0: only slowed); raises PlanError when it can be neither."""
+    seg = segments[name]
+    if seg.pieces >= cfg.plan_max_via_points:
+        if seg.duration < longest:
+            segments[name] = seg.with_duration(seg.duration * 1.5)
+            say(f"{name}: {why}; slower ({segments[name].duration:.1f} s)")
+            return 0
+        raise PlanError(
+            name,
+            f"dry run: {why} even with {seg.pieces} intermediate waypoints and {seg.duration:.1f} s",
+        )
+    pieces = JOINT_PATH_PIECES if seg.pieces == 1 else 2 * seg.pieces
+    if name in _IN_CHANNEL:
+        # In the hole's channel the tool path must stay a line: mend the joints, not the
+        # path (a joint-space path would swing the tool into the box walls).
+        say(f"{name}: {why}; {pieces} IK-continued pieces of the line")
+        ends = Segment(
+            name, (seg.poses[0], seg.poses[-1]), (seg.q_path[0], seg.q_path[-1]), seg.duration, seg.scaling
+        )
+        segments[name] = cartesian_segment(model, ends, pieces, cfg.plan_min_joint_margin)
+        rechain(model, segments, name)
+    else:
+        say(f"{name}: {why}; {pieces} screw pieces")
+        segments[name] = joint_path_segment(
+            model, name, seg.q_path[0], seg.q_path[-1], pieces, seg.duration, seg.scaling
+        )
+    return pieces
