@@ -8,14 +8,20 @@ import pytest
 
 from myarm_hil.errors import ArmError, InvalidTransition
 from myarm_hil.supervisor.fsm import (
+    ACTIONS,
     ACTIVE_STATES,
+    IN_CHANNEL_STATES,
     MOTION_STATES,
+    PROGRAM,
     TRANSITIONS,
     Event,
+    Grip,
+    Play,
     State,
     TaskFSM,
     Transition,
 )
+from myarm_hil.task import PHASES
 
 HAPPY_PATH: list[tuple[Event, State]] = [
     (Event.START, State.APPROACH),
@@ -234,3 +240,20 @@ def test_table_shape() -> None:
     assert (State.GRASP, Event.MOTION_DONE) not in TRANSITIONS
     assert (State.RELEASE, Event.MOTION_DONE) not in TRANSITIONS
     assert set(ACTIVE_STATES) == {*MOTION_STATES, State.GRASP, State.RELEASE}
+
+
+def test_the_program_plays_the_task_tables_phases_in_order() -> None:
+    played = [s.value for s, action in PROGRAM if isinstance(action, Play)]
+    assert played == list(PHASES)
+    # Each action's done event is the one that leaves its state along the happy path.
+    for (s, action), (event, target) in zip(PROGRAM, HAPPY_PATH[1:], strict=True):
+        assert action.done is event
+        assert TRANSITIONS[(s, event)] is target
+    grips = {s: a for s, a in ACTIONS.items() if isinstance(a, Grip)}
+    assert set(grips) == {State.GRASP, State.RELEASE}
+    assert grips[State.GRASP].attach and not grips[State.RELEASE].attach
+    assert grips[State.RELEASE].settle and not grips[State.GRASP].settle
+
+
+def test_the_tool_may_be_in_the_channel_while_inserting_releasing_and_retreating() -> None:
+    assert {State.INSERT, State.RELEASE, State.RETREAT} == IN_CHANNEL_STATES

@@ -1,18 +1,23 @@
-"""The task's finite-state machine: states as an Enum, transitions as a table, events in.
+"""The task's finite-state machine: states as an Enum, the task program as a table of each
+state's action, the transitions derived from it, events in.
 
 idle → approach → grasp → transport → insert → release → retreat → return → done, with fault
 (latched; only ``reset`` leaves it) and stopped reachable from every active state. A single
-motion outside the task (``home``) is idle → move → done. The report's
-states map onto these: approach + wait_grasp = approach; the grasp event = grasp;
-post_grasp_motion + wait_release = transport + insert + release; return_home = retreat + return.
+motion outside the task (``home``) is idle → move → done.
+
+Every active state has an action (:data:`ACTIONS`), which the loop runs on each tick in that
+state: :class:`Play` plays the state's phase of the plan, :class:`Grip` holds the arm and works
+the gripper. The event an action raises when it is done leads to the next state of the program.
 """
 
 from __future__ import annotations
 
 import enum
+import itertools
 from dataclasses import dataclass, field
 
 from myarm_hil.errors import InvalidTransition
+from myarm_hil.task import GRIPPER_CLOSED, GRIPPER_OPEN, step, steps_of
 
 
 class State(enum.Enum):
@@ -41,26 +46,84 @@ class Event(enum.Enum):
     RESET = "reset"
 
 
-MOTION_STATES = (State.APPROACH, State.TRANSPORT, State.INSERT, State.RETREAT, State.RETURN, State.MOVE)
-ACTIVE_STATES = (*MOTION_STATES, State.GRASP, State.RELEASE)
+@dataclass(frozen=True)
+class Play:
+    """Play the state's phase of the plan (its trajectory); ``done`` when it has ended."""
 
-TRANSITIONS: dict[tuple[State, Event], State] = {
-    (State.IDLE, Event.START): State.APPROACH,
-    (State.APPROACH, Event.MOTION_DONE): State.GRASP,
-    (State.GRASP, Event.GRASPED): State.TRANSPORT,
-    (State.TRANSPORT, Event.MOTION_DONE): State.INSERT,
-    (State.INSERT, Event.MOTION_DONE): State.RELEASE,
-    (State.RELEASE, Event.RELEASED): State.RETREAT,
-    (State.RETREAT, Event.MOTION_DONE): State.RETURN,
-    (State.RETURN, Event.MOTION_DONE): State.DONE,
-    (State.IDLE, Event.MOVE): State.MOVE,
-    (State.MOVE, Event.MOTION_DONE): State.DONE,
-    **{(s, Event.FAULT): State.FAULT for s in (*ACTIVE_STATES, State.IDLE)},
-    **{(s, Event.STOP): State.STOPPED for s in (*ACTIVE_STATES, State.IDLE)},
-    (State.FAULT, Event.RESET): State.IDLE,
-    (State.STOPPED, Event.RESET): State.IDLE,
-    (State.DONE, Event.RESET): State.IDLE,
-}
+    done: Event = Event.MOTION_DONE
+
+
+@dataclass(frozen=True)
+class Grip:
+    """Hold the arm where the motion before ended (a reference called ``hold``), wait the settle
+    time first when ``settle`` (on the reference clock), set the gripper to ``opening`` [0 closed …
+    1 open] and wait until it is there; then ``done``. ``attach``: the gripper closes on the cube,
+    which travels with it from then on (after the grasp point is checked against the cube); else
+    it lets the cube go."""
+
+    opening: float
+    done: Event
+    hold: str
+    attach: bool
+    settle: bool = False
+
+    @property
+    def reached(self) -> str:
+        """How the gripper is once there, for messages."""
+        return "closed" if self.attach else "open"
+
+
+Action = Play | Grip
+
+# The pick-and-place program: each state's action, in order; each state's done event leads to
+# the next one, the last one's to done.
+PROGRAM: tuple[tuple[State, Action], ...] = (
+    (State.APPROACH, Play()),
+    (State.GRASP, Grip(GRIPPER_CLOSED, Event.GRASPED, "grasping", attach=True)),
+    (State.TRANSPORT, Play()),
+    (State.INSERT, Play()),
+    (State.RELEASE, Grip(GRIPPER_OPEN, Event.RELEASED, "releasing", attach=False, settle=True)),
+    (State.RETREAT, Play()),
+    (State.RETURN, Play()),
+)
+ACTIONS: dict[State, Action] = {**dict(PROGRAM), State.MOVE: Play()}
+MOTION_STATES = tuple(s for s, a in ACTIONS.items() if isinstance(a, Play))
+ACTIVE_STATES = (*MOTION_STATES, *(s for s, a in ACTIONS.items() if isinstance(a, Grip)))
+
+
+def _in_channel() -> frozenset[State]:
+    """The program's states in which the tool may be inside the hole's channel: those that play a
+    step inside it, and those that hold where such a step ended."""
+    inside: set[State] = set()
+    for (before, _), (s, action) in itertools.pairwise(((State.IDLE, Play()), *PROGRAM)):
+        if isinstance(action, Play):
+            if any(step(n).in_channel for n in steps_of(s.value)):
+                inside.add(s)
+        elif step(steps_of(before.value)[-1]).in_channel:
+            inside.add(s)
+    return frozenset(inside)
+
+
+# The safety layer lets the tool (and the held cube) through the hole's channel in these.
+IN_CHANNEL_STATES = _in_channel()
+
+
+def _transitions() -> dict[tuple[State, Event], State]:
+    table = {(State.IDLE, Event.START): PROGRAM[0][0]}
+    nexts = (*(s for s, _ in PROGRAM[1:]), State.DONE)
+    for (s, action), target in zip(PROGRAM, nexts, strict=True):
+        table[(s, action.done)] = target
+    table[(State.IDLE, Event.MOVE)] = State.MOVE
+    table[(State.MOVE, ACTIONS[State.MOVE].done)] = State.DONE
+    for s in (*ACTIVE_STATES, State.IDLE):
+        table[(s, Event.FAULT)] = State.FAULT
+        table[(s, Event.STOP)] = State.STOPPED
+    for s in (State.FAULT, State.STOPPED, State.DONE):
+        table[(s, Event.RESET)] = State.IDLE
+    return table
+
+
+TRANSITIONS: dict[tuple[State, Event], State] = _transitions()
 
 
 @dataclass(frozen=True)

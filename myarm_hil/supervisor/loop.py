@@ -27,17 +27,25 @@ from myarm_hil.errors import ArmError, BackendError, SafetyViolation
 from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
 from myarm_hil.supervisor.controller import Gains, control
-from myarm_hil.supervisor.fsm import MOTION_STATES, Event, State, TaskFSM, Transition
+from myarm_hil.supervisor.fsm import (
+    ACTIONS,
+    IN_CHANNEL_STATES,
+    Action,
+    Event,
+    Grip,
+    Play,
+    State,
+    TaskFSM,
+    Transition,
+)
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import FAULT_LOG_TICKS, Fault, RunResult, RunStats, Sink, TickRecord
 from myarm_hil.supervisor.safety import Limit, SafetyContext, limit_command
-from myarm_hil.supervisor.trajectory import Hold, Reference
+from myarm_hil.supervisor.trajectory import Hold, Reference, Trajectory
 
 log = logging.getLogger(__name__)
 
-# Gripper openings [0 closed … 1 open] and how close counts as arrived.
-GRIPPER_CLOSED = 0.0
-GRIPPER_OPEN = 1.0
+# How close to its commanded opening [0 closed … 1 open] the gripper counts as there.
 _GRIPPER_TOL = 0.02
 # A reading older than this many control periods is stale: the link is not keeping up.
 _STALE_PERIODS = 3.0
@@ -52,7 +60,8 @@ class Supervisor:
 
     ``clock`` is shared with a simulated backend (SimClock: as fast as it computes) or is the
     wall clock (real time). Every tick goes to each sink; ``on_transition`` hears FSM changes
-    as they happen (the CLI prints them). A plan with a ``move`` phase (see
+    as they happen (the CLI prints them). Each tick runs the action of the FSM's state
+    (:data:`~myarm_hil.supervisor.fsm.ACTIONS`). A plan with a ``move`` phase (see
     :func:`~myarm_hil.supervisor.planner.make_move_plan`) is one motion outside the task.
     """
 
@@ -87,9 +96,17 @@ class Supervisor:
         self.T_ee_cube: Array | None = None
         # Generous cap on running (not paused) time: every phase plus gripper waits, twice over.
         self.max_time = max_time if max_time is not None else 2.0 * plan.duration + 30.0
-        self._tau = 0.0  # the current phase's reference time at the next tick [s]
+        self._ticks = 0
+        self._tau = 0.0  # the current state's reference time at the next tick [s]
         self._task_time = 0.0  # reference time played so far [s]
         self._speed = 1.0
+        # The current state's action, set on entering it: the trajectory it plays, or the grip
+        # it works with the pose it holds; and whether the tool may be in the hole's channel.
+        self._action: Action | None = None
+        self._playing: Trajectory | None = None
+        self._grip: Grip | None = None
+        self._hold: Hold | None = None
+        self._in_channel = False
         self._gripper_cmd_t: float | None = None
         self._dq_prev = np.zeros(model.n)
         self._stop_requested = False
@@ -126,66 +143,77 @@ class Supervisor:
 
     # ------------------------------------------------------------------ run
     def run(self) -> RunResult:
+        """Run the plan to done, a latched fault or a stop. Raises only what a sink (or anything
+        but an ArmError) raised, after holding the arm."""
         wall0 = time.perf_counter()
-        dt = self.cfg.dt
         t0 = self.clock.now()
         stats = RunStats(self.model)
-        k = 0
         # Asked to stop or pause before the first tick: the arm is at rest, so no ramp.
         self._speed = 0.0 if self._stop_requested or self._pause_requested else 1.0
         self._fire(Event.MOVE if State.MOVE in self.plan.phases else Event.START, t0)
         while self.fsm.state not in (State.DONE, State.FAULT, State.STOPPED):
-            t = t0 + k * dt
-            try:
-                self.clock.sleep_until(t)
-                late = self.clock.now() - t
-                if late > self.cfg.overrun:
-                    # The loop stalled: the backend has halted on its own watchdog by now.
-                    self._latch(
-                        t,
-                        "overrun",
-                        f"tick {k} started {late:.3f} s late (limit {self.cfg.overrun:.3f} s); "
-                        "the backend halted on its command timeout",
-                    )
-                    break
-                if self._halt_requested:
-                    self._stop(t, "emergency stop")
-                    break
-                if self._stop_requested and self._speed == 0.0:
-                    self._stop(t, "stop requested")
-                    break
-                self._ramp_speed()
-                rec = self._tick(k, t)
-                k += 1
-                stats.add(rec)
-                for sink in self.sinks:
-                    sink(rec)
-            except SafetyViolation as exc:
-                self._latch(t, exc.code, exc.message)
+            t = t0 + self._ticks * self.cfg.dt
+            if not self._period(t, stats):
                 break
-            except ArmError as exc:
-                self._latch(t, "backend" if isinstance(exc, BackendError) else "error", str(exc))
-                break
-            except KeyboardInterrupt:
-                self._stop(t, "interrupted")
-                break
-            except BaseException:
-                # A failing sink (or anything else) must not leave the arm on its last command.
-                self.backend.hold()
-                raise
             if self._task_time > self.max_time + 1e-9 and self.fsm.state not in (State.DONE, State.FAULT):
                 self._latch(
                     t,
                     "timeout",
                     f"task not done after {self.max_time:.1f} s in state {self.fsm.state.value}",
                 )
+        return self._result(wall0, stats)
+
+    def _period(self, t: float, stats: RunStats) -> bool:
+        """Wait for the period starting at ``t`` [s] and tick; False when the run ends instead
+        (a request, a latched fault)."""
+        try:
+            self.clock.sleep_until(t)
+            late = self.clock.now() - t
+            if late > self.cfg.overrun:
+                # The loop stalled: the backend has halted on its own watchdog by now.
+                self._latch(
+                    t,
+                    "overrun",
+                    f"tick {self._ticks} started {late:.3f} s late (limit {self.cfg.overrun:.3f} s); "
+                    "the backend halted on its command timeout",
+                )
+                return False
+            if self._halt_requested:
+                self._stop(t, "emergency stop")
+                return False
+            if self._stop_requested and self._speed == 0.0:
+                self._stop(t, "stop requested")
+                return False
+            self._ramp_speed()
+            rec = self._tick(self._ticks, t)
+            self._ticks += 1
+            stats.add(rec)
+            for sink in self.sinks:
+                sink(rec)
+        except SafetyViolation as exc:
+            self._latch(t, exc.code, exc.message)
+            return False
+        except ArmError as exc:
+            self._latch(t, "backend" if isinstance(exc, BackendError) else "error", str(exc))
+            return False
+        except KeyboardInterrupt:
+            self._stop(t, "interrupted")
+            return False
+        except BaseException:
+            # A failing sink (or anything else) must not leave the arm on its last command.
+            self.backend.hold()
+            raise
+        return True
+
+    def _result(self, wall0: float, stats: RunStats) -> RunResult:
+        k = self._ticks
         return RunResult(
             result={State.DONE: "done", State.STOPPED: "stopped"}.get(self.fsm.state, "fault"),
             fault=self.fault,
             backend=self.backend.url,
             ticks=k,
             rate_hz=self.cfg.rate_hz,
-            sim_time=k * dt,
+            sim_time=k * self.cfg.dt,
             wall_time=time.perf_counter() - wall0,
             T_s_cube_final=self.T_s_cube.copy(),
             T_s_cube_goal=self.T_s_cube_goal,
@@ -214,13 +242,10 @@ class Supervisor:
             self._speed += step if target > self._speed else -step
 
     def _tick(self, k: int, t: float) -> TickRecord:
+        """read → update → limit → write; raises SafetyViolation / BackendError for a check that
+        fails before the command (the run latches it)."""
         dt = self.cfg.dt
-        state = self.backend.read()
-        if state.faults:
-            raise BackendError("backend reports: " + ", ".join(state.faults))
-        if self.clock.now() - state.t > _STALE_PERIODS * dt:
-            raise BackendError(f"stale joint state: {self.clock.now() - state.t:.3f} s old")
-        self._check_reading(state)
+        state = self._read()
         midpoint = self.cfg.discretization == "midpoint"
         # The law at the step's midpoint: J there, V_d there. The arm moves at the command sent
         # last, which predicts the midpoint (one SVD per tick; cond and σ_min are then those of
@@ -248,25 +273,13 @@ class Supervisor:
             dt,
             cond_now=ctrl.cond,
             T_ee_cube=self.T_ee_cube,
-            allow_channel=fsm_state in (State.INSERT, State.RELEASE, State.RETREAT),
+            allow_channel=self._in_channel,
         )
         # The tracking error: the rotation angle is |ω| of the controller's log(T_d T⁻¹) already.
         ep = math.hypot(*(ref.T_d[:3, 3] - T[:3, 3]).tolist())
         er = math.hypot(*ctrl.V_err[:3].tolist())
         if ep > self.cfg.max_tracking_position or er > self.cfg.max_tracking_rotation:
-            self.backend.hold()
-            # Slowed for a singularity, the arm falls behind on purpose: say so.
-            why = (
-                f"; slowed near a singularity (cond {ctrl.cond:.0f})"
-                if Limit.SINGULARITY_SLOW in self._last_reasons
-                else ""
-            )
-            raise SafetyViolation(
-                "tracking",
-                f"the arm is not following: {ep * 1000:.1f} mm / {er * 1000:.0f} mrad from the reference "
-                f"(limits {self.cfg.max_tracking_position * 1000:.0f} mm / "
-                f"{self.cfg.max_tracking_rotation * 1000:.0f} mrad) in {fsm_state.value}{why}",
-            )
+            raise self._not_following(ep, er, ctrl.cond, fsm_state)
         rec = TickRecord(
             k,
             t,
@@ -297,8 +310,22 @@ class Supervisor:
         self._last_reasons = sent.reasons
         self._tau = tau + speed * dt
         self._task_time += speed * dt
-        self._advance(t, tau, state, T, finished)
+        if self._grip is not None:
+            self._work_grip(self._grip, t, tau, state, T)
+        elif finished:
+            assert self._action is not None  # only an action's trajectory finishes
+            self._fire(self._action.done, t)
         return rec
+
+    def _read(self) -> JointState:
+        """The backend's reading, checked: healthy, fresh, finite and physically reachable."""
+        state = self.backend.read()
+        if state.faults:
+            raise BackendError("backend reports: " + ", ".join(state.faults))
+        if self.clock.now() - state.t > _STALE_PERIODS * self.cfg.dt:
+            raise BackendError(f"stale joint state: {self.clock.now() - state.t:.3f} s old")
+        self._check_reading(state)
+        return state
 
     def _check_reading(self, state: JointState) -> None:
         """A reading must be finite and physically reachable from the one before."""
@@ -325,83 +352,106 @@ class Supervisor:
                 f"(at most {math.degrees(allowed[i]):.1f}° is possible)",
             )
 
+    def _not_following(self, ep: float, er: float, cond: float, state: State) -> SafetyViolation:
+        """Hold the arm: it is ``ep`` [m] / ``er`` [rad] from its reference, past the bounds."""
+        self.backend.hold()
+        # Slowed for a singularity, the arm falls behind on purpose: say so.
+        why = (
+            f"; slowed near a singularity (cond {cond:.0f})"
+            if Limit.SINGULARITY_SLOW in self._last_reasons
+            else ""
+        )
+        return SafetyViolation(
+            "tracking",
+            f"the arm is not following: {ep * 1000:.1f} mm / {er * 1000:.0f} mrad from the reference "
+            f"(limits {self.cfg.max_tracking_position * 1000:.0f} mm / "
+            f"{self.cfg.max_tracking_rotation * 1000:.0f} mrad) in {state.value}{why}",
+        )
+
     def _reference(self, tau: float, speed: float) -> tuple[Reference, bool]:
-        """The reference at phase time ``tau`` played at ``speed``; and whether the phase's
-        motion is over."""
-        s = self.fsm.state
-        if s in MOTION_STATES:
-            traj = self.plan.phases[s]
+        """The reference at state time ``tau`` played at ``speed``; and whether the state's
+        motion is over (a grip holds: never)."""
+        traj = self._playing
+        if traj is not None:
             ref = traj.sample(tau)
             if speed != 1.0:
                 ref = replace(ref, V_d=ref.V_d * speed, dq_nom=ref.dq_nom * speed, sd=ref.sd * speed)
             return ref, tau >= traj.duration - 1e-9
-        if s is State.GRASP:
-            end = self.plan.phases[State.APPROACH].segments[-1]
-            return Hold("grasping", end.end, end.end_q, 0.0).sample(0.0), False
-        if s is State.RELEASE:
-            end = self.plan.phases[State.INSERT].segments[-1]
-            return Hold("releasing", end.end, end.end_q, 0.0).sample(0.0), False
-        raise AssertionError(f"no reference in state {s}")
+        if self._hold is None:
+            raise AssertionError(f"no reference in state {self.fsm.state}")
+        return self._hold.sample(0.0), False
 
     def _feedforward(self, tau: float, speed: float) -> Array:
-        """V_d alone at phase time ``tau`` (what the midpoint law needs of the next half step)."""
-        s = self.fsm.state
-        if s in MOTION_STATES:
-            return self.plan.phases[s].twist(tau) * speed
+        """V_d alone at state time ``tau`` (what the midpoint law needs of the next half step)."""
+        traj = self._playing
+        if traj is not None:
+            return traj.twist(tau) * speed
         return np.zeros(6)
 
-    def _advance(self, t: float, local: float, state: JointState, T: Array, finished: bool) -> None:
-        s = self.fsm.state
-        if s in MOTION_STATES and finished:
-            self._fire(Event.MOTION_DONE, t)
-        elif s is State.GRASP:
-            if self._gripper_cmd_t is None:
-                if self._speed == 0.0:
-                    return  # paused or stopping: the gripper is not commanded
-                self.backend.set_gripper(GRIPPER_CLOSED)
-                self._gripper_cmd_t = t
-            elif abs(state.gripper - GRIPPER_CLOSED) <= _GRIPPER_TOL:
-                assert self.plan.poses is not None
-                T_pred = T @ self.plan.poses.T_ee_cube
-                d = float(np.linalg.norm(T_pred[:3, 3] - self.T_s_cube[:3, 3]))
-                if d > self.scene.grasp_tolerance:
-                    self._latch(
-                        t,
-                        "grasp_missed",
-                        f"gripper closed with the grasp point {d * 1000:.1f} mm from the cube centre "
-                        f"(tolerance {self.scene.grasp_tolerance * 1000:.1f} mm)",
-                    )
-                    return
-                self.T_ee_cube = inv_T(T) @ self.T_s_cube
-                self._fire(Event.GRASPED, t, f"grasp point {d * 1000:.2f} mm from the cube centre")
-            elif t - self._gripper_cmd_t > self.cfg.gripper_timeout:
-                self._latch(t, "gripper_timeout", f"gripper not closed after {self.cfg.gripper_timeout} s")
-        elif s is State.RELEASE:
-            if self._gripper_cmd_t is None:
-                # The settle wait runs on the reference clock: a pause freezes it.
-                if local >= self.cfg.settle_time - 1e-9:
-                    self.backend.set_gripper(GRIPPER_OPEN)
-                    self._gripper_cmd_t = t
-            elif abs(state.gripper - GRIPPER_OPEN) <= _GRIPPER_TOL:
-                self.T_ee_cube = None
-                ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube)
-                self._fire(
-                    Event.RELEASED,
-                    t,
-                    f"cube {ep * 1000:.3f} mm / {er * 1000:.3f} mrad from its goal",
-                )
-            elif t - self._gripper_cmd_t > self.cfg.gripper_timeout:
-                self._latch(t, "gripper_timeout", f"gripper not open after {self.cfg.gripper_timeout} s")
+    # ------------------------------------------------------------------ the gripper
+    def _work_grip(self, grip: Grip, t: float, local: float, state: JointState, T: Array) -> None:
+        """One tick of ``grip`` at state time ``local`` [s]: command the gripper once the settle
+        wait is over, then wait for it to get there (or time out)."""
+        if self._gripper_cmd_t is None:
+            # The settle wait runs on the reference clock (a pause freezes it), and a paused or
+            # stopping arm's gripper is not commanded.
+            if (grip.settle and local < self.cfg.settle_time - 1e-9) or self._speed == 0.0:
+                return
+            self.backend.set_gripper(grip.opening)
+            self._gripper_cmd_t = t
+        elif abs(state.gripper - grip.opening) <= _GRIPPER_TOL:
+            if grip.attach:
+                self._attach(grip, t, T)
+            else:
+                self._let_go(grip, t)
+        elif t - self._gripper_cmd_t > self.cfg.gripper_timeout:
+            self._latch(
+                t, "gripper_timeout", f"gripper not {grip.reached} after {self.cfg.gripper_timeout} s"
+            )
 
-    # ------------------------------------------------------------------ helpers
+    def _attach(self, grip: Grip, t: float, T: Array) -> None:
+        """The gripper closed with the tool at T: take the cube if the grasp point is at it."""
+        assert self.plan.poses is not None
+        T_pred = T @ self.plan.poses.T_ee_cube
+        d = float(np.linalg.norm(T_pred[:3, 3] - self.T_s_cube[:3, 3]))
+        if d > self.scene.grasp_tolerance:
+            self._latch(
+                t,
+                "grasp_missed",
+                f"gripper closed with the grasp point {d * 1000:.1f} mm from the cube centre "
+                f"(tolerance {self.scene.grasp_tolerance * 1000:.1f} mm)",
+            )
+            return
+        self.T_ee_cube = inv_T(T) @ self.T_s_cube
+        self._fire(grip.done, t, f"grasp point {d * 1000:.2f} mm from the cube centre")
+
+    def _let_go(self, grip: Grip, t: float) -> None:
+        """The gripper opened: the cube stays where it is."""
+        self.T_ee_cube = None
+        ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube)
+        self._fire(grip.done, t, f"cube {ep * 1000:.3f} mm / {er * 1000:.3f} mrad from its goal")
+
+    # ------------------------------------------------------------------ transitions
     def _fire(self, event: Event, t: float, detail: str = "") -> None:
         tr = self.fsm.fire(event, t, detail)
-        # The next state starts on the next tick, with its own clock.
-        self._tau = 0.0
-        self._gripper_cmd_t = None
+        self._enter(tr)
         log.info("%.2f s: %s --%s--> %s %s", t, tr.source.value, event.value, tr.target.value, detail)
         if self.on_transition is not None:
             self.on_transition(tr)
+
+    def _enter(self, tr: Transition) -> None:
+        """Take up the new state's action; it starts on the next tick, with its own clock."""
+        self._tau = 0.0
+        self._gripper_cmd_t = None
+        action = self._action = ACTIONS.get(tr.target)
+        self._playing = self.plan.phases[tr.target] if isinstance(action, Play) else None
+        self._grip = action if isinstance(action, Grip) else None
+        self._hold = None
+        if self._grip is not None:
+            # A grip holds the arm where the motion before it ended.
+            end = self.plan.phases[tr.source].segments[-1]
+            self._hold = Hold(self._grip.hold, end.end, end.end_q, 0.0)
+        self._in_channel = tr.target in IN_CHANNEL_STATES
 
     def _stop(self, t: float, why: str) -> None:
         try:
@@ -411,6 +461,8 @@ class Supervisor:
                 self._fire(Event.STOP, t, why)
 
     def _latch(self, t: float, code: str, message: str) -> None:
+        """Latch the fault (the first one only): the one place a :class:`Fault` is made, with the
+        last tick records; hold the arm and enter ``fault``."""
         if self.fault is not None:
             return
         self.fault = Fault(code, message, tuple(self._recent))

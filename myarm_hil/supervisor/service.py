@@ -54,11 +54,12 @@ from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError
 from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin
 from myarm_hil.supervisor.fsm import Transition
-from myarm_hil.supervisor.loop import GRIPPER_CLOSED, GRIPPER_OPEN, Supervisor
+from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_move_plan, make_plan
 from myarm_hil.supervisor.records import TickRecord
 from myarm_hil.supervisor.telemetry import Telemetry, state_dict, tick_summary
+from myarm_hil.task import GRIPPER_CLOSED, GRIPPER_OPEN
 
 log = logging.getLogger(__name__)
 
