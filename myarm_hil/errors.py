@@ -13,15 +13,12 @@
      │    ├── NotConnected           used before connect() or after close()
      │    ├── LinkTimeout            no answer in time (also TimeoutError)
      │    └── ProtocolError          a frame or value the wire protocol cannot carry, or a bad reply
-     ├── SafetyViolation             the safety layer or a loop check held the arm (code, last ticks)
-     ├── GraspError                  the grasp point was not at the cube when the gripper closed
-     └── InvalidTransition           an FSM event that the current state does not accept
+     ├── SafetyViolation             a loop check held the arm (code, message; latched as a fault)
+     ├── InvalidTransition           an FSM event that the current state does not accept
+     └── NetworkError                Zenoh could not listen, connect or open a session
 """
 
 from __future__ import annotations
-
-from collections.abc import Sequence
-from typing import Any
 
 
 class ArmError(Exception):
@@ -90,21 +87,15 @@ class ProtocolError(BackendError):
 
 
 class SafetyViolation(ArmError):
-    """The safety layer could not make a command safe: the arm is held and the fault latched.
+    """A check inside a supervisor tick failed (a reading, the reference, the tracking): the arm
+    is held. ``code`` is a stable machine-readable name, ``message`` says what was seen; the loop
+    latches both, with the last tick records, as the run's fault
+    (:class:`myarm_hil.supervisor.records.Fault`)."""
 
-    ``code`` is a stable machine-readable name; ``log`` holds the last tick records before the
-    fault (libfranka's ControlException carries the same).
-    """
-
-    def __init__(self, code: str, message: str, log: Sequence[Any] = ()) -> None:
+    def __init__(self, code: str, message: str) -> None:
         self.code = code
         self.message = message
-        self.log = tuple(log)
         super().__init__(f"{code}: {message}")
-
-
-class GraspError(ArmError):
-    """The gripper closed but the grasp point was not at the cube."""
 
 
 class InvalidTransition(ArmError):

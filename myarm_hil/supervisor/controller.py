@@ -1,13 +1,15 @@
 """Task-space velocity controller: θ̇ = J⁺_DLS (V_d + K · log(T_d T⁻¹)) + N (θ̇_nom + k (θ_nom − θ)),
 computed as θ̇_nom + J⁺_DLS (V − J θ̇_nom) + N k (θ_nom − θ) (the same law where J⁺ is undamped).
 
-Two departures from the report, both measured (task-spec.md §8):
+Two choices set it apart from the plain damped least-squares law with one fixed λ:
 - damping only near singularities: λ² = λ_max² (1 − (σ_min/σ₀)²) when σ_min < σ₀, else 0. A fixed
-  λ = 0.05 throws away up to 20 % of the feed-forward where σ_min ≈ 0.1;
+  λ = 0.05 maps a direction with σ = 0.1 by σ/(σ² + λ²) = 8 instead of 1/σ = 10: a fifth of the
+  feed-forward lost on every such segment;
 - the null-space term goes through the exact projector N = I − J⁺J of the true pseudo-inverse
-  (from the same SVD), so it cannot leak into the task.
+  (from the same SVD), so it cannot leak into the task (tests/test_controller.py checks both).
 The 7th joint's null space pulls the arm toward the planned configuration, keeping it away from
-the joint limits and on the same branch as the plan (the report returned home with J3/J5 at 180°).
+the joint limits and on the same branch as the plan (without it, the arm can come home on
+another IK branch, with J3 and J5 near 180°).
 """
 
 from __future__ import annotations
@@ -66,8 +68,8 @@ def control(
 
     With ``jacobian`` and ``dt`` the law is discretised at the step's midpoint: the twist
     ``feedforward`` (V_d at t + dt/2) is mapped through J at q + dq·dt/2. A velocity held for one
-    period then lands O(dt³) off the reference instead of O(dt²): the report's Euler form lags by
-    mm on every curved segment at 20 Hz. dq there is predicted by a first pass at J. (The loop
+    period then lands O(dt³) off the reference instead of O(dt²): the plain (Euler) form lags by
+    millimetres on every curved segment at 20 Hz. dq there is predicted by a first pass at J. (The loop
     predicts it by the command it sent last instead, and passes J at the midpoint with no
     ``jacobian``: one pass, one SVD per tick.)
     """

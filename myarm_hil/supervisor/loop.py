@@ -26,7 +26,7 @@ from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
 from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
-from myarm_hil.supervisor.controller import Gains, control
+from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import (
     ACTIONS,
     IN_CHANNEL_STATES,
@@ -40,7 +40,7 @@ from myarm_hil.supervisor.fsm import (
 )
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import FAULT_LOG_TICKS, Fault, RunResult, RunStats, Sink, TickRecord
-from myarm_hil.supervisor.safety import Limit, SafetyContext, limit_command
+from myarm_hil.supervisor.safety import Limit, SafetyContext, SafetyResult, limit_command
 from myarm_hil.supervisor.trajectory import Hold, Reference, Trajectory
 
 log = logging.getLogger(__name__)
@@ -116,6 +116,7 @@ class Supervisor:
         self._last_reading: JointState | None = None
         self._dq_floor = float(model.dq_max.min())  # the slowest joint's speed limit
         self._last_reasons: tuple[Limit, ...] = ()
+        self._midpoint = cfg.discretization == "midpoint"
 
     # Requests are flags read once per tick: safe from another thread or a signal handler.
     def request_stop(self, *, immediate: bool = False) -> None:
@@ -246,11 +247,10 @@ class Supervisor:
         fails before the command (the run latches it)."""
         dt = self.cfg.dt
         state = self._read()
-        midpoint = self.cfg.discretization == "midpoint"
         # The law at the step's midpoint: J there, V_d there. The arm moves at the command sent
         # last, which predicts the midpoint (one SVD per tick; cond and σ_min are then those of
         # the midpoint, half a period ahead of the measured pose). Both chains in one pass.
-        q_J = state.q + self._dq_prev * (0.5 * dt) if midpoint else None
+        q_J = state.q + self._dq_prev * (0.5 * dt) if self._midpoint else None
         T, J = fk_jacobian(self.model, state.q, q_J)
         if self.T_ee_cube is not None:
             self.T_s_cube = T @ self.T_ee_cube
@@ -260,21 +260,8 @@ class Supervisor:
         if not (all_finite(ref.T_d) and all_finite(ref.V_d) and all_finite(ref.q_nom)):
             self.backend.hold()
             raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref.segment!r}")
-        if midpoint:
-            ff = self._feedforward(tau + 0.5 * speed * dt, speed)
-            ctrl = control(state.q, T, J, ref, self.gains, feedforward=ff)
-        else:
-            ctrl = control(state.q, T, J, ref, self.gains)
-        sent = limit_command(
-            self.safety,
-            state.q,
-            ctrl.dq,
-            self._dq_prev,
-            dt,
-            cond_now=ctrl.cond,
-            T_ee_cube=self.T_ee_cube,
-            allow_channel=self._in_channel,
-        )
+        ctrl = self._control(state.q, T, J, ref, tau, speed)
+        sent = self._limit(state.q, ctrl)
         # The tracking error: the rotation angle is |ω| of the controller's log(T_d T⁻¹) already.
         ep = math.hypot(*(ref.T_d[:3, 3] - T[:3, 3]).tolist())
         er = math.hypot(*ctrl.V_err[:3].tolist())
@@ -316,6 +303,28 @@ class Supervisor:
             assert self._action is not None  # only an action's trajectory finishes
             self._fire(self._action.done, t)
         return rec
+
+    def _control(
+        self, q: Array, T: Array, J: Array, ref: Reference, tau: float, speed: float
+    ) -> ControlOutput:
+        """The controller's request at the measured q (T = FK(q), J the Jacobian of the law)."""
+        if self._midpoint:
+            ff = self._feedforward(tau + 0.5 * speed * self.cfg.dt, speed)
+            return control(q, T, J, ref, self.gains, feedforward=ff)
+        return control(q, T, J, ref, self.gains)
+
+    def _limit(self, q: Array, ctrl: ControlOutput) -> SafetyResult:
+        """The command the safety layer makes of the controller's request at the measured q."""
+        return limit_command(
+            self.safety,
+            q,
+            ctrl.dq,
+            self._dq_prev,
+            self.cfg.dt,
+            cond_now=ctrl.cond,
+            T_ee_cube=self.T_ee_cube,
+            allow_channel=self._in_channel,
+        )
 
     def _read(self) -> JointState:
         """The backend's reading, checked: healthy, fresh, finite and physically reachable."""

@@ -6,7 +6,7 @@ cube on a goal pose is ``T_s_cube_goal · T_ee_cube⁻¹``.
 
 Depth convention: ``depth`` is how far the cube's leading face is past the hole's entry face
 along the insertion axis [m]: 0 at the entrance, the cube size when centred in a hole as long
-as the cube (the report's goal), negative in front of the hole.
+as the cube (the task's nominal goal), negative in front of the hole.
 """
 
 from __future__ import annotations
@@ -22,9 +22,6 @@ from myarm_hil.kinematics.lie import Array, exp3, inv_T, make_T, rot_z
 
 Mask = NDArray[np.bool_]
 
-# The derived waypoints, in task order: the timed segments less the two joint-space moves
-# (start → home, retreat → home).
-
 
 def insertion_axis(scene: SceneConfig) -> Array:
     """Unit insertion direction in the world frame."""
@@ -38,7 +35,7 @@ def hole_half_length(scene: SceneConfig) -> float:
 
 
 def centred_depth(scene: SceneConfig) -> float:
-    """The depth that puts the cube centre on the hole centre (the report's goal)."""
+    """The depth [m] that puts the cube centre on the hole centre (the task's nominal goal)."""
     return hole_half_length(scene) + 0.5 * scene.cube_size
 
 

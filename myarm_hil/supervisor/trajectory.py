@@ -25,7 +25,7 @@ SCALINGS = ("cubic", "quintic")
 def time_scaling(kind: str, t: float, T: float) -> tuple[float, float, float]:
     """(s, ṡ, s̈) at time t of a rest-to-rest scaling of duration T [s].
 
-    cubic: s = 3τ² − 2τ³ (the report's); quintic: s = 10τ³ − 15τ⁴ + 6τ⁵, zero acceleration at
+    cubic: s = 3τ² − 2τ³; quintic: s = 10τ³ − 15τ⁴ + 6τ⁵, zero acceleration at
     both ends. Outside [0, T] the scaling holds its end value with zero rates.
     """
     if kind not in SCALINGS:
@@ -80,7 +80,7 @@ class Reference:
 class Segment:
     """A screw path through one or more poses, traversed with one time scaling.
 
-    With two poses this is the report's screw segment. With more (FK samples of a joint-space
+    With two poses this is one screw motion. With more (FK samples of a joint-space
     path, see the planner) each consecutive pair is a screw piece, and the single scaling runs
     through all pieces without stopping at the inner ones. ``q_path`` holds the nominal joint
     configuration at each pose; between poses it is interpolated linearly.
