@@ -38,6 +38,7 @@ from myarm_hil.kinematics.arm import (
     joint_transforms,
 )
 from myarm_hil.kinematics.lie import Array, all_finite
+from myarm_hil.supervisor.points import EPS, BodyLayout, PointMap, build_body_layout, build_point_map
 from myarm_hil.supervisor.scene import KeepOut, Mask, box_distance, cube_points, off_axis
 
 
@@ -88,16 +89,16 @@ class SafetyContext:
     cfg: SupervisorConfig
     tool_radius: float = 0.01
     cube_local: Array | None = None
-    _maps: dict[bytes | None, _PointMap] = field(default_factory=dict, init=False, repr=False, compare=False)
+    _maps: dict[bytes | None, PointMap] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @staticmethod
     def build(model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> SafetyContext:
         return SafetyContext(model, scene, cfg, cube_local=cube_points(scene.cube_size))
 
     @functools.cached_property
-    def body_layout(self) -> _BodyLayout:
+    def body_layout(self) -> BodyLayout:
         """Where :func:`body_points` samples the arm (fixed per model, built on first use)."""
-        return _body_layout(self)
+        return build_body_layout(self)
 
     @functools.cached_property
     def keep_out(self) -> KeepOut:
@@ -109,7 +110,7 @@ class SafetyContext:
         """The geometric check's constants (built on first use)."""
         return _limits(self)
 
-    def point_map(self, T_ee_cube: Array | None) -> _PointMap:
+    def point_map(self, T_ee_cube: Array | None) -> PointMap:
         """The quick geometric check's map for the arm alone or holding the cube at T_ee_cube
         (built once per grasp: the map of the last few grasps is kept)."""
         holding = T_ee_cube is not None and self.cube_local is not None
@@ -118,7 +119,7 @@ class SafetyContext:
         if pm is None:
             if len(self._maps) > 4:
                 self._maps.clear()
-            pm = self._maps[key] = _point_map(self, T_ee_cube if holding else None)
+            pm = self._maps[key] = build_point_map(self, T_ee_cube if holding else None)
         return pm
 
 
@@ -178,32 +179,55 @@ def limit_command(
         reasons.append(Limit.ACCELERATION)
 
     # 5. joint position bounds, with the margin
-    lim = ctx.limits
     q_next = q + dq * dt
-    # The common case, every joint inside the band, in plain floats (7 numbers).
-    if not all(a <= x <= b for x, a, b in zip(q_next.tolist(), lim.q_lo_list, lim.q_hi_list, strict=True)):
-        allowed_lo = np.minimum(lim.q_lo, q)  # a joint already in the band may not go further out
-        allowed_hi = np.maximum(lim.q_hi, q)
-        clipped = np.minimum(np.maximum(q_next, allowed_lo), allowed_hi)
-        if (clipped != q_next).any():
-            dq = (clipped - q) / dt
-            q_next = clipped
-            reasons.append(Limit.JOINT_BOUND)
+    clipped = _in_band(ctx.limits, q, q_next)
+    if clipped is not None:
+        dq = (clipped - q) / dt
+        q_next = clipped
+        reasons.append(Limit.JOINT_BOUND)
 
     # 6. geometry of the predicted next pose
     if reasons or P_next is None:
         P_next = joint_transforms(model, q_next)
+    return _geometry(ctx, q, dq, q_next, P_next, reasons, scale, T_ee_cube, allow_channel)
+
+
+def _in_band(lim: _Limits, q: Array, q_next: Array) -> Array | None:
+    """q_next [rad] with every joint kept inside its limits less the margin, where a joint already
+    in the margin band may only move inward; None when no joint needs it."""
+    # The common case, every joint inside the band, in plain floats (7 numbers).
+    if all(a <= x <= b for x, a, b in zip(q_next.tolist(), lim.q_lo_list, lim.q_hi_list, strict=True)):
+        return None
+    allowed_lo = np.minimum(lim.q_lo, q)  # a joint already in the band may not go further out
+    allowed_hi = np.maximum(lim.q_hi, q)
+    clipped = np.minimum(np.maximum(q_next, allowed_lo), allowed_hi)
+    return clipped if (clipped != q_next).any() else None
+
+
+def _geometry(
+    ctx: SafetyContext,
+    q: Array,
+    dq: Array,
+    q_next: Array,
+    P_next: Array,
+    reasons: list[Limit],
+    scale: float,
+    T_ee_cube: Array | None,
+    allow_channel: bool,
+) -> SafetyResult:
+    """The command dq leading from q to q_next (partial products P_next), or the arm held when
+    that pose breaks a geometric limit and is not on its way out of the clearance."""
     problem = check_geometry(ctx, P_next, T_ee_cube, allow_channel)
-    if problem is not None:
-        limit, message = problem
-        if (
-            T_ee_cube is None
-            and limit in (Limit.TABLE, Limit.KEEP_OUT)
-            and leaves_clearance(ctx, joint_transforms(model, q), P_next)
-        ):
-            return SafetyResult(dq, q_next, (*reasons, Limit.LEAVING_CLEARANCE), None, scale)
-        return _hold(q, [*reasons, limit], limit.value, message)
-    return SafetyResult(dq, q_next, tuple(reasons), None, scale)
+    if problem is None:
+        return SafetyResult(dq, q_next, tuple(reasons), None, scale)
+    limit, message = problem
+    if (
+        T_ee_cube is None
+        and limit in (Limit.TABLE, Limit.KEEP_OUT)
+        and leaves_clearance(ctx, joint_transforms(ctx.model, q), P_next)
+    ):
+        return SafetyResult(dq, q_next, (*reasons, Limit.LEAVING_CLEARANCE), None, scale)
+    return _hold(q, [*reasons, limit], limit.value, message)
 
 
 def in_clearance(ctx: SafetyContext, P: Array) -> bool:
@@ -250,7 +274,7 @@ def check_geometry(
     xyz = (pm.W @ P.reshape(-1) - pm.offset).reshape(3, -1, 3)
     world = xyz[0]
     # table and workspace: lo ≤ x ≤ hi per point and axis
-    if float(np.maximum(pm.lo - world, world - pm.hi).max()) >= -_EPS:
+    if float(np.maximum(pm.lo - world, world - pm.hi).max()) >= -EPS:
         return first_violation(ctx, P, T_ee_cube, allow_channel)
     gap = np.maximum(abs(xyz[1]) - pm.half_box, 0.0)
     touching = np.einsum("ij,ij->i", gap, gap) <= pm.inflate2  # balls that touch the box
@@ -260,10 +284,6 @@ def check_geometry(
         if (touching & (off_axis(xyz[2], pm.axis) >= pm.channel_free)).any():
             return first_violation(ctx, P, T_ee_cube, allow_channel)
     return None
-
-
-# The quick check's margin [m]: its points and the named check's differ by rounding only.
-_EPS = 1e-9
 
 
 def first_violation(
@@ -314,18 +334,27 @@ def first_violation(
             f"tool at {np.round(tcp, 3).tolist()} outside the workspace {list(wmin)}…{list(wmax)}",
         )
     if holding:
-        lo, hi = cp.min(axis=0).tolist(), cp.max(axis=0).tolist()
-        # The cube rests on the table at the grasp: allow contact, not penetration (1 mm).
-        if lo[2] < scene.table_z - 1e-3:
-            return Limit.TABLE, f"held cube {lo[2] - scene.table_z:.4f} m below the table"
-        # resting on the table is inside the workspace
-        if any(x < a - 1e-3 for x, a in zip(lo, wmin, strict=True)) or any(
-            x > b + 1e-3 for x, b in zip(hi, wmax, strict=True)
-        ):
-            return Limit.WORKSPACE, f"held cube outside the workspace {list(wmin)}…{list(wmax)}"
-        if inside is not None and inside[k:].any():
-            i = int(np.argmax(inside[k:]))
-            return Limit.KEEP_OUT, f"held cube point {np.round(cp[i], 3).tolist()} inside the box"
+        return _held_cube_violation(ctx, cp, None if inside is None else inside[k:])
+    return None
+
+
+def _held_cube_violation(ctx: SafetyContext, cp: Array, inside: Mask | None) -> tuple[Limit, str] | None:
+    """:func:`first_violation`'s tests of the held cube's points ``cp`` (k, 3) [m], after the arm's:
+    above the table, inside the workspace, outside the box (``inside``: the box test's mask)."""
+    lim, table_z = ctx.limits, ctx.scene.table_z
+    wmin, wmax = lim.workspace_min, lim.workspace_max
+    lo, hi = cp.min(axis=0).tolist(), cp.max(axis=0).tolist()
+    # The cube rests on the table at the grasp: allow contact, not penetration (1 mm).
+    if lo[2] < table_z - 1e-3:
+        return Limit.TABLE, f"held cube {lo[2] - table_z:.4f} m below the table"
+    # resting on the table is inside the workspace
+    if any(x < a - 1e-3 for x, a in zip(lo, wmin, strict=True)) or any(
+        x > b + 1e-3 for x, b in zip(hi, wmax, strict=True)
+    ):
+        return Limit.WORKSPACE, f"held cube outside the workspace {list(wmin)}…{list(wmax)}"
+    if inside is not None and inside.any():
+        i = int(np.argmax(inside))
+        return Limit.KEEP_OUT, f"held cube point {np.round(cp[i], 3).tolist()} inside the box"
     return None
 
 
@@ -365,119 +394,6 @@ def _limits(ctx: SafetyContext) -> _Limits:
         (model.q_min + cfg.joint_margin).tolist(),
         (model.q_max - cfg.joint_margin).tolist(),
     )
-
-
-@dataclass(frozen=True, eq=False)
-class _PointMap:
-    """The quick check's points as one affine map of the partial products, with their bounds.
-
-    Every body sample is a fixed blend of chain points, each a fixed point of one partial
-    product's frame, and every held-cube point a fixed point of P_n's frame; the box's and the
-    hole's frames are fixed. So the points' world, box-frame and hole-frame coordinates are all
-    (W @ P.ravel() − offset).reshape(3, k, 3) for P (n + 1, 4, 4).
-    """
-
-    W: Array  # (9k, 16 (n + 1))
-    offset: Array  # (9k,)
-    chain: int  # n + 1: the partial products W takes
-    lo: Array  # (k, 3): table and workspace bounds per point, world frame (±inf: none)
-    hi: Array
-    half_box: Array  # (3,)
-    inflate2: Array  # (k,): (box inflation + margin)² per point
-    axis: Array  # the hole's insertion axis, hole frame
-    channel_free: Array  # (k,): a point is in the channel when it is this much off the axis, less the margin
-
-
-def _point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> _PointMap:
-    model, scene, cfg, layout, lim = ctx.model, ctx.scene, ctx.cfg, ctx.body_layout, ctx.limits
-    n1 = model.n + 1
-    locals_ = layout.local[:, :, 0]  # the anchors, homogeneous, in their frames
-    cube: Array = np.zeros((0, 3))
-    if T_ee_cube is not None and ctx.cube_local is not None:
-        # cube point = P_n M T_ee_cube [c, 1]: a fixed point of P_n's frame
-        G = model.M @ T_ee_cube
-        cube = (np.c_[ctx.cube_local, np.ones(len(ctx.cube_local))] @ G.T)[:, :3]
-    k_body = len(layout.blend)
-    k = k_body + len(cube)
-    Wp: Array = np.zeros((k, 3, n1, 4, 4))  # world coordinates
-    for i, row in enumerate(layout.blend):
-        for a, (j, w) in enumerate(zip(layout.joints.tolist(), row.tolist(), strict=True)):
-            if w != 0.0:
-                for r in range(3):
-                    Wp[i, r, j, r, :] += w * locals_[a]
-    for i, c in enumerate(cube):
-        for r in range(3):
-            Wp[k_body + i, r, model.n, r, :] = [*c, 1.0]
-    Wp = Wp.reshape(k, 3, 16 * n1)
-    frames = [
-        (np.eye(3), np.zeros(3)),
-        (scene.T_s_box[:3, :3], scene.T_s_box[:3, 3]),
-        (scene.T_s_hole[:3, :3], scene.T_s_hole[:3, 3]),
-    ]
-    # local = (p − c) R: rows of W combined by R's columns, offset c R
-    W = np.stack([np.einsum("krc,rj->kjc", Wp, R) for R, _ in frames])
-    offset = np.stack([np.broadcast_to(c @ R, (k, 3)) for R, c in frames])
-    floor = np.concatenate((layout.radii + cfg.clearance, np.full(len(cube), -1e-3)))
-    lo = np.full((k, 3), -np.inf)
-    hi = np.full((k, 3), np.inf)
-    lo[k_body - 1], hi[k_body - 1] = cfg.workspace_min, cfg.workspace_max  # the TCP, last body point
-    lo[k_body:] = np.asarray(cfg.workspace_min) - 1e-3
-    hi[k_body:] = np.asarray(cfg.workspace_max) + 1e-3
-    lo[:, 2] = np.maximum(lo[:, 2], scene.table_z + floor)
-    inflate, channel_r = lim.holding if len(cube) else lim.free
-    keep_out = ctx.keep_out
-    return _PointMap(
-        W.reshape(9 * k, 16 * n1),
-        offset.reshape(9 * k),
-        n1,
-        lo,
-        hi,
-        keep_out.half_box,
-        (inflate + _EPS) ** 2,
-        keep_out.axis,
-        keep_out.channel_half - channel_r - _EPS,
-    )
-
-
-@dataclass(frozen=True, eq=False)
-class _BodyLayout:
-    """Where the sample points of :func:`body_points` sit, fixed per model: the anchors (chain
-    points and the TCP) move with P[joints]; each sample is a fixed blend of two anchors."""
-
-    joints: Array  # (a,) int: the partial product that moves each anchor
-    local: Array  # (a, 4, 1): each anchor at q = 0, homogeneous
-    blend: Array  # (k, a): sample = blend @ anchors
-    radii: Array  # (k,)
-    labels: tuple[str, ...]
-
-
-def _body_layout(ctx: SafetyContext) -> _BodyLayout:
-    model = ctx.model
-    chain = model.chain
-    a = len(chain) + 1  # the chain points, then the TCP
-    joints = np.array([c.joints for c in chain] + [model.n])
-    local = np.array([[*c.p0, 1.0] for c in chain] + [[*model.M[:3, 3], 1.0]])[:, :, None]
-    rows: list[Array] = []
-    radii: list[float] = []
-    labels: list[str] = []
-
-    def blend(i: int, j: int, f: float) -> Array:
-        row = np.zeros(a)
-        row[i] += 1.0 - f
-        row[j] += f
-        return row
-
-    for i in range(len(chain) - 1):
-        for k in range(4):
-            rows.append(blend(i, i + 1, k / 4))
-            radii.append(model.link_radius)
-            labels.append(f"link {chain[i].name}-{chain[i + 1].name}")
-    flange = len(chain) - 1 if chain else a - 1
-    for k in range(5):
-        rows.append(blend(flange, a - 1, k / 4))
-        radii.append(ctx.tool_radius)
-        labels.append("tool")
-    return _BodyLayout(joints, local, np.array(rows), np.array(radii), tuple(labels))
 
 
 def body_points(ctx: SafetyContext, P: Array) -> tuple[Array, Array, tuple[str, ...]]:

@@ -1,0 +1,133 @@
+"""Where the safety layer's geometric checks look: sample points along the links and the tool
+(fixed per model), and the quick check's one affine map from the partial products to every
+point's world, box-frame and hole-frame coordinates (built once per grasp).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from myarm_hil.kinematics.lie import Array
+
+if TYPE_CHECKING:
+    from myarm_hil.supervisor.safety import SafetyContext
+
+# The quick check's margin [m]: its points and the named check's differ by rounding only.
+EPS = 1e-9
+
+
+@dataclass(frozen=True, eq=False)
+class PointMap:
+    """The quick check's points as one affine map of the partial products, with their bounds.
+
+    Every body sample is a fixed blend of chain points, each a fixed point of one partial
+    product's frame, and every held-cube point a fixed point of P_n's frame; the box's and the
+    hole's frames are fixed. So the points' world, box-frame and hole-frame coordinates are all
+    (W @ P.ravel() − offset).reshape(3, k, 3) for P (n + 1, 4, 4).
+    """
+
+    W: Array  # (9k, 16 (n + 1))
+    offset: Array  # (9k,)
+    chain: int  # n + 1: the partial products W takes
+    lo: Array  # (k, 3): table and workspace bounds per point, world frame (±inf: none)
+    hi: Array
+    half_box: Array  # (3,)
+    inflate2: Array  # (k,): (box inflation + margin)² per point
+    axis: Array  # the hole's insertion axis, hole frame
+    channel_free: Array  # (k,): a point is in the channel when it is this much off the axis, less the margin
+
+
+def build_point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> PointMap:
+    model, scene, cfg, layout, lim = ctx.model, ctx.scene, ctx.cfg, ctx.body_layout, ctx.limits
+    n1 = model.n + 1
+    locals_ = layout.local[:, :, 0]  # the anchors, homogeneous, in their frames
+    cube: Array = np.zeros((0, 3))
+    if T_ee_cube is not None and ctx.cube_local is not None:
+        # cube point = P_n M T_ee_cube [c, 1]: a fixed point of P_n's frame
+        G = model.M @ T_ee_cube
+        cube = (np.c_[ctx.cube_local, np.ones(len(ctx.cube_local))] @ G.T)[:, :3]
+    k_body = len(layout.blend)
+    k = k_body + len(cube)
+    Wp: Array = np.zeros((k, 3, n1, 4, 4))  # world coordinates
+    for i, row in enumerate(layout.blend):
+        for a, (j, w) in enumerate(zip(layout.joints.tolist(), row.tolist(), strict=True)):
+            if w != 0.0:
+                for r in range(3):
+                    Wp[i, r, j, r, :] += w * locals_[a]
+    for i, c in enumerate(cube):
+        for r in range(3):
+            Wp[k_body + i, r, model.n, r, :] = [*c, 1.0]
+    Wp = Wp.reshape(k, 3, 16 * n1)
+    frames = [
+        (np.eye(3), np.zeros(3)),
+        (scene.T_s_box[:3, :3], scene.T_s_box[:3, 3]),
+        (scene.T_s_hole[:3, :3], scene.T_s_hole[:3, 3]),
+    ]
+    # local = (p − c) R: rows of W combined by R's columns, offset c R
+    W = np.stack([np.einsum("krc,rj->kjc", Wp, R) for R, _ in frames])
+    offset = np.stack([np.broadcast_to(c @ R, (k, 3)) for R, c in frames])
+    floor = np.concatenate((layout.radii + cfg.clearance, np.full(len(cube), -1e-3)))
+    lo = np.full((k, 3), -np.inf)
+    hi = np.full((k, 3), np.inf)
+    lo[k_body - 1], hi[k_body - 1] = cfg.workspace_min, cfg.workspace_max  # the TCP, last body point
+    lo[k_body:] = np.asarray(cfg.workspace_min) - 1e-3
+    hi[k_body:] = np.asarray(cfg.workspace_max) + 1e-3
+    lo[:, 2] = np.maximum(lo[:, 2], scene.table_z + floor)
+    inflate, channel_r = lim.holding if len(cube) else lim.free
+    keep_out = ctx.keep_out
+    return PointMap(
+        W.reshape(9 * k, 16 * n1),
+        offset.reshape(9 * k),
+        n1,
+        lo,
+        hi,
+        keep_out.half_box,
+        (inflate + EPS) ** 2,
+        keep_out.axis,
+        keep_out.channel_half - channel_r - EPS,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class BodyLayout:
+    """Where the sample points of :func:`~myarm_hil.supervisor.safety.body_points` sit, fixed per
+    model: the anchors (chain points and the TCP) move with P[joints]; each sample is a fixed
+    blend of two anchors."""
+
+    joints: Array  # (a,) int: the partial product that moves each anchor
+    local: Array  # (a, 4, 1): each anchor at q = 0, homogeneous
+    blend: Array  # (k, a): sample = blend @ anchors
+    radii: Array  # (k,)
+    labels: tuple[str, ...]
+
+
+def build_body_layout(ctx: SafetyContext) -> BodyLayout:
+    model = ctx.model
+    chain = model.chain
+    a = len(chain) + 1  # the chain points, then the TCP
+    joints = np.array([c.joints for c in chain] + [model.n])
+    local = np.array([[*c.p0, 1.0] for c in chain] + [[*model.M[:3, 3], 1.0]])[:, :, None]
+    rows: list[Array] = []
+    radii: list[float] = []
+    labels: list[str] = []
+
+    def blend(i: int, j: int, f: float) -> Array:
+        row = np.zeros(a)
+        row[i] += 1.0 - f
+        row[j] += f
+        return row
+
+    for i in range(len(chain) - 1):
+        for k in range(4):
+            rows.append(blend(i, i + 1, k / 4))
+            radii.append(model.link_radius)
+            labels.append(f"link {chain[i].name}-{chain[i + 1].name}")
+    flange = len(chain) - 1 if chain else a - 1
+    for k in range(5):
+        rows.append(blend(flange, a - 1, k / 4))
+        radii.append(ctx.tool_radius)
+        labels.append("tool")
+    return BodyLayout(joints, local, np.array(rows), np.array(radii), tuple(labels))
