@@ -1,5 +1,9 @@
 """The supervisor loop: one fixed-rate tick = read → update → limit → write → sinks.
 
+The update runs the action of the FSM's state (:data:`~myarm_hil.supervisor.fsm.ACTIONS`): play
+the state's phase of the plan, or hold the arm and work the gripper; the event the action raises
+when it is done moves the FSM on, and the next state's action starts on the next tick.
+
 A fault latches: the loop holds the arm, records why, and stops; nothing but a new run (an
 explicit reset) moves the arm again, and a new run starts from the measured position.
 

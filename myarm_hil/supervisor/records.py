@@ -48,8 +48,8 @@ Sink = Callable[[TickRecord], None]
 @dataclass(frozen=True)
 class Fault:
     """A latched fault: a stable code, a readable message and, like libfranka's
-    ControlException, the last tick records before it (oldest first). The one shape of a fault
-    in the loop, the service and the CLI."""
+    ControlException, the last tick records before it (oldest first). The one shape of a run's
+    fault: only the loop's latch makes one; the planner's dry run, the service and the CLI read it."""
 
     code: str
     message: str
