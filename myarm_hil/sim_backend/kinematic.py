@@ -99,14 +99,17 @@ class KinematicSim(BackendBase):
         self._t_connect = self._t
 
     @classmethod
-    def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> KinematicSim:
+    def from_url(
+        cls, url: str, *, model: ArmModel, clock: Clock | None = None, q0: Array | None = None
+    ) -> KinematicSim:
         """``sim://?q0=...&lag=S&latency=S&gripper_time=S&inject=KIND@S`` (module docstring);
-        ConfigError for an unknown option or a bad value."""
+        ``q0`` [rad], when given, is the start instead of the URL's (a dry run starts where the
+        arm is). ConfigError for an unknown option or a bad value."""
         options = UrlOptions(url, ("q0", "lag", "latency", "gripper_time", "inject"))
         sim = cls(
             model,
             clock=clock,
-            q0=_q0(options.text("q0", "home"), model),
+            q0=_q0(options.text("q0", "home"), model) if q0 is None else np.asarray(q0, dtype=np.float64),
             lag=options.number("lag", LAG, 0.0, _MAX_TIME_OPTION, "s"),
             latency=options.number("latency", LATENCY, 0.0, _MAX_TIME_OPTION, "s"),
             gripper_time=options.number("gripper_time", GRIPPER_TIME, 0.0, _MAX_TIME_OPTION, "s"),

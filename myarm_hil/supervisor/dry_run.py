@@ -16,8 +16,6 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
 from myarm_hil.backend import Backend, Clock, SimClock, open_backend
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError
@@ -42,10 +40,8 @@ _IN_CHANNEL = frozenset(s.name for s in STEPS if s.in_channel)
 
 
 def sim_backend(model: ArmModel, clock: Clock, q0: Array) -> Backend:
-    """The default dry-run backend: ``sim://`` at q0 (given in degrees on its URL, to the last
-    digit of the float)."""
-    degrees = ",".join(repr(float(x)) for x in np.degrees(q0))
-    return open_backend(f"sim://?q0={degrees}", model=model, clock=clock)
+    """The default dry-run backend: the ideal simulator, ``sim://``, starting at ``q0`` [rad]."""
+    return open_backend("sim://", model=model, clock=clock, q0=q0)
 
 
 @dataclass
