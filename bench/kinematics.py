@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from myarm_hil.kinematics.arm import ArmModel, fk, fk_batch, fk_jacobian, ik, space_jacobian
+from myarm_hil.kinematics.arm import ArmModel, fk, fk_batch, fk_jacobian, space_jacobian
+from myarm_hil.kinematics.ik import ik
 from myarm_hil.kinematics.lie import Array, pose_error
 
 

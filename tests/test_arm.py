@@ -31,9 +31,9 @@ from myarm_hil.kinematics.arm import (
     fk_plain,
     joint_transforms,
     joint_transforms_plain,
-    reach_check,
     space_jacobian_plain,
 )
+from myarm_hil.kinematics.ik import reach_check
 from myarm_hil.kinematics.lie import adjoint, exp6, inv_T, log6, make_T, pose_error, rot_x
 
 SEED = 7
@@ -586,7 +586,7 @@ def test_a_prismatic_joint_takes_the_plain_path_and_agrees_with_modern_robotics(
 
 
 def test_newton_gives_up_a_stuck_seed_and_ik_still_solves_from_another(report: ArmModel) -> None:
-    from myarm_hil.kinematics.arm import _newton
+    from myarm_hil.kinematics.ik import _newton
 
     # Seeded with every joint at a limit, on the far side of the target: the steps press against
     # the limits; the run stops well before its iteration budget instead of spending it.

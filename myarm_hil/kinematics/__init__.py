@@ -1,18 +1,17 @@
-"""Pure kinematics: Lie-group maths (:mod:`.lie`) and the arm model (:mod:`.arm`)."""
+"""Pure kinematics: Lie-group maths (:mod:`.lie`), the arm model (:mod:`.arm`) and its inverse
+kinematics (:mod:`.ik`)."""
 
 from myarm_hil.kinematics.arm import (
     ArmModel,
     ChainPoint,
-    IKResult,
-    IKStatus,
     condition_number,
     fk,
     fk_jacobian,
-    ik,
     joint_margin,
     link_points,
     space_jacobian,
 )
+from myarm_hil.kinematics.ik import IKResult, IKStatus, ik
 
 __all__ = [
     "ArmModel",

@@ -18,7 +18,8 @@ import numpy as np
 
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import UnreachableError
-from myarm_hil.kinematics.arm import ArmModel, IKResult, ik, joint_transforms
+from myarm_hil.kinematics.arm import ArmModel, joint_transforms
+from myarm_hil.kinematics.ik import IKResult, ik
 from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.safety import SafetyContext, body_clearance
 from myarm_hil.supervisor.scene import TaskPoses, centred_depth, task_poses

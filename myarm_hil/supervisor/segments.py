@@ -15,7 +15,8 @@ import numpy as np
 
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError
-from myarm_hil.kinematics.arm import ArmModel, fk, ik
+from myarm_hil.kinematics.arm import ArmModel, fk
+from myarm_hil.kinematics.ik import ik
 from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
 from myarm_hil.supervisor.scene import TaskPoses
 from myarm_hil.supervisor.trajectory import Segment, peak_rate
