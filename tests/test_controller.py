@@ -13,12 +13,13 @@ import math
 import numpy as np
 import pytest
 
+from myarm_hil.config import SupervisorConfig
 from myarm_hil.kinematics import ArmModel, fk, space_jacobian
 from myarm_hil.kinematics.lie import exp3, exp6, make_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.trajectory import Reference, Segment, time_scaling
 
-GAINS = Gains()
+GAINS = Gains.of(SupervisorConfig())
 K_DIAG = np.array([GAINS.kp_rotation] * 3 + [GAINS.kp_translation] * 3)
 
 

@@ -21,19 +21,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from myarm_hil.config import SupervisorConfig
 from myarm_hil.kinematics.lie import Array, inv_T, log6
 from myarm_hil.supervisor.trajectory import Reference
 
 
 @dataclass(frozen=True)
 class Gains:
-    """Controller settings: K = diag(kp_rotation ×3, kp_translation ×3) [1/s], damping, null gain."""
+    """Controller settings: K = diag(kp_rotation ×3, kp_translation ×3) [1/s], damping, null gain.
 
-    kp_rotation: float = 2.5
-    kp_translation: float = 4.0
-    damping_max: float = 0.05
-    damping_sigma: float = 0.02
-    null_gain: float = 2.0
+    No defaults here: the supervisor file owns them (SupervisorConfig); :meth:`of` takes them
+    from a configuration."""
+
+    kp_rotation: float
+    kp_translation: float
+    damping_max: float
+    damping_sigma: float
+    null_gain: float
+
+    @classmethod
+    def of(cls, cfg: SupervisorConfig) -> Gains:
+        """The gains a supervisor configuration sets."""
+        return cls(cfg.kp_rotation, cfg.kp_translation, cfg.damping_max, cfg.damping_sigma, cfg.null_gain)
 
     @functools.cached_property
     def K(self) -> Array:

@@ -90,9 +90,7 @@ class Supervisor:
         self.clock = clock
         self.sinks = list(sinks)
         self.on_transition = on_transition
-        self.gains = Gains(
-            cfg.kp_rotation, cfg.kp_translation, cfg.damping_max, cfg.damping_sigma, cfg.null_gain
-        )
+        self.gains = Gains.of(cfg)
         self.safety = SafetyContext.build(model, scene, cfg)
         self.fsm = TaskFSM()
         self.fault: Fault | None = None
