@@ -23,10 +23,10 @@ from typing import Any
 
 import rerun as rr
 
+from myarm_hil.app import viz
 from myarm_hil.backend import SimClock
 from myarm_hil.config import load_robot, load_scene, load_supervisor
 from myarm_hil.sim_backend.kinematic import KinematicSim
-from myarm_hil.supervisor import viz
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.planner import make_plan
 

@@ -21,13 +21,13 @@ from typing import Any
 
 import zenoh
 
+from myarm_hil.app.telemetry import Telemetry, zenoh_config
 from myarm_hil.backend import SimClock
 from myarm_hil.config import load_robot, load_scene, load_supervisor
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.planner import make_plan
 from myarm_hil.supervisor.records import TickRecord
-from myarm_hil.supervisor.telemetry import Telemetry, zenoh_config
 
 
 def free_port() -> int:

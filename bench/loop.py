@@ -97,7 +97,7 @@ def zenoh_rtf(
     """The task with the telemetry sink publishing every tick to a subscriber on loopback."""
     import zenoh
 
-    from myarm_hil.supervisor.telemetry import Telemetry, zenoh_config
+    from myarm_hil.app.telemetry import Telemetry, zenoh_config
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     received = [0]
@@ -129,7 +129,7 @@ def rerun_rtf(
     wall time includes opening and closing the .rrd."""
     if optional("rerun") is None:
         return {"rtf": None, "skipped": "rerun-sdk is not installed (pip install 'myarm-hil[viz]')"}
-    from myarm_hil.supervisor import viz
+    from myarm_hil.app import viz
 
     rtf, size = [], 0
     with tempfile.TemporaryDirectory() as tmp:

@@ -378,11 +378,11 @@ class _CtrlC:
 def _check_outputs(args: argparse.Namespace) -> None:
     """Refuse a bad --rerun or --plots before the arm moves or the plan is made."""
     if args.rerun:
-        from myarm_hil.supervisor import viz
+        from myarm_hil.app import viz
 
         viz.check_spec(args.rerun)
     if args.plots is not None:
-        from myarm_hil.supervisor.figures import require_matplotlib
+        from myarm_hil.app.figures import require_matplotlib
 
         require_matplotlib()
         if args.plots.exists() and not args.plots.is_dir():
@@ -431,7 +431,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
             if args.plots is not None:
                 sinks.append(records.append)
             if recording is not None:
-                from myarm_hil.supervisor import viz
+                from myarm_hil.app import viz
 
                 rerun_sink = viz.RerunSink(recording, model, scene, cfg, plan)
                 sinks.append(rerun_sink)
@@ -454,7 +454,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
                 rerun_sink.finish()
         finally:
             if recording is not None:
-                from myarm_hil.supervisor import viz
+                from myarm_hil.app import viz
 
                 viewer_reached = viz.close_recording(recording, timeout_s=viz.flush_timeout(args.rerun))
         # Backends that can say what their link saw (serial://, emulator://) add it.
@@ -467,7 +467,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
             flush=True,
         )
     if args.plots is not None:
-        from myarm_hil.supervisor.figures import write_figures
+        from myarm_hil.app.figures import write_figures
 
         written = write_figures(
             args.plots,
@@ -512,7 +512,7 @@ def _exit_code(result: RunResult) -> int:
 
 def open_rerun(spec: str, roots: list[str], model: ArmModel) -> Any:
     """The recording ``--rerun SPEC`` asks for, laid out for ``roots``; its URL (serve) on stderr."""
-    from myarm_hil.supervisor import viz
+    from myarm_hil.app import viz
 
     recording, line = viz.open_recording(spec, viz.blueprint(roots, model))
     if line:

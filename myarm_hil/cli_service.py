@@ -27,8 +27,8 @@ def monitor_command(args: argparse.Namespace) -> int:
     import signal
     import time
 
-    from myarm_hil.supervisor.monitor import Monitor
-    from myarm_hil.supervisor.telemetry import (
+    from myarm_hil.app.monitor import Monitor
+    from myarm_hil.app.telemetry import (
         DEFAULT_LISTEN,
         describe_endpoints,
         endpoints,
@@ -38,7 +38,7 @@ def monitor_command(args: argparse.Namespace) -> int:
     )
 
     if args.rerun:
-        from myarm_hil.supervisor import viz
+        from myarm_hil.app import viz
 
         viz.check_spec(args.rerun)  # before anything connects
     # Without --connect or a file, look where serve listens by default: this machine.
@@ -58,8 +58,8 @@ def monitor_command(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     recording = painter = None
     if args.rerun:
+        from myarm_hil.app import viz
         from myarm_hil.cli import open_rerun
-        from myarm_hil.supervisor import viz
 
         model = load_robot(args.robot)
         roots = [f"robots/{args.robot_id}"] if args.robot_id else []
@@ -119,8 +119,8 @@ def serve_command(
 ) -> int:
     import signal
 
-    from myarm_hil.supervisor.service import Service
-    from myarm_hil.supervisor.telemetry import (
+    from myarm_hil.app.service import Service
+    from myarm_hil.app.telemetry import (
         DEFAULT_LISTEN,
         describe_endpoints,
         endpoints,
@@ -130,7 +130,7 @@ def serve_command(
 
     log_to_stderr()
     if args.rerun:
-        from myarm_hil.supervisor import viz
+        from myarm_hil.app import viz
 
         viz.check_spec(args.rerun)  # before the arm or the network is touched
     scheme, _, _ = parse_url(args.backend)
@@ -159,8 +159,8 @@ def serve_command(
             )
             recording = None
             if args.rerun:
+                from myarm_hil.app import viz
                 from myarm_hil.cli import open_rerun
-                from myarm_hil.supervisor import viz
 
                 recording = open_rerun(args.rerun, [f"robots/{args.robot_id}"], model)
                 painter = viz.RemotePainter(recording, model, scene, cfg)
@@ -230,7 +230,7 @@ def authenticated(conf: Any, endpoint: str) -> bool:
 def check_exposure(conf: Any, source: str = "--listen") -> None:
     """Refuse (:class:`ConfigError`) to listen beyond loopback without authentication: without
     it, anyone who reaches the port may command the arm."""
-    from myarm_hil.supervisor.telemetry import endpoints
+    from myarm_hil.app.telemetry import endpoints
 
     for endpoint in endpoints(conf, "listen"):
         if beyond_loopback(endpoint) and not authenticated(conf, endpoint):

@@ -1,4 +1,4 @@
-"""The ``--plots`` figures (myarm_hil.supervisor.figures), drawn from real runs on the simulator
+"""The ``--plots`` figures (myarm_hil.app.figures), drawn from real runs on the simulator
 and read back as matplotlib artists: what each figure shows, not only that a file exists."""
 
 from __future__ import annotations
@@ -19,11 +19,11 @@ from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.text import Annotation
 
+from myarm_hil.app.figures import FIGURES, draw_figures, write_figures
 from myarm_hil.backend import SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.sim_backend.kinematic import KinematicSim
-from myarm_hil.supervisor.figures import FIGURES, draw_figures, write_figures
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan

@@ -19,9 +19,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from myarm_hil.app.service import COMMANDS
 from myarm_hil.config import load_robot, load_scene, load_supervisor
 from myarm_hil.errors import ConfigError
-from myarm_hil.supervisor.service import COMMANDS
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
@@ -182,7 +182,7 @@ def test_random_command_payloads_always_get_one_well_formed_reply(
 ) -> None:
     import zenoh
 
-    from myarm_hil.supervisor.telemetry import zenoh_config
+    from myarm_hil.app.telemetry import zenoh_config
 
     proc, endpoint = served
     session = _session(endpoint, zenoh, zenoh_config)
@@ -217,7 +217,7 @@ def _session(endpoint: str, zenoh: Any, zenoh_config: Any) -> Any:
 def test_serve_still_works_after_the_fuzz(served: Any) -> None:
     import zenoh
 
-    from myarm_hil.supervisor.telemetry import zenoh_config
+    from myarm_hil.app.telemetry import zenoh_config
 
     proc, endpoint = served
     session = _session(endpoint, zenoh, zenoh_config)

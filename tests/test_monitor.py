@@ -24,10 +24,10 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 from test_service import ROOT, Serve, finish, free_port, run_cli, start_serve  # noqa: E402
 
+from myarm_hil.app.monitor import MAX_MESSAGE_BYTES, Monitor, RobotView  # noqa: E402
+from myarm_hil.app.telemetry import DEFAULT_LISTEN, state_dict, zenoh_config  # noqa: E402
 from myarm_hil.backend import JointState  # noqa: E402
 from myarm_hil.errors import ArmError  # noqa: E402
-from myarm_hil.supervisor.monitor import MAX_MESSAGE_BYTES, Monitor, RobotView  # noqa: E402
-from myarm_hil.supervisor.telemetry import DEFAULT_LISTEN, state_dict, zenoh_config  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -120,8 +120,8 @@ def test_a_port_that_never_answers_is_refused_before_planning(silent_viewer: str
 def viewer() -> Iterator[str]:
     """rerun-sdk's own gRPC server, headless, on a free port: its URL. The ``rerun`` launcher
     runs the viewer binary as its child: both live in a process group of their own, ended whole."""
+    from myarm_hil.app.viz import check_spec
     from myarm_hil.errors import ConfigError
-    from myarm_hil.supervisor.viz import check_spec
 
     port = _free_port()
     exe = Path(sys.executable).parent / "rerun"
@@ -173,7 +173,7 @@ class _DeafRecording:
 
 
 def test_closing_a_recording_nobody_takes_gives_up_in_short_slices() -> None:
-    from myarm_hil.supervisor.viz import close_recording
+    from myarm_hil.app.viz import close_recording
 
     rec = _DeafRecording()
     assert close_recording(rec, timeout_s=0.3) is False
@@ -284,7 +284,7 @@ def test_ctrl_c_while_planning_exits_as_in_motion() -> None:
 
 
 def test_a_saved_file_is_always_completed_and_only_a_viewer_is_given_up_on() -> None:
-    from myarm_hil.supervisor.viz import FLUSH_TIMEOUT_S, flush_timeout
+    from myarm_hil.app.viz import FLUSH_TIMEOUT_S, flush_timeout
 
     assert flush_timeout("save:run.rrd") is None  # a local write: wait until the file is whole
     for spec in ("connect", "connect:rerun+http://10.0.0.2:9876/proxy", "spawn", "serve"):

@@ -25,8 +25,8 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 from test_service import ROOT, Serve, finish, free_port, run_cli, start_serve  # noqa: E402
 
-from myarm_hil.supervisor.monitor import Monitor  # noqa: E402
-from myarm_hil.supervisor.telemetry import wait_for_peer, zenoh_config  # noqa: E402
+from myarm_hil.app.monitor import Monitor  # noqa: E402
+from myarm_hil.app.telemetry import wait_for_peer, zenoh_config  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -35,7 +35,7 @@ FORGED = {"seq": 10**9, "t": 0.0, "mode": "forged", "forged": True}
 # The router of the site set-up: config/zenoh-router.json5 in a process of its own, as zenohd.
 ROUTER = """
 import sys, zenoh
-from myarm_hil.supervisor.telemetry import zenoh_config
+from myarm_hil.app.telemetry import zenoh_config
 with zenoh.open(zenoh_config(file=sys.argv[1], listen=[sys.argv[2]])):
     print("ready", flush=True)
     sys.stdin.read()

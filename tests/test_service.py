@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
-from myarm_hil.supervisor.telemetry import zenoh_config  # noqa: E402
+from myarm_hil.app.telemetry import zenoh_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.timeout(180)

@@ -25,7 +25,7 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 from test_service import ROOT, Serve, StateLog, ask, finish, free_port, start_serve  # noqa: E402
 
-from myarm_hil.supervisor.telemetry import zenoh_config  # noqa: E402
+from myarm_hil.app.telemetry import zenoh_config  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -437,7 +437,7 @@ def state_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path
 
 
 def test_the_journal_defaults_to_the_state_home(state_home: Path) -> None:
-    from myarm_hil.supervisor.service import default_journal
+    from myarm_hil.app.service import default_journal
 
     assert default_journal("r7") == state_home
 

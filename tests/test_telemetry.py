@@ -23,7 +23,7 @@ from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.planner import make_plan
 
 zenoh = pytest.importorskip("zenoh")
-from myarm_hil.supervisor.telemetry import Telemetry, quaternion_xyzw, zenoh_config  # noqa: E402
+from myarm_hil.app.telemetry import Telemetry, quaternion_xyzw, zenoh_config  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 

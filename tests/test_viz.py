@@ -19,10 +19,10 @@ import pytest
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
+from myarm_hil.app.viz import RemotePainter, parse_spec  # noqa: E402
 from myarm_hil.config import SceneConfig, SupervisorConfig  # noqa: E402
 from myarm_hil.errors import ConfigError  # noqa: E402
 from myarm_hil.kinematics.arm import ArmModel  # noqa: E402
-from myarm_hil.supervisor.viz import RemotePainter, parse_spec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -153,7 +153,7 @@ def test_every_plot_has_one_row_per_tick(recorded: tuple[dict[str, Any], Rrd, Pa
 def test_plots_writes_the_reports_figures(recorded: tuple[dict[str, Any], Rrd, Path]) -> None:
     import matplotlib.image as mpimg
 
-    from myarm_hil.supervisor.figures import FIGURES
+    from myarm_hil.app.figures import FIGURES
 
     _, _, figs = recorded
     for name in FIGURES:
@@ -234,7 +234,7 @@ def test_monitor_and_serve_turn_a_served_run_into_recordings(tmp_path: Path) -> 
     import socket
 
     zenoh = pytest.importorskip("zenoh")
-    from myarm_hil.supervisor.telemetry import zenoh_config
+    from myarm_hil.app.telemetry import zenoh_config
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

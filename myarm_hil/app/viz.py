@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from myarm_hil.app.telemetry import quaternion_xyzw
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel, link_points
@@ -45,7 +46,6 @@ from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import TickRecord
 from myarm_hil.supervisor.scene import hole_half_length
-from myarm_hil.supervisor.telemetry import quaternion_xyzw
 
 SPECS = "save:PATH.rrd, spawn, connect[:URL] or serve"
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"

@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from myarm_hil.app.telemetry import Telemetry, state_dict, tick_summary
 from myarm_hil.backend import Backend, Clock, JointState, SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError
@@ -58,7 +59,6 @@ from myarm_hil.supervisor.loop import GRIPPER_CLOSED, GRIPPER_OPEN, Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_move_plan, make_plan
 from myarm_hil.supervisor.records import TickRecord
-from myarm_hil.supervisor.telemetry import Telemetry, state_dict, tick_summary
 
 log = logging.getLogger(__name__)
 
