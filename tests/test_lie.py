@@ -25,6 +25,8 @@ from myarm_hil.kinematics.lie import (
     make_T,
     orthonormalize,
     pose_error,
+    quaternion_to_R,
+    quaternion_xyzw,
     rot_x,
     rot_y,
     rot_z,
@@ -513,3 +515,64 @@ def test_check_finite_raises_kinematics_error(bad: float) -> None:
     assert isinstance(info.value, ArmError)
     with pytest.raises(KinematicsError):
         check_finite(np.full((4, 4), bad), "T")
+
+
+# ------------------------------------------------------------------------------ quaternions
+
+
+def test_quaternion_of_known_rotations() -> None:
+    np.testing.assert_allclose(quaternion_xyzw(np.eye(3)), [0, 0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(
+        quaternion_xyzw(rot_z(np.pi / 2)), [0, 0, np.sqrt(0.5), np.sqrt(0.5)], atol=1e-12
+    )
+    np.testing.assert_allclose(quaternion_xyzw(rot_x(np.pi)), [1, 0, 0, 0], atol=1e-12)
+    q = np.array(quaternion_xyzw(rpy_to_R(0.3, -1.2, 2.9)))
+    assert np.linalg.norm(q) == pytest.approx(1.0) and q[3] >= 0.0
+
+
+def _random_quaternions(n: int) -> list[np.ndarray]:
+    rng = _rng()
+    out = []
+    for _ in range(n):
+        q = rng.normal(size=4)
+        out.append(q / np.linalg.norm(q))
+    return out
+
+
+def _half_turns() -> list[np.ndarray]:
+    """Rotations by π (w = 0) and within 1e-9 … 1e-3 of it (w ≈ 0), about every kind of axis."""
+    return [exp3(axis * angle) for axis in AXES.values() for angle in (PI, *NEAR_PI_ANGLES)]
+
+
+def test_quaternion_round_trip_from_rotations() -> None:
+    rotations = [exp3(phi) for phi in _random_phis(200, max_angle=PI)] + _half_turns()
+    rotations += [exp3(AXES["skew"] * a) for a in SMALL_ANGLES]
+    for R in rotations:
+        q = quaternion_xyzw(R)
+        assert len(q) == 4 and all(isinstance(x, float) for x in q)
+        assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-12) and q[3] >= 0.0
+        np.testing.assert_allclose(quaternion_to_R(q), R, atol=1e-12)
+
+
+def test_quaternion_round_trip_from_quaternions() -> None:
+    # q and −q are one rotation: the way back gives the one with w ≥ 0.
+    for q in _random_quaternions(200):
+        back = np.array(quaternion_xyzw(quaternion_to_R(q)))
+        np.testing.assert_allclose(back, q if q[3] >= 0.0 else -q, atol=1e-12)
+
+
+def test_quaternion_of_a_half_turn_is_its_axis() -> None:
+    for axis in AXES.values():
+        q = np.array(quaternion_xyzw(exp3(axis * PI)))
+        assert q[3] == pytest.approx(0.0, abs=1e-12)
+        # The axis up to its sign (a half turn about ω is one about −ω).
+        np.testing.assert_allclose(abs(float(q[:3] @ axis)), 1.0, atol=1e-12)
+
+
+def test_quaternion_to_R_is_a_rotation_and_matches_exp3() -> None:
+    for q in _random_quaternions(50):
+        R = quaternion_to_R(q)
+        _assert_rotation(R, atol=1e-12)
+        angle = 2.0 * math.atan2(float(np.linalg.norm(q[:3])), float(q[3]))
+        axis = q[:3] / np.linalg.norm(q[:3])
+        np.testing.assert_allclose(R, exp3(axis * angle), atol=1e-12)

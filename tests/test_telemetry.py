@@ -11,19 +11,17 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-import numpy as np
 import pytest
 
 from myarm_hil.backend import SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import rot_x, rot_z, rpy_to_R
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.planner import make_plan
 
 zenoh = pytest.importorskip("zenoh")
-from myarm_hil.app.telemetry import Telemetry, quaternion_xyzw, zenoh_config  # noqa: E402
+from myarm_hil.app.telemetry import Telemetry, zenoh_config  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -44,16 +42,6 @@ def sessions() -> Iterator[tuple[Any, Any]]:
     finally:
         b.close()
         a.close()
-
-
-def test_quaternion_of_known_rotations() -> None:
-    np.testing.assert_allclose(quaternion_xyzw(np.eye(3)), [0, 0, 0, 1], atol=1e-12)
-    np.testing.assert_allclose(
-        quaternion_xyzw(rot_z(np.pi / 2)), [0, 0, np.sqrt(0.5), np.sqrt(0.5)], atol=1e-12
-    )
-    np.testing.assert_allclose(quaternion_xyzw(rot_x(np.pi)), [1, 0, 0, 0], atol=1e-12)
-    q = np.array(quaternion_xyzw(rpy_to_R(0.3, -1.2, 2.9)))
-    assert np.linalg.norm(q) == pytest.approx(1.0) and q[3] >= 0.0
 
 
 def test_state_events_and_presence_of_a_whole_run(

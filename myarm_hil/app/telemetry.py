@@ -39,6 +39,7 @@ import numpy as np
 
 from myarm_hil.backend import JointState
 from myarm_hil.errors import ConfigError, NetworkError
+from myarm_hil.kinematics.lie import quaternion_xyzw
 from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.records import TickRecord
 
@@ -188,26 +189,6 @@ def describe_endpoints(listen: Sequence[str], connect: Sequence[str]) -> str:
     """``listen A, connect B`` (the parts that are there), for messages."""
     parts = [f"{key} {', '.join(eps)}" for key, eps in (("listen", listen), ("connect", connect)) if eps]
     return "; ".join(parts) or "no endpoints"
-
-
-def quaternion_xyzw(R: np.ndarray) -> list[float]:
-    """Unit quaternion [x, y, z, w] of a rotation matrix (w ≥ 0)."""
-    tr = float(np.trace(R))
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
-        v = [0.0, 0.0, 0.0]
-        v[i] = 0.25 * s
-        v[j] = (R[j, i] + R[i, j]) / s
-        v[k] = (R[k, i] + R[i, k]) / s
-        q = [*v, (R[k, j] - R[j, k]) / s]
-    if q[3] < 0.0:
-        q = [-x for x in q]
-    return [float(x) for x in q]
 
 
 def state_dict(

@@ -37,11 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from myarm_hil.app.telemetry import quaternion_xyzw
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel, link_points
-from myarm_hil.kinematics.lie import Array
+from myarm_hil.kinematics.lie import Array, quaternion_to_R, quaternion_xyzw
 from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import TickRecord
@@ -581,16 +580,5 @@ def _pose(d: dict[str, Any]) -> Array:
     """The 4×4 pose of a published {"position", "quaternion_xyzw"} object."""
     T = np.eye(4)
     T[:3, 3] = d["position"]
-    T[:3, :3] = _rotation_xyzw(d["quaternion_xyzw"])
+    T[:3, :3] = quaternion_to_R(d["quaternion_xyzw"])
     return T
-
-
-def _rotation_xyzw(q: Sequence[float]) -> Array:
-    x, y, z, w = (float(v) for v in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )

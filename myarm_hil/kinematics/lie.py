@@ -1,4 +1,4 @@
-"""so(3) / se(3): hat, exponential, logarithm, adjoint. Pure functions on numpy arrays.
+"""so(3) / se(3): hat, exponential, logarithm, adjoint, quaternions. Pure functions on numpy arrays.
 
 Twists are ``[ω; v]`` (angular first). Exponential coordinates carry the angle: ``exp3(ω θ)``,
 ``exp6(S θ)``. Every function is numerically sound near θ = 0 (series expansions) and, for the
@@ -13,6 +13,7 @@ checks them against modern_robotics and against the matrix forms.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -210,6 +211,41 @@ def orthonormalize(R: Array) -> Array:
         U[:, -1] = -U[:, -1]
         out = U @ Vt
     return np.asarray(out, dtype=np.float64)
+
+
+def quaternion_xyzw(R: Array) -> list[float]:
+    """The unit quaternion [x, y, z, w] of a rotation matrix, with w ≥ 0 (the sign a rotation
+    leaves free); a list, as JSON and Rerun take it. Divides by the largest of 1 + trace and the
+    diagonal's pivots, so a half turn (w = 0) is as exact as the identity."""
+    tr = float(np.trace(R))
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+        v = [0.0, 0.0, 0.0]
+        v[i] = 0.25 * s
+        v[j] = (R[j, i] + R[i, j]) / s
+        v[k] = (R[k, i] + R[i, k]) / s
+        q = [*v, (R[k, j] - R[j, k]) / s]
+    if q[3] < 0.0:
+        q = [-x for x in q]
+    return [float(x) for x in q]
+
+
+def quaternion_to_R(q_xyzw: Sequence[float]) -> Array:
+    """The rotation matrix of a unit quaternion [x, y, z, w] (inverse of :func:`quaternion_xyzw`;
+    q and −q give the same matrix)."""
+    x, y, z, w = (float(v) for v in q_xyzw)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rotation_angle(R: Array) -> float:
