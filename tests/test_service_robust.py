@@ -437,7 +437,7 @@ def state_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path
 
 
 def test_the_journal_defaults_to_the_state_home(state_home: Path) -> None:
-    from myarm_hil.app.service import default_journal
+    from myarm_hil.app.journal import default_journal
 
     assert default_journal("r7") == state_home
 

@@ -6,7 +6,8 @@ Key expressions (JSON payloads, encoding ``application/json``):
   increasing), ``t`` [s], ``mode`` (FSM state), ``q``, ``dq``, ``q_cmd`` [rad, rad/s],
   ``ee`` {``position`` [m], ``quaternion_xyzw``}, ``gripper``, ``safety`` {``status``,
   ``reasons``, ``scale``, ``cond``}, ``tracking`` (null or {``position`` [m], ``orientation``
-  [rad]} against the reference), ``fault`` (null or {code, message}), ``joint_margin``
+  [rad]} against the reference), ``fault`` (null or {code, message,
+  last_ticks}: :meth:`~myarm_hil.supervisor.records.Fault.summary`), ``joint_margin``
   (each joint's distance to its nearer limit [rad]), ``paused`` and ``speed`` (the
   reference's playback speed, 0…1), ``cube`` (null while idle, or the cube's pose as the
   supervisor tracks it: {``position``, ``quaternion_xyzw``, ``attached``}), ``stale`` (true
@@ -41,7 +42,7 @@ from myarm_hil.backend import JointState
 from myarm_hil.errors import ConfigError, NetworkError
 from myarm_hil.kinematics.lie import quaternion_xyzw
 from myarm_hil.supervisor.fsm import Transition
-from myarm_hil.supervisor.records import TickRecord
+from myarm_hil.supervisor.records import Fault, TickRecord
 
 log = logging.getLogger(__name__)
 
@@ -202,7 +203,7 @@ def state_dict(
     status: str,
     reasons: list[str],
     cond: float,
-    fault: dict[str, str] | None,
+    fault: Fault | None,
     margin: np.ndarray,
     paused: bool = False,
     speed: float = 0.0,
@@ -232,7 +233,7 @@ def state_dict(
             "scale": scale,
             "cond": cond if math.isfinite(cond) else None,
         },
-        "fault": fault,
+        "fault": None if fault is None else fault.summary(),
         "stale": stale,
         "joint_margin": [float(x) for x in margin],
         "paused": paused,
@@ -248,7 +249,7 @@ def state_dict(
     }
 
 
-def state_message(seq: int, rec: TickRecord, fault: dict[str, str] | None) -> dict[str, object]:
+def state_message(seq: int, rec: TickRecord, fault: Fault | None) -> dict[str, object]:
     """The state object for one supervisor tick."""
     reasons = [r.value for r in rec.sent.reasons]
     return state_dict(
@@ -325,7 +326,7 @@ class Telemetry:
         self._last_state_t = -math.inf
         self.state_seq = 0
         self.event_seq = 0
-        self.fault: dict[str, str] | None = None
+        self.fault: Fault | None = None
         # Called with ("state" | "event", message) after each put (serve's Rerun view).
         self.listeners: list[Callable[[str, dict[str, object]], None]] = []
         self._stop = threading.Event()
@@ -373,10 +374,11 @@ class Telemetry:
         self._down_token = self._session.liveliness().declare_token(f"{self.prefix}/event")
 
     def on_transition(self, tr: Transition) -> None:
-        """Supervisor transition callback: every FSM change is an event; a fault is remembered."""
+        """Supervisor transition callback: every FSM change is an event; a fault is remembered
+        (from the transition's detail, ``code: message``)."""
         if tr.target.value == "fault":
             code, _, message = tr.detail.partition(": ")
-            self.fault = {"code": code, "message": message}
+            self.fault = Fault(code, message)
         self.event(
             "transition",
             t=tr.t,
