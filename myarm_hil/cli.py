@@ -378,9 +378,9 @@ class _CtrlC:
 def _check_outputs(args: argparse.Namespace) -> None:
     """Refuse a bad --rerun or --plots before the arm moves or the plan is made."""
     if args.rerun:
-        from myarm_hil.app import viz
+        from myarm_hil.app.rerun_spec import check_spec
 
-        viz.check_spec(args.rerun)
+        check_spec(args.rerun)
     if args.plots is not None:
         from myarm_hil.app.figures import require_matplotlib
 

@@ -38,9 +38,9 @@ def monitor_command(args: argparse.Namespace) -> int:
     )
 
     if args.rerun:
-        from myarm_hil.app import viz
+        from myarm_hil.app.rerun_spec import check_spec
 
-        viz.check_spec(args.rerun)  # before anything connects
+        check_spec(args.rerun)  # before anything connects
     # Without --connect or a file, look where serve listens by default: this machine.
     connect = args.connect or ([] if args.zenoh else [DEFAULT_LISTEN])
     conf = zenoh_config(listen=None if args.zenoh else [], connect=connect, file=args.zenoh)
@@ -130,9 +130,9 @@ def serve_command(
 
     log_to_stderr()
     if args.rerun:
-        from myarm_hil.app import viz
+        from myarm_hil.app.rerun_spec import check_spec
 
-        viz.check_spec(args.rerun)  # before the arm or the network is touched
+        check_spec(args.rerun)  # before the arm or the network is touched
     scheme, _, _ = parse_url(args.backend)
     clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
     listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])

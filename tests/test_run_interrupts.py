@@ -120,7 +120,7 @@ def test_a_port_that_never_answers_is_refused_before_planning(silent_viewer: str
 def viewer() -> Iterator[str]:
     """rerun-sdk's own gRPC server, headless, on a free port: its URL. The ``rerun`` launcher
     runs the viewer binary as its child: both live in a process group of their own, ended whole."""
-    from myarm_hil.app.viz import check_spec
+    from myarm_hil.app.rerun_spec import check_spec
     from myarm_hil.errors import ConfigError
 
     port = _free_port()

@@ -19,7 +19,8 @@ import pytest
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from myarm_hil.app.viz import RemotePainter, parse_spec  # noqa: E402
+from myarm_hil.app.rerun_spec import parse_spec  # noqa: E402
+from myarm_hil.app.viz import RemotePainter  # noqa: E402
 from myarm_hil.config import SceneConfig, SupervisorConfig  # noqa: E402
 from myarm_hil.errors import ConfigError  # noqa: E402
 from myarm_hil.kinematics.arm import ArmModel  # noqa: E402

@@ -1,9 +1,8 @@
-"""Rerun views of a run: the 3D scene and the report's plots, live, saved or served.
+"""Rerun views of a run: the 3D scene and the plots of its ticks, live, saved or served.
 
-``--rerun SPEC`` (run, serve, monitor): ``save:PATH.rrd``, ``spawn`` (native viewer),
-``connect[:URL]`` (a running viewer, default ``rerun+http://127.0.0.1:9876/proxy``) or
-``serve`` (a gRPC server plus the web viewer; the URL is printed). rerun-sdk is imported only
-here and only when asked for (``pip install 'myarm-hil[viz]'``).
+Recordings go where ``--rerun SPEC`` says (:mod:`myarm_hil.app.rerun_spec`: save, spawn, connect
+or serve; for serve the web viewer's URL is given back to print). rerun-sdk is imported only
+here and there, and only when asked for (``pip install 'myarm-hil[viz]'``).
 
 Entities (``<root>`` is empty for a run, ``robots/<id>`` for each robot a monitor sees):
 
@@ -24,21 +23,16 @@ Timelines: ``tick`` (sequence) and ``sim_time`` (duration) for every tick; a mon
 from __future__ import annotations
 
 import math
-import os
-import socket
-import sys
 import threading
 import time
 import urllib.parse
 from collections.abc import Sequence
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from myarm_hil.app.rerun_spec import parse_spec, rerun_module
 from myarm_hil.config import SceneConfig, SupervisorConfig
-from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel, link_points
 from myarm_hil.kinematics.lie import Array, quaternion_to_R, quaternion_xyzw
 from myarm_hil.supervisor.fsm import Transition
@@ -46,45 +40,9 @@ from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import TickRecord
 from myarm_hil.supervisor.scene import hole_half_length
 
-SPECS = "save:PATH.rrd, spawn, connect[:URL] or serve"
-DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 FLUSH_TIMEOUT_S = 3.0  # at the end of a run, the longest a viewer may keep it waiting
-RERUN_VERSION = "0.41.0"
 _PATH_EVERY = 5  # ticks between re-logs of the growing actual path
 _REMOTE_PATH = 2000  # a long-running robot's path keeps its latest points only
-
-
-def rerun_module() -> Any:
-    """``import rerun``, or one ConfigError that names the extra to install."""
-    try:
-        import rerun
-    except ImportError:
-        raise ConfigError(
-            "--rerun",
-            "rerun-sdk",
-            "not installed",
-            f"install the viewer extra: pip install 'myarm-hil[viz]' (rerun-sdk=={RERUN_VERSION})",
-        ) from None
-    return rerun
-
-
-@dataclass(frozen=True)
-class RerunSpec:
-    """A parsed ``--rerun`` value."""
-
-    kind: str  # save | spawn | connect | serve
-    arg: str | None = None
-
-
-def parse_spec(spec: str) -> RerunSpec:
-    kind, sep, arg = spec.partition(":")
-    if kind == "save" and sep and arg:
-        return RerunSpec("save", arg)
-    if kind in ("spawn", "serve") and not sep:
-        return RerunSpec(kind)
-    if kind == "connect":
-        return RerunSpec("connect", arg or None)
-    raise ConfigError("--rerun", "spec", spec, f"must be one of {SPECS}")
 
 
 def blueprint(roots: Sequence[str], model: ArmModel) -> Any:
@@ -126,75 +84,6 @@ def blueprint(roots: Sequence[str], model: ArmModel) -> Any:
 
     views = [one(r) for r in roots] or [one("")]
     return rrb.Blueprint(views[0] if len(views) == 1 else rrb.Tabs(*views), collapse_panels=True)
-
-
-def check_spec(spec: str) -> RerunSpec:
-    """Everything about ``spec`` that can be known before a run: its form, rerun-sdk installed,
-    a ``save:`` folder that exists, a display for ``spawn``, a viewer listening for ``connect``.
-    A run is refused before it plans, not after it has moved, with one ConfigError."""
-    s = parse_spec(spec)
-    rerun_module()
-    if s.kind == "save":
-        assert s.arg is not None
-        folder = Path(s.arg).resolve().parent
-        if not folder.is_dir():
-            raise ConfigError(
-                "--rerun", "save", s.arg, f"the folder {folder} does not exist: create it first"
-            )
-        if not os.access(folder, os.W_OK):
-            raise ConfigError("--rerun", "save", s.arg, f"the folder {folder} is not writable")
-    elif s.kind == "spawn" and sys.platform.startswith("linux"):
-        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise ConfigError(
-                "--rerun",
-                "spawn",
-                "no display",
-                "a native viewer needs a display (DISPLAY is not set): use save:PATH.rrd, serve, "
-                "or connect to a viewer on another machine",
-            )
-    elif s.kind == "connect":
-        _probe_viewer(s.arg or DEFAULT_VIEWER)
-    return s
-
-
-# An HTTP/2 client's opening (RFC 9113 §3.4): the preface, then an empty SETTINGS frame.
-_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
-_PROBE_TIMEOUT_S = 2.0
-
-
-def _probe_viewer(url: str) -> None:
-    # rerun-sdk's gRPC sink blocks without end (deaf to Ctrl-C) when nothing, or something that
-    # is not a gRPC server, is at the URL: ask the port for HTTP/2's SETTINGS before a run starts.
-    parts = urllib.parse.urlsplit(url.removeprefix("rerun+"))
-    host, port = parts.hostname, parts.port
-    if not host or port is None or parts.scheme not in ("http", "https", "rerun"):
-        raise ConfigError("--rerun", "connect", url, "must look like rerun+http://HOST:PORT/proxy")
-
-    def refuse(why: str) -> ConfigError:
-        return ConfigError(
-            "--rerun",
-            "connect",
-            url,
-            f"no Rerun viewer answers there ({why}): start `rerun`, or use save:PATH.rrd",
-        )
-
-    try:
-        with socket.create_connection((host, port), timeout=_PROBE_TIMEOUT_S) as sock:
-            if parts.scheme == "https":
-                return  # TLS: the port is open; the handshake is the SDK's
-            sock.sendall(_H2_PREFACE)
-            head = b""
-            while len(head) < 9:
-                chunk = sock.recv(9 - len(head))
-                if not chunk:
-                    raise refuse("it closed the connection")
-                head += chunk
-    except TimeoutError:
-        raise refuse(f"no HTTP/2 answer within {_PROBE_TIMEOUT_S:g} s") from None
-    except OSError as exc:
-        raise refuse(exc.strerror or str(exc)) from None
-    if head[3] != 4:  # a server's first frame is its SETTINGS
-        raise refuse("it does not speak gRPC")
 
 
 def open_recording(spec: str, bp: Any, *, app_id: str = "myarm-hil") -> tuple[Any, str | None]:
@@ -278,6 +167,13 @@ class Painter:
 
     # ------------------------------------------------------------------ static
     def static_scene(self, plan: Plan | None = None) -> None:
+        """Everything that does not move: the scene, the plan (when given), the plots' series."""
+        self._scene_objects()
+        if plan is not None:
+            self.plan(plan)
+        self._plot_series()
+
+    def _scene_objects(self) -> None:
         rr, rec, p, sc, cfg = self.rr, self.rec, self.p, self.scene, self.cfg
         lo, hi = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
         rec.log(
@@ -326,8 +222,9 @@ class Painter:
             static=True,
         )
         rec.log(f"{p}world/tool", rr.TransformAxes3D(0.04), static=True)
-        if plan is not None:
-            self.plan(plan)
+
+    def _plot_series(self) -> None:
+        rr, rec, p = self.rr, self.rec, self.p
         for i in range(self.model.n):
             rec.log(
                 f"{p}plots/joint_position/J{i + 1}",
