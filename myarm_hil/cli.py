@@ -1,4 +1,6 @@
-"""Command line: ``myarm-hil run | plan``.
+"""Command line: ``myarm-hil run | plan | check | files`` here, ``serve | monitor`` in
+:mod:`myarm_hil.cli_service`, ``emulate`` (the firmware emulator, with a parser of its own); the
+grammar in :mod:`myarm_hil.cli_args`.
 
 Every failure the user can fix (a bad file, an unreachable scene, an unknown backend) ends in
 one line ``myarm-hil: error: ...`` and exit code 2, never a traceback. ``run`` exits 0 only
@@ -15,17 +17,15 @@ import shutil
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
-from myarm_hil import __version__
-from myarm_hil.backend import Clock, SimClock, WallClock, in_process, open_backend
+from myarm_hil.backend import Backend, Clock, SimClock, WallClock, in_process, open_backend
+from myarm_hil.cli_args import parser
 from myarm_hil.config import (
-    DEFAULT_ROBOT,
-    DEFAULT_SCENE,
-    DEFAULT_SUPERVISOR,
     SceneConfig,
     SupervisorConfig,
     load_robot,
@@ -35,120 +35,14 @@ from myarm_hil.config import (
 )
 from myarm_hil.errors import ArmError, PlanError
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import log3
-from myarm_hil.supervisor.fsm import Transition
+from myarm_hil.kinematics.lie import log3, pose_error
+from myarm_hil.supervisor.fsm import State, Transition
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
 from myarm_hil.supervisor.records import RunResult, TickRecord
 
 EXIT_INTERRUPTED = 130  # Ctrl-C, during planning or motion alike (128 + SIGINT, as shells report it)
-RERUN_HELP = "show it in Rerun: save:PATH.rrd, spawn, connect[:URL] or serve (web viewer)"
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="myarm-hil", description="myArm 300 Pi driver and supervisor")
-    p.add_argument("--version", action="version", version=f"myarm-hil {__version__}")
-    sub = p.add_subparsers(dest="command", required=True)
-
-    def common(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
-        sp.add_argument("--scene", type=Path, default=DEFAULT_SCENE, help="scene TOML")
-        sp.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML")
-        sp.add_argument(
-            "--rate",
-            type=float,
-            default=None,
-            metavar="HZ",
-            help="control rate (overrides the config)",
-        )
-        sp.add_argument(
-            "--json", action="store_true", help="print one JSON object as the last line of stdout"
-        )
-
-    run = sub.add_parser("run", help="run the pick-and-place task once")
-    common(run)
-    run.add_argument("--backend", default="sim://", metavar="URL", help="backend URL (default sim://)")
-    run.add_argument("--realtime", action="store_true", help="pace the simulator in wall-clock time")
-    run.add_argument("--rerun", default=None, metavar="SPEC", help=RERUN_HELP)
-    run.add_argument(
-        "--plots", type=Path, default=None, metavar="DIR", help="write the report's figures as PNG files here"
-    )
-
-    plan = sub.add_parser("plan", help="validate the plan and print the waypoint table")
-    common(plan)
-    plan.add_argument(
-        "--start",
-        default="home",
-        metavar="Q",
-        help="start configuration: home, zero or degrees d1,...,d7",
-    )
-
-    check = sub.add_parser("check", help="bring-up report of an arm behind our driver")
-    check.add_argument("--backend", required=True, metavar="URL", help="serial:///dev/ttyAMA0 or emulator://")
-    check.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
-    check.add_argument("--move", action="store_true", help="also wiggle the wrist joint ±2° at low speed")
-    check.add_argument("--json", action="store_true", help="print the report as one JSON object")
-    serve = sub.add_parser("serve", help="run as a service: hold the arm, publish on Zenoh, obey commands")
-    common(serve)
-    serve.add_argument("--backend", default="sim://", metavar="URL", help="backend URL (default sim://)")
-    serve.add_argument("--robot-id", default="arm1", metavar="ID", help="the robot's name in key expressions")
-    serve.add_argument(
-        "--zenoh", default=None, metavar="FILE", help="Zenoh JSON5 config (overrides the defaults)"
-    )
-    serve.add_argument(
-        "--listen",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help="listen endpoint (default tcp/127.0.0.1:7447; repeatable)",
-    )
-    serve.add_argument(
-        "--connect", action="append", default=[], metavar="ENDPOINT", help="peer/router to connect to"
-    )
-    serve.add_argument(
-        "--fast", action="store_true", help="sim:// only: simulated time, as fast as it computes"
-    )
-    serve.add_argument("--rerun", default=None, metavar="SPEC", help=RERUN_HELP)
-    serve.add_argument(
-        "--journal",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="what ran and how it ended (default $XDG_STATE_HOME/myarm-hil/ID.json)",
-    )
-    serve.add_argument(
-        "--insecure",
-        action="store_true",
-        help="allow listening beyond loopback without authentication (anyone who reaches it may command)",
-    )
-    mon = sub.add_parser("monitor", help="watch robots on a Zenoh network; report lost supervisors")
-    who = mon.add_mutually_exclusive_group()
-    who.add_argument("--robot-id", default=None, metavar="ID", help="one robot (default: all)")
-    who.add_argument("--all", action="store_true", help="every robot (the default)")
-    mon.add_argument(
-        "--connect", action="append", default=[], metavar="ENDPOINT", help="peer/router to connect to"
-    )
-    mon.add_argument("--zenoh", default=None, metavar="FILE", help="Zenoh JSON5 config")
-    mon.add_argument(
-        "--send", default=None, metavar="CMD", help="send one command (needs --robot-id), print the reply"
-    )
-    mon.add_argument("--payload", default="{}", metavar="JSON", help="payload of --send")
-    mon.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
-    mon.add_argument(
-        "--lost-after", type=float, default=0.3, metavar="S", help="heartbeat silence that means lost"
-    )
-    mon.add_argument("--rerun", default=None, metavar="SPEC", help=RERUN_HELP + " (robots/<id>/...)")
-    mon.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML (for --rerun)")
-    mon.add_argument("--scene", type=Path, default=DEFAULT_SCENE, help="scene TOML (for --rerun)")
-    mon.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML (for --rerun)")
-    files = sub.add_parser("files", help="list the shipped robot, scene and deployment files, or copy them")
-    files.add_argument(
-        "--copy", type=Path, default=None, metavar="DIR", help="copy them into DIR to edit (never overwrites)"
-    )
-    # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
-    sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)
-    return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -157,7 +51,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from myarm_hil.sim_backend.emulator import main as emulate_main
 
         return int(emulate_main(argv[1:]))
-    args = _parser().parse_args(argv)
+    args = parser().parse_args(argv)
     if args.command == "monitor":
         from myarm_hil.cli_service import monitor_command
 
@@ -395,6 +289,17 @@ def _check_outputs(args: argparse.Namespace) -> None:
             raise ArmError(f"--plots {args.plots}: the folder is not writable")
 
 
+@dataclass
+class _Ran:
+    """What ``run`` did, for its figures, its summary and its exit code."""
+
+    plan: Plan
+    result: RunResult
+    final_state: State
+    records: list[TickRecord]  # every tick, when --plots asked for them
+    interrupted: bool  # Ctrl-C stopped it
+
+
 def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> int:
     clock: Clock = WallClock() if (args.realtime or not in_process(args.backend)) else SimClock()
     # With --json, stdout carries only the JSON line: progress goes to stderr.
@@ -407,51 +312,7 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
         try:
             if args.rerun:
                 recording = open_rerun(args.rerun, [""], model)
-            q_start = backend.read().q
-            print(
-                f"planning on {model.name} from q = {np.round(np.degrees(q_start), 1).tolist()} deg",
-                file=out,
-            )
-            plan = make_plan(model, scene, cfg, q_start, progress=lambda m: print(f"  {m}", file=out))
-            t_motion: list[float] = []  # the first transition's time: printed times count from it
-
-            def on_transition(tr: Transition) -> None:
-                if not t_motion:
-                    t_motion.append(tr.t)
-                print(
-                    f"  {tr.t - t_motion[0]:7.2f} s  {tr.source.value} -> {tr.target.value}"
-                    + (f"  ({tr.detail})" if tr.detail else ""),
-                    file=out,
-                    flush=True,
-                )
-
-            sinks: list[Callable[[TickRecord], None]] = []
-            listeners = [on_transition]
-            records: list[TickRecord] = []
-            if args.plots is not None:
-                sinks.append(records.append)
-            if recording is not None:
-                from myarm_hil.app import viz
-
-                rerun_sink = viz.RerunSink(recording, model, scene, cfg, plan)
-                sinks.append(rerun_sink)
-                listeners.append(rerun_sink.on_transition)
-
-            def on_any_transition(tr: Transition) -> None:
-                for listener in listeners:
-                    listener(tr)
-
-            ctrl_c = _CtrlC(cfg, out)
-            sinks.append(ctrl_c.tell)
-            sup = Supervisor(
-                backend, model, scene, cfg, plan, clock=clock, sinks=sinks, on_transition=on_any_transition
-            )
-            ctrl_c.sup = sup
-            with ctrl_c:
-                result = sup.run()
-            ctrl_c.tell()  # a hold at once ends the loop before a tick could tell it
-            if recording is not None:
-                rerun_sink.finish()
+            ran = _plan_and_run(args, backend, model, scene, cfg, clock, recording, out)
         finally:
             if recording is not None:
                 from myarm_hil.app import viz
@@ -466,44 +327,122 @@ def _run(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Sup
             file=sys.stderr,
             flush=True,
         )
-    if args.plots is not None:
-        from myarm_hil.app.figures import write_figures
-
-        written = write_figures(
-            args.plots,
-            records,
-            plan,
-            model,
-            cfg,
-            scene=scene,
-            backend=result.backend,
-            final_state=sup.fsm.state,
-        )
-        print(f"figures: {len(written)} PNG files in {args.plots}", file=out)
-    if args.rerun and args.rerun == "serve":
-        _serve_viewer_until_interrupted()
-    summary = {
-        **result.summary(),
-        "insertion_depth_m": plan.task.depth,
-        "plan_notes": list(plan.notes),
-    }
-    if ctrl_c.count:
-        summary["interrupted"] = True
-    if report is not None:
-        summary["backend_report"] = report
+    _after_run(args, ran, model, scene, cfg, out)
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(_summary(ran, report)))
     else:
-        _print_summary(result, summary, plan)
+        _print_summary(ran.result, ran.plan)
+    code = EXIT_INTERRUPTED if ran.interrupted else _exit_code(ran.result)
     if not viewer_reached:
         # rerun-sdk waits seconds at exit for a viewer that is not there, deaf to Ctrl-C:
         # everything is printed and the arm is closed, so leave without that wait.
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(EXIT_INTERRUPTED if ctrl_c.count else _exit_code(result))
-    if ctrl_c.count:
-        return EXIT_INTERRUPTED
-    return _exit_code(result)
+        os._exit(code)
+    return code
+
+
+def _plan_and_run(
+    args: argparse.Namespace,
+    backend: Backend,
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    clock: Clock,
+    recording: Any,
+    out: TextIO,
+) -> _Ran:
+    """Plan from the measured position and run the task, telling ``out`` of each transition."""
+    q_start = backend.read().q
+    print(f"planning on {model.name} from q = {np.round(np.degrees(q_start), 1).tolist()} deg", file=out)
+    plan = make_plan(model, scene, cfg, q_start, progress=lambda m: print(f"  {m}", file=out))
+    sinks: list[Callable[[TickRecord], None]] = []
+    listeners = [_transition_printer(out)]
+    records: list[TickRecord] = []
+    if args.plots is not None:
+        sinks.append(records.append)
+    rerun_sink = None
+    if recording is not None:
+        from myarm_hil.app import viz
+
+        rerun_sink = viz.RerunSink(recording, model, scene, cfg, plan)
+        sinks.append(rerun_sink)
+        listeners.append(rerun_sink.on_transition)
+
+    def on_any_transition(tr: Transition) -> None:
+        for listener in listeners:
+            listener(tr)
+
+    ctrl_c = _CtrlC(cfg, out)
+    sinks.append(ctrl_c.tell)
+    sup = Supervisor(
+        backend, model, scene, cfg, plan, clock=clock, sinks=sinks, on_transition=on_any_transition
+    )
+    ctrl_c.sup = sup
+    with ctrl_c:
+        result = sup.run()
+    ctrl_c.tell()  # a hold at once ends the loop before a tick could tell it
+    if rerun_sink is not None:
+        rerun_sink.finish()
+    return _Ran(plan, result, sup.fsm.state, records, ctrl_c.count > 0)
+
+
+def _transition_printer(out: TextIO) -> Callable[[Transition], None]:
+    """A transition callback printing each one, its time counted from the first."""
+    t_motion: list[float] = []  # the first transition's time
+
+    def on_transition(tr: Transition) -> None:
+        if not t_motion:
+            t_motion.append(tr.t)
+        print(
+            f"  {tr.t - t_motion[0]:7.2f} s  {tr.source.value} -> {tr.target.value}"
+            + (f"  ({tr.detail})" if tr.detail else ""),
+            file=out,
+            flush=True,
+        )
+
+    return on_transition
+
+
+def _after_run(
+    args: argparse.Namespace,
+    ran: _Ran,
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    out: TextIO,
+) -> None:
+    """The figures --plots asks for; the web viewer --rerun serve keeps up until Ctrl-C."""
+    if args.plots is not None:
+        from myarm_hil.app.figures import write_figures
+
+        written = write_figures(
+            args.plots,
+            ran.records,
+            ran.plan,
+            model,
+            cfg,
+            scene=scene,
+            backend=ran.result.backend,
+            final_state=ran.final_state,
+        )
+        print(f"figures: {len(written)} PNG files in {args.plots}", file=out)
+    if args.rerun and args.rerun == "serve":
+        _serve_viewer_until_interrupted()
+
+
+def _summary(ran: _Ran, report: object) -> dict[str, object]:
+    """The ``--json`` object: the run's summary, the plan's depth and notes, what the backend saw."""
+    summary = {
+        **ran.result.summary(),
+        "insertion_depth_m": ran.plan.task.depth,
+        "plan_notes": list(ran.plan.notes),
+    }
+    if ran.interrupted:
+        summary["interrupted"] = True
+    if report is not None:
+        summary["backend_report"] = report
+    return summary
 
 
 def _exit_code(result: RunResult) -> int:
@@ -532,8 +471,9 @@ def _serve_viewer_until_interrupted() -> None:
         return
 
 
-def _print_summary(result: RunResult, s: dict[str, object], plan: Plan) -> None:
+def _print_summary(result: RunResult, plan: Plan) -> None:
     fault = result.fault
+    ep, er = pose_error(result.T_s_cube_goal, result.T_s_cube_final)
     print(f"result: {result.result}" + (f" ({fault.code}: {fault.message})" if fault else ""))
     print(
         f"  backend    {result.backend} at {result.rate_hz:g} Hz, {result.ticks} ticks, "
@@ -543,8 +483,7 @@ def _print_summary(result: RunResult, s: dict[str, object], plan: Plan) -> None:
     final = result.T_s_cube_final[:3, 3]
     print(
         f"  cube       at ({final[0]:.4f}, {final[1]:.4f}, {final[2]:.4f}) m, "
-        f"{float(s['cube_position_error_m']) * 1000:.4f} mm / "  # type: ignore[arg-type]
-        f"{float(s['cube_orientation_error_rad']) * 1000:.4f} mrad from its goal "  # type: ignore[arg-type]
+        f"{ep * 1000:.4f} mm / {er * 1000:.4f} mrad from its goal "
         f"(insertion depth {plan.task.depth * 1000:.1f} mm)"
     )
     print(

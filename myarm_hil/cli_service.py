@@ -11,22 +11,41 @@ import ipaddress
 import json
 import logging
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from myarm_hil.backend import Clock, SimClock, WallClock, open_backend, parse_url
 from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
 from myarm_hil.errors import ArmError, ConfigError, NetworkError
 from myarm_hil.kinematics.arm import ArmModel
 
+if TYPE_CHECKING:  # imported where used: zenoh and rerun-sdk load only for these commands
+    from myarm_hil.app.monitor import Monitor
+    from myarm_hil.app.service import Service
+    from myarm_hil.app.viz import RemotePainter
+
 CONNECT_TIMEOUT = 5.0  # a monitor that has no peer or router this long after opening gives up [s]
 NOTHING_SEEN_S = 5.0  # a monitor that sees no robot this long after connecting says so [s]
 DUPLICATE_WAIT_S = 1.0  # how long serve asks the network whether its robot id is already alive [s]
 
 
-def monitor_command(args: argparse.Namespace) -> int:
-    import signal
-    import time
+class _Signalled:
+    """A SIGINT/SIGTERM handler that only notes the signal (a plain flag: safe in a handler)."""
 
+    def __init__(self) -> None:
+        self.seen = False
+
+    def __call__(self, _signum: int, _frame: object) -> None:
+        self.seen = True
+
+    def install(self) -> _Signalled:
+        import signal
+
+        signal.signal(signal.SIGINT, self)
+        signal.signal(signal.SIGTERM, self)
+        return self
+
+
+def monitor_command(args: argparse.Namespace) -> int:
     from myarm_hil.app.monitor import Monitor
     from myarm_hil.app.telemetry import (
         DEFAULT_LISTEN,
@@ -48,23 +67,8 @@ def monitor_command(args: argparse.Namespace) -> int:
     where = (
         f"connected to {', '.join(targets)}" if targets else describe_endpoints(endpoints(conf, "listen"), [])
     )
-    stop = False
-
-    def on_signal(signum: int, _frame: object) -> None:
-        nonlocal stop
-        stop = True
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    recording = painter = None
-    if args.rerun:
-        from myarm_hil.app import viz
-        from myarm_hil.cli import open_rerun
-
-        model = load_robot(args.robot)
-        roots = [f"robots/{args.robot_id}"] if args.robot_id else []
-        recording = open_rerun(args.rerun, roots, model)
-        painter = viz.RemotePainter(recording, model, load_scene(args.scene), load_supervisor(args.config))
+    stop = _Signalled().install()
+    recording, painter = _monitor_view(args)
     with open_session(conf) as session:
         monitor = Monitor(
             session, args.robot_id, lost_after=args.lost_after, out=lambda line: print(line, flush=True)
@@ -73,8 +77,8 @@ def monitor_command(args: argparse.Namespace) -> int:
             monitor.listeners.append(painter.listener)
         try:
             # A peer that cannot reach its endpoints still opens: ask Zenoh whom it reached.
-            if targets and not wait_for_peer(session, CONNECT_TIMEOUT, lambda: stop):
-                if stop:
+            if targets and not wait_for_peer(session, CONNECT_TIMEOUT, lambda: stop.seen):
+                if stop.seen:
                     return 0
                 raise NetworkError(
                     f"cannot connect to {', '.join(targets)}: no Zenoh peer or router answered within "
@@ -83,35 +87,61 @@ def monitor_command(args: argparse.Namespace) -> int:
                     "--zenoh config/zenoh-monitor.json5)"
                 )
             if args.send:
-                if not args.robot_id:
-                    raise ArmError("--send needs --robot-id")
-                time.sleep(0.3)  # let the session find its peers
-                reply = monitor.send(args.robot_id, args.send, args.payload)
-                print(json.dumps(reply), flush=True)
-                return 0 if reply.get("ok") else 1
-            t0 = time.monotonic()
-            last_status = 0.0
-            said_nothing_seen = False
-            while not stop and (args.duration is None or time.monotonic() - t0 < args.duration):
-                now = time.monotonic()
-                monitor.poll(status=now - last_status >= 1.0)
-                if now - last_status >= 1.0:
-                    last_status = now
-                if not said_nothing_seen and now - t0 >= NOTHING_SEEN_S and not monitor.seen:
-                    said_nothing_seen = True  # once: a robot may still come, and it is watched for
-                    who = f"robot {args.robot_id}" if args.robot_id else "robot"
-                    print(
-                        f"myarm-hil: no {who} seen in {NOTHING_SEEN_S:g} s ({where})",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-                time.sleep(0.02)
+                return _send(monitor, args)
+            _watch(monitor, args, stop, where)
         finally:
             monitor.close()
             if painter is not None:
+                from myarm_hil.app import viz
+
                 painter.close()
                 viz.close_recording(recording, timeout_s=viz.flush_timeout(args.rerun))
     return 0
+
+
+def _monitor_view(args: argparse.Namespace) -> tuple[Any, RemotePainter | None]:
+    """The recording and the painter of ``monitor --rerun`` (None, None without it)."""
+    if not args.rerun:
+        return None, None
+    from myarm_hil.app import viz
+    from myarm_hil.cli import open_rerun
+
+    model = load_robot(args.robot)
+    roots = [f"robots/{args.robot_id}"] if args.robot_id else []
+    recording = open_rerun(args.rerun, roots, model)
+    painter = viz.RemotePainter(recording, model, load_scene(args.scene), load_supervisor(args.config))
+    return recording, painter
+
+
+def _send(monitor: Monitor, args: argparse.Namespace) -> int:
+    """``monitor --send``: one command, its reply printed as JSON; 0 when it was obeyed."""
+    import time
+
+    if not args.robot_id:
+        raise ArmError("--send needs --robot-id")
+    time.sleep(0.3)  # let the session find its peers
+    reply = monitor.send(args.robot_id, args.send, args.payload)
+    print(json.dumps(reply), flush=True)
+    return 0 if reply.get("ok") else 1
+
+
+def _watch(monitor: Monitor, args: argparse.Namespace, stop: _Signalled, where: str) -> None:
+    """Report what the monitor sees (a status line a second) until a signal or ``--duration``."""
+    import time
+
+    t0 = time.monotonic()
+    last_status = 0.0
+    said_nothing_seen = False
+    while not stop.seen and (args.duration is None or time.monotonic() - t0 < args.duration):
+        now = time.monotonic()
+        monitor.poll(status=now - last_status >= 1.0)
+        if now - last_status >= 1.0:
+            last_status = now
+        if not said_nothing_seen and now - t0 >= NOTHING_SEEN_S and not monitor.seen:
+            said_nothing_seen = True  # once: a robot may still come, and it is watched for
+            who = f"robot {args.robot_id}" if args.robot_id else "robot"
+            print(f"myarm-hil: no {who} seen in {NOTHING_SEEN_S:g} s ({where})", file=sys.stderr, flush=True)
+        time.sleep(0.02)
 
 
 def serve_command(
@@ -120,13 +150,7 @@ def serve_command(
     import signal
 
     from myarm_hil.app.service import Service
-    from myarm_hil.app.telemetry import (
-        DEFAULT_LISTEN,
-        describe_endpoints,
-        endpoints,
-        open_session,
-        zenoh_config,
-    )
+    from myarm_hil.app.telemetry import describe_endpoints, endpoints, open_session
 
     log_to_stderr()
     if args.rerun:
@@ -135,10 +159,7 @@ def serve_command(
         check_spec(args.rerun)  # before the arm or the network is touched
     scheme, _, _ = parse_url(args.backend)
     clock: Clock = SimClock() if (args.fast and scheme == "sim") else WallClock()
-    listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])
-    conf = zenoh_config(listen=listen, connect=args.connect, file=args.zenoh)
-    if not args.insecure:
-        check_exposure(conf, "--listen" if args.listen is not None or not args.zenoh else args.zenoh)
+    listen, conf = _serve_conf(args)
     backend = open_backend(args.backend, model=model, clock=clock)
     # Zenoh first: a port in use (another serve) is refused before the arm is touched.
     with open_session(conf) as session:
@@ -157,16 +178,7 @@ def serve_command(
                 describe=f"backend {args.backend}, {where}",
                 journal=args.journal,
             )
-            recording = None
-            if args.rerun:
-                from myarm_hil.app import viz
-                from myarm_hil.cli import open_rerun
-
-                recording = open_rerun(args.rerun, [f"robots/{args.robot_id}"], model)
-                painter = viz.RemotePainter(recording, model, scene, cfg)
-                rid = args.robot_id
-                service.telemetry.listeners.append(lambda kind, msg: painter.listener(rid, kind, msg))
-                service.plan_listeners.append(lambda plan: painter.plan(rid, plan))
+            recording, painter = _serve_view(args, service, model, scene, cfg)
 
             def on_signal(signum: int, _frame: object) -> None:
                 service.shutdown(signal.Signals(signum).name)
@@ -181,10 +193,42 @@ def serve_command(
                 service.run()
             finally:
                 service.close()
-                if recording is not None:
+                if painter is not None:
+                    from myarm_hil.app import viz
+
                     painter.close()
                     viz.close_recording(recording, timeout_s=viz.flush_timeout(args.rerun))
     return 0
+
+
+def _serve_conf(args: argparse.Namespace) -> tuple[list[str] | None, Any]:
+    """serve's listen endpoints as asked (None: the file's) and its Zenoh config, refused when it
+    listens beyond loopback without authentication (unless ``--insecure``)."""
+    from myarm_hil.app.telemetry import DEFAULT_LISTEN, zenoh_config
+
+    listen = args.listen if args.listen is not None else (None if args.zenoh else [DEFAULT_LISTEN])
+    conf = zenoh_config(listen=listen, connect=args.connect, file=args.zenoh)
+    if not args.insecure:
+        check_exposure(conf, "--listen" if args.listen is not None or not args.zenoh else args.zenoh)
+    return listen, conf
+
+
+def _serve_view(
+    args: argparse.Namespace, service: Service, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig
+) -> tuple[Any, RemotePainter | None]:
+    """``serve --rerun``: a recording painted from the service's own state, events and plans
+    (None, None without it)."""
+    if not args.rerun:
+        return None, None
+    from myarm_hil.app import viz
+    from myarm_hil.cli import open_rerun
+
+    recording = open_rerun(args.rerun, [f"robots/{args.robot_id}"], model)
+    painter = viz.RemotePainter(recording, model, scene, cfg)
+    rid = args.robot_id
+    service.telemetry.listeners.append(lambda kind, msg: painter.listener(rid, kind, msg))
+    service.plan_listeners.append(lambda plan: painter.plan(rid, plan))
+    return recording, painter
 
 
 def log_to_stderr() -> None:

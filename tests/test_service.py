@@ -714,14 +714,14 @@ def test_the_systemd_unit_runs_serve_and_restarts_on_failure() -> None:
     import configparser
     import shlex
 
-    from myarm_hil.cli import _parser
+    from myarm_hil.cli_args import parser
 
     unit = configparser.ConfigParser(strict=False, interpolation=None)
     unit.optionxform = str  # type: ignore[assignment,method-assign]  # systemd keys are case-sensitive
     unit.read(UNIT, encoding="utf-8")
     argv = shlex.split(unit["Service"]["ExecStart"])
     assert argv[0].endswith("/.venv/bin/myarm-hil") and argv[1] == "serve", argv
-    args = _parser().parse_args(argv[1:])  # every flag is one serve accepts
+    args = parser().parse_args(argv[1:])  # every flag is one serve accepts
     assert args.command == "serve" and args.backend.startswith("serial:///dev/ttyAMA0"), args
     assert unit["Service"]["Restart"] == "on-failure"
     assert unit["Install"]["WantedBy"] == "multi-user.target"
