@@ -367,7 +367,10 @@ class Service:
         if job is None:
             return False
         if not job.started:
-            self._start_planning(job)
+            if job.cancelled:  # a stop or a fault came in the same batch of commands
+                self._planning = None
+            else:
+                self._start_planning(job)
             return False
         if not job.finished:
             return False
