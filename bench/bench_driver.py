@@ -45,9 +45,10 @@ from myarm_hil.driver.backend import DEFAULT_FULL_SPEED, MyArmBackend, speed_per
 from myarm_hil.driver.link import BAUD, SerialLink
 from myarm_hil.driver.protocol import (
     Command,
-    encode_angles_reply_deg,
+    encode_angles_reply,
     encode_query,
     encode_send_angles_deg,
+    frame,
 )
 from myarm_hil.errors import LinkTimeout
 from myarm_hil.kinematics import ArmModel
@@ -58,7 +59,7 @@ from myarm_hil.sim_backend.emulator import FirmwareEmulator
 
 N = 7
 GET_ANGLES_REQUEST = len(encode_query(Command.GET_ANGLES))  # 5 bytes
-GET_ANGLES_REPLY = len(encode_angles_reply_deg([0.0] * N))  # 19 bytes
+GET_ANGLES_REPLY = len(frame(Command.GET_ANGLES, encode_angles_reply([0.0] * N)))  # 19 bytes
 SEND_ANGLES_FRAME = len(encode_send_angles_deg([0.0] * N, 50))  # 20 bytes
 CYCLE_BYTES = GET_ANGLES_REQUEST + GET_ANGLES_REPLY + SEND_ANGLES_FRAME  # 44 bytes
 BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit

@@ -154,7 +154,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["emulate"]:
-        from myarm_hil.sim_backend.emulator import main as emulate_main
+        from myarm_hil.cli_emulate import main as emulate_main
 
         return int(emulate_main(argv[1:]))
     args = _parser().parse_args(argv)

@@ -658,7 +658,7 @@ def _start_main(*args: str) -> subprocess.Popen[str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return subprocess.Popen(
-        [sys.executable, "-m", "myarm_hil.sim_backend.emulator", *args],
+        [sys.executable, "-m", "myarm_hil.cli", "emulate", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -704,7 +704,7 @@ def test_main_serves_a_pty_and_a_socket_and_exits_cleanly(
 
 
 def test_main_rejects_a_bad_address() -> None:
-    from myarm_hil.sim_backend.emulator import main
+    from myarm_hil.cli_emulate import main
 
     assert main(["--tcp", "nowhere"]) == 2
 

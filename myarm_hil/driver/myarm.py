@@ -7,7 +7,6 @@ sends one, is drained by the next query.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,7 +14,6 @@ import numpy as np
 from myarm_hil.driver import protocol as p
 from myarm_hil.driver.link import SerialLink
 from myarm_hil.driver.protocol import Command
-from myarm_hil.errors import ProtocolError
 from myarm_hil.kinematics.lie import Array
 
 
@@ -41,23 +39,23 @@ class MyArm:
     def _query(self, data: bytes, cmd: Command, retries: int | None = None) -> bytes:
         return self.link.request(data, cmd, retries=retries).payload
 
+    def _ask(self, cmd: Command, retries: int | None = None) -> bytes:
+        return self._query(p.encode_query(cmd), cmd, retries)
+
     def _flag(self, cmd: Command, retries: int | None = None) -> int:
-        return p.decode_u8(self._query(p.encode_query(cmd), cmd, retries), f"{p.command_name(cmd)} reply")
+        return p.decode_u8(self._ask(cmd, retries), f"{p.command_name(cmd)} reply")
 
     # -- identity
     def system_version(self) -> float:
         """Firmware version (the wire carries it ×10)."""
-        return self._flag(Command.GET_SYSTEM_VERSION) / 10.0
+        return p.decode_version(self._ask(Command.GET_SYSTEM_VERSION), "get-system-version reply")
 
     def basic_version(self) -> float:
-        return self._flag(Command.GET_BASIC_VERSION) / 10.0
+        return p.decode_version(self._ask(Command.GET_BASIC_VERSION), "get-basic-version reply")
 
     def error_information(self) -> int:
         """0 = no error; 1–7 joint over its limit (the controller's codes)."""
-        payload = self._query(p.encode_query(Command.GET_ERROR_INFORMATION), Command.GET_ERROR_INFORMATION)
-        if not payload:
-            raise ProtocolError("get-error-information reply has no payload")
-        return payload[-1]
+        return p.decode_error_information(self._ask(Command.GET_ERROR_INFORMATION))
 
     # -- power and servos
     def power_on(self) -> None:
@@ -95,10 +93,7 @@ class MyArm:
     # -- joints
     def angles(self, *, retries: int | None = None) -> Array:
         """Joint positions [rad] (``retries``: the link's own count unless given)."""
-        payload = self.link.request(
-            p.encode_query(Command.GET_ANGLES), Command.GET_ANGLES, retries=retries
-        ).payload
-        return np.array(p.decode_angles(payload))
+        return np.array(p.decode_angles(self._ask(Command.GET_ANGLES, retries)))
 
     def send_angles(self, q: Array, speed: int) -> None:
         """Joint targets [rad] at ``speed`` percent of the controller's full speed (1–100)."""
@@ -122,17 +117,16 @@ class MyArm:
         hi: list[float] = []
         for j in range(1, n + 1):
             for cmd, out in ((Command.GET_JOINT_MIN_ANGLE, lo), (Command.GET_JOINT_MAX_ANGLE, hi)):
-                payload = self._query(p.encode_joint_query(cmd, j), cmd)
-                out.append(math.radians(p.decode_joint_limit_deg(payload, j)))
+                out.append(p.decode_joint_limit(self._query(p.encode_joint_query(cmd, j), cmd), j))
         return np.array(lo), np.array(hi)
 
     # -- health
     def servo_health(self) -> ServoHealth:
         def seven(cmd: Command) -> tuple[int, ...]:
-            return p.decode_bytes7(self._query(p.encode_query(cmd), cmd), f"{p.command_name(cmd)} reply")
+            return p.decode_bytes7(self._ask(cmd), f"{p.command_name(cmd)} reply")
 
         return ServoHealth(
-            tuple(v / 10.0 for v in seven(Command.GET_SERVO_VOLTAGES)),
+            p.decode_voltages(self._ask(Command.GET_SERVO_VOLTAGES)),
             seven(Command.GET_SERVO_TEMPS),
             seven(Command.GET_SERVO_STATUS),
         )

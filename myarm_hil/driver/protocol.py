@@ -5,9 +5,12 @@ on the wire as big-endian int16 hundredths of a degree, truncated toward zero ex
 pymycobot's ``int(deg * 100)`` does (so our bytes equal the vendor library's); joint limits in
 tenths of a degree; speeds, flags and gripper values as one raw byte.
 
-Encoders come in two layers: ``*_deg`` functions take the vendor library's units and are
-byte-identical to it; the SI functions (radians) convert and call them. :class:`FrameParser`
-finds frames in any byte stream and :func:`decode_reply` turns a reply frame into SI values.
+Both ends of the wire are here. The driver's end: request encoders in two layers (``*_deg``
+functions take the vendor library's units and are byte-identical to it; the SI functions,
+radians, convert and call them), :class:`FrameParser`, which finds frames in any byte stream,
+and the ``decode_*`` reply decoders. The firmware's end, for the emulator: the
+``decode_*_request`` decoders and the ``encode_*_reply`` encoders. One module on purpose, over
+the usual size: each encoder sits beside its decoder, so the two ends cannot drift apart.
 """
 
 from __future__ import annotations
@@ -89,39 +92,6 @@ def command_name(cmd: int) -> str:
         return f"command 0x{cmd:02X}"
 
 
-# Commands whose sender expects a reply (the rest are fire-and-forget; motion ACKs are optional).
-QUERIES = frozenset(
-    {
-        Command.GET_ROBOT_VERSION,
-        Command.GET_SYSTEM_VERSION,
-        Command.GET_ROBOT_ID,
-        Command.GET_ERROR_INFORMATION,
-        Command.CLEAR_ERROR_INFORMATION,
-        Command.GET_ATOM_VERSION,
-        Command.IS_POWER_ON,
-        Command.IS_CONTROLLER_CONNECTED,
-        Command.READ_NEXT_ERROR,
-        Command.GET_FRESH_MODE,
-        Command.GET_ANGLES,
-        Command.GET_COORDS,
-        Command.IS_PAUSED,
-        Command.IS_IN_POSITION,
-        Command.IS_MOVING,
-        Command.GET_ENCODER,
-        Command.GET_ENCODERS,
-        Command.GET_JOINT_MIN_ANGLE,
-        Command.GET_JOINT_MAX_ANGLE,
-        Command.IS_SERVO_ENABLE,
-        Command.IS_ALL_SERVO_ENABLE,
-        Command.GET_GRIPPER_VALUE,
-        Command.GET_BASIC_VERSION,
-        Command.GET_ANGLES_COORDS,
-        Command.GET_SERVO_SPEEDS,
-        Command.GET_SERVO_VOLTAGES,
-        Command.GET_SERVO_STATUS,
-        Command.GET_SERVO_TEMPS,
-    }
-)
 # Motion commands pymycobot 4.0.7 waits on; the firmware may or may not acknowledge them.
 OPTIONAL_ACK = frozenset(
     {
@@ -416,8 +386,191 @@ def decode_int16s(payload: bytes, n: int, what: str) -> tuple[int, ...]:
     return _int16s(payload, n, what)
 
 
-def encode_angles_reply_deg(angles_deg: Sequence[float]) -> bytes:
-    """The firmware's GET_ANGLES reply (for the emulator): 7 × int16 deg × 100."""
-    if len(angles_deg) != N_JOINTS:
-        raise ProtocolError(f"angles reply needs {N_JOINTS} angles")
-    return frame(Command.GET_ANGLES, b"".join(_centideg(a, "angle") for a in angles_deg))
+def decode_joint_limit(payload: bytes, joint: int) -> float:
+    """GET_JOINT_MIN/MAX_ANGLE reply in radians."""
+    return math.radians(decode_joint_limit_deg(payload, joint))
+
+
+def decode_version(payload: bytes, what: str) -> float:
+    """A version reply (GET_SYSTEM/BASIC/ATOM_VERSION): one byte, the version × 10."""
+    return decode_u8(payload, what) / 10.0
+
+
+def decode_error_information(payload: bytes) -> int:
+    """GET_ERROR_INFORMATION reply: its last byte, 0 = no error, 1–7 a joint over its limit."""
+    if not payload:
+        raise ProtocolError("get-error-information reply has no payload")
+    return payload[-1]
+
+
+def decode_voltages(payload: bytes) -> tuple[float, ...]:
+    """GET_SERVO_VOLTAGES reply: seven bytes, volts × 10 → [V]."""
+    return tuple(v / 10.0 for v in decode_bytes7(payload, "get-servo-voltages reply"))
+
+
+# ------------------------------------------------------------------- the firmware's side
+# What the controller reads from a request and what it writes in a reply, for the emulator:
+# beside the driver's encoders and decoders, so the two ends of the wire cannot drift apart.
+# Request decoders raise ProtocolError on a payload the firmware cannot use (it ignores such
+# a frame); reply encoders saturate at the int16 range, as the firmware's conversion does.
+
+# Encoder counts: 4096 a turn, 2048 at zero (the servos' 12-bit magnetic encoders).
+ENCODER_ZERO = 2048
+ENCODER_PER_RAD = 4096 / (2.0 * math.pi)
+
+
+def _need_length(payload: bytes, what: str, *sizes: int) -> None:
+    if len(payload) not in sizes:
+        expected = " or ".join(map(str, sizes))
+        raise ProtocolError(f"{what}: payload of {len(payload)} bytes, expected {expected}")
+
+
+def _joint_of(payload: bytes, lo: int = 1) -> int:
+    if not payload or not lo <= payload[0] <= N_JOINTS:
+        raise ProtocolError(f"joint id must be in [{lo}, {N_JOINTS}]")
+    return payload[0]
+
+
+def _radians_of(payload: bytes) -> list[float]:
+    """Big-endian int16 hundredths of a degree → [rad]."""
+    return [math.radians(v / 100.0) for v in struct.unpack(f">{len(payload) // 2}h", payload)]
+
+
+def decode_send_angles_request(payload: bytes) -> tuple[list[float], int]:
+    """SEND_ANGLES → (7 joint targets [rad], the speed byte as sent, unchecked)."""
+    _need_length(payload, "send-angles", 2 * N_JOINTS + 1)
+    return _radians_of(payload[:-1]), payload[-1]
+
+
+def decode_send_angle_request(payload: bytes) -> tuple[int, float, int]:
+    """SEND_ANGLE → (joint 1–7, its target [rad], the speed byte as sent, unchecked)."""
+    _need_length(payload, "send-angle", 4)
+    return _joint_of(payload), _radians_of(payload[1:3])[0], payload[3]
+
+
+def decode_is_in_position_request(payload: bytes) -> list[float] | None:
+    """IS_IN_POSITION → the 7 joint angles [rad] asked about, or ``None`` for coordinates."""
+    if not payload or payload[0] not in (0, 1):
+        raise ProtocolError("is-in-position needs the flag byte 0 (angles) or 1 (coords) first")
+    if payload[0] == 1:
+        _need_length(payload, "is-in-position (coords)", 13)
+        return None
+    _need_length(payload, "is-in-position", 1 + 2 * N_JOINTS)
+    return _radians_of(payload[1:])
+
+
+def decode_joint_request(payload: bytes) -> int:
+    """The joint 1–7 of a per-joint query (GET_JOINT_MIN/MAX_ANGLE, IS_SERVO_ENABLE, GET_ENCODER)."""
+    _need_length(payload, "per-joint query", 1)
+    return _joint_of(payload)
+
+
+def decode_release_servo_request(payload: bytes) -> int:
+    """RELEASE_SERVO → joint 1–7 (a second byte, the release mode, is allowed and unused)."""
+    _need_length(payload, "release-servo", 1, 2)
+    return _joint_of(payload)
+
+
+def decode_focus_servo_request(payload: bytes) -> int:
+    """FOCUS_SERVO → joint 1–7, or 0 for every servo."""
+    _need_length(payload, "focus-servo", 1)
+    return _joint_of(payload, lo=0)
+
+
+def decode_release_all_servos_request(payload: bytes) -> int | None:
+    """RELEASE_ALL_SERVOS → its release-mode byte as sent (unchecked), ``None`` without one."""
+    _need_length(payload, "release-all-servos", 0, 1)
+    return payload[0] if payload else None
+
+
+def decode_set_fresh_mode_request(payload: bytes) -> int:
+    """SET_FRESH_MODE → 1 (newest target wins) or 0 (queue)."""
+    _need_length(payload, "set-fresh-mode", 1)
+    if payload[0] not in (0, 1):
+        raise ProtocolError("fresh mode must be 0 or 1")
+    return payload[0]
+
+
+def decode_set_joint_limit_request(payload: bytes) -> tuple[int, float]:
+    """SET_JOINT_MIN / SET_JOINT_MAX → (joint 1–7, the limit [rad] from its int16 deg × 10)."""
+    _need_length(payload, "set-joint-limit", 3)
+    (raw,) = struct.unpack(">h", payload[1:])
+    return _joint_of(payload), math.radians(raw / 10.0)
+
+
+def decode_gripper_state_request(payload: bytes) -> int:
+    """SET_GRIPPER_STATE → its flag byte as sent (0 open, 1 close, others leave it)."""
+    _need_length(payload, "set-gripper-state", 2, 3)
+    return payload[0]
+
+
+def decode_gripper_value_request(payload: bytes) -> int:
+    """SET_GRIPPER_VALUE → the opening 0–100."""
+    _need_length(payload, "set-gripper-value", 2, 3)
+    if payload[0] > 100:
+        raise ProtocolError("gripper value must be in [0, 100]")
+    return payload[0]
+
+
+def decode_color_request(payload: bytes) -> tuple[int, int, int]:
+    """SET_COLOR → (red, green, blue)."""
+    _need_length(payload, "set-color", 3)
+    return payload[0], payload[1], payload[2]
+
+
+def _saturated(values: Iterable[int]) -> bytes:
+    return b"".join(struct.pack(">h", max(-32768, min(32767, v))) for v in values)
+
+
+def _truncated(q: float, scale: float) -> int:
+    """[rad] → degrees × ``scale``, truncated toward zero once float noise is rounded off (so a
+    target sent as 28 hundredths reads back as 28, not 27)."""
+    return int(round(math.degrees(q) * scale, 6))
+
+
+def encode_angles_reply(q: Iterable[float]) -> bytes:
+    """GET_ANGLES reply payload: joint positions [rad] as int16 deg × 100."""
+    return _saturated(_truncated(x, 100.0) for x in q)
+
+
+def encode_u8_reply(value: int, what: str) -> bytes:
+    """A one-byte reply payload (flags, modes, the gripper's opening); raises ProtocolError
+    outside [0, 255]."""
+    return _u8(value, what)
+
+
+def encode_version_reply(version: float) -> bytes:
+    """A version reply payload: the version × 10 in one byte."""
+    return _u8(round(version * 10.0), "version × 10")
+
+
+def encode_joint_limit_reply(joint: int, q: float) -> bytes:
+    """GET_JOINT_MIN/MAX_ANGLE reply payload ``[id, int16 deg × 10]`` from a limit [rad]."""
+    return _joint_id(joint) + _saturated((_truncated(q, 10.0),))
+
+
+def encode_joint_flag_reply(joint: int, flag: int) -> bytes:
+    """IS_SERVO_ENABLE reply payload ``[id, state]``."""
+    return _joint_id(joint) + _u8(flag, "servo state")
+
+
+def encode_encoders_reply(q: Iterable[float]) -> bytes:
+    """GET_ENCODERS (or, with one joint, GET_ENCODER) reply payload from positions [rad]."""
+    return _saturated(ENCODER_ZERO + int(x * ENCODER_PER_RAD) for x in q)
+
+
+def encode_servo_speeds_reply(dq: Iterable[float]) -> bytes:
+    """GET_SERVO_SPEEDS reply payload: |velocity| [rad/s] in encoder counts per second."""
+    return _saturated(int(abs(v) * ENCODER_PER_RAD) for v in dq)
+
+
+def encode_bytes7_reply(values: Sequence[int], what: str) -> bytes:
+    """Seven one-byte values, one per servo (status bits, temperatures [°C], error codes)."""
+    if len(values) != N_JOINTS:
+        raise ProtocolError(f"{what}: needs {N_JOINTS} values, got {len(values)}")
+    return b"".join(_u8(v, what) for v in values)
+
+
+def encode_voltages_reply(volts: Sequence[float]) -> bytes:
+    """GET_SERVO_VOLTAGES reply payload from seven voltages [V] (volts × 10 a byte)."""
+    return encode_bytes7_reply([round(v * 10.0) for v in volts], "servo voltage × 10")
