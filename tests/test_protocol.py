@@ -1,14 +1,16 @@
 """Tests for the wire codec (myarm_hil.driver.protocol).
 
-Four kinds of evidence:
+Five kinds of evidence:
 
-* golden frames: the example frames of /work/shared/reference/myarm-serial-protocol.md §2, which
-  were recorded from pymycobot 4.0.7;
+* golden frames: example frames of the myArm serial protocol, recorded from pymycobot 4.0.7
+  (the "doc" of the comments below);
 * pymycobot 4.0.7 as a live oracle: its ``MyArm`` opens the slave side of a real pseudo-terminal
   and this file plays the Atom on the master side, so the bytes compared are the bytes pymycobot
   actually wrote to a serial port, and its decoders read the replies we send;
 * properties of the streaming parser (hypothesis), over clean and hostile byte streams;
-* the error contract: bad input to an encoder or a decoder raises ProtocolError, nothing else.
+* the error contract: bad input to an encoder or a decoder raises ProtocolError, nothing else;
+* round trips between the two ends: each request encoder (the driver's) against its decoder
+  (the firmware's, the emulator's), and each reply encoder against the driver's decoder.
 
 pymycobot is a test dependency only; the package never imports it.
 """
@@ -37,15 +39,36 @@ from myarm_hil.driver.protocol import (
     decode_angles,
     decode_angles_deg,
     decode_bytes7,
+    decode_color_request,
+    decode_error_information,
+    decode_focus_servo_request,
+    decode_gripper_state_request,
+    decode_gripper_value_request,
     decode_int16s,
+    decode_is_in_position_request,
     decode_joint_flag,
+    decode_joint_limit,
     decode_joint_limit_deg,
+    decode_joint_request,
+    decode_release_all_servos_request,
+    decode_release_servo_request,
+    decode_send_angle_request,
+    decode_send_angles_request,
+    decode_set_fresh_mode_request,
+    decode_set_joint_limit_request,
     decode_u8,
+    decode_version,
+    decode_voltages,
+    encode_angles_reply,
+    encode_bytes7_reply,
     encode_color,
+    encode_encoders_reply,
     encode_focus_servo,
     encode_gripper_state,
     encode_gripper_value,
     encode_is_in_position_deg,
+    encode_joint_flag_reply,
+    encode_joint_limit_reply,
     encode_joint_query,
     encode_query,
     encode_release_all_servos,
@@ -54,8 +77,12 @@ from myarm_hil.driver.protocol import (
     encode_send_angle_deg,
     encode_send_angles,
     encode_send_angles_deg,
+    encode_servo_speeds_reply,
     encode_set_fresh_mode,
     encode_set_joint_limit_deg,
+    encode_u8_reply,
+    encode_version_reply,
+    encode_voltages_reply,
     frame,
 )
 from myarm_hil.errors import ProtocolError
@@ -882,3 +909,216 @@ def test_encode_then_decode_round_trips_to_the_truncated_hundredth(angles: list[
     for a, b in zip(angles, back, strict=True):
         assert b == int(a * 100) / 100
         assert abs(a - b) < 0.01 + 1e-9
+
+
+# ============================================= 6. the firmware's end: round trips both ways
+
+# Every int16 the wire carries, in degrees: hundredths (angles) and tenths (joint limits).
+centidegs = st.integers(-32768, 32767).map(lambda k: k / 100)
+decidegs = st.integers(-32768, 32767).map(lambda k: k / 10)
+wire_angles = st.one_of(
+    centidegs, st.floats(-327.68, 327.67), st.sampled_from([*TRAPS, *(-t for t in TRAPS)])
+)
+
+
+def _wire_deg(deg: float) -> float:
+    """What the wire carries for ``deg``: hundredths, truncated toward zero."""
+    return int(deg * 100) / 100
+
+
+@PARSER
+@given(angles=st.lists(wire_angles, min_size=7, max_size=7), speed=speeds)
+def test_send_angles_request_round_trips(angles: list[float], speed: int) -> None:
+    (got,) = FrameParser().feed(encode_send_angles_deg(angles, speed))
+    q, speed_back = decode_send_angles_request(got.payload)
+    assert speed_back == speed
+    assert q == [math.radians(_wire_deg(a)) for a in angles]
+    # The SI encoder's bytes decode to the same radians as its degree twin's.
+    (si,) = FrameParser().feed(encode_send_angles(q, speed))
+    assert decode_send_angles_request(si.payload)[0] == pytest.approx(q, abs=math.radians(0.01))
+
+
+@PARSER
+@given(joint=joints, angle=wire_angles, speed=speeds)
+def test_send_angle_request_round_trips(joint: int, angle: float, speed: int) -> None:
+    (got,) = FrameParser().feed(encode_send_angle_deg(joint, angle, speed))
+    assert decode_send_angle_request(got.payload) == (joint, math.radians(_wire_deg(angle)), speed)
+    (si,) = FrameParser().feed(encode_send_angle(joint, math.radians(angle), speed))
+    j, q, s = decode_send_angle_request(si.payload)
+    assert (j, s) == (joint, speed) and abs(math.degrees(q) - angle) < 0.01 + 1e-9
+
+
+@PARSER
+@given(angles=st.lists(wire_angles, min_size=7, max_size=7))
+def test_is_in_position_request_round_trips(angles: list[float]) -> None:
+    (got,) = FrameParser().feed(encode_is_in_position_deg(angles))
+    assert decode_is_in_position_request(got.payload) == [math.radians(_wire_deg(a)) for a in angles]
+
+
+@PARSER
+@given(joint=joints, limit=st.one_of(decidegs, st.floats(-3276.8, 3276.7)), upper=st.booleans())
+def test_set_joint_limit_request_round_trips(joint: int, limit: float, upper: bool) -> None:
+    cmd = Command.SET_JOINT_MAX if upper else Command.SET_JOINT_MIN
+    (got,) = FrameParser().feed(encode_set_joint_limit_deg(cmd, joint, limit))
+    assert got.cmd == cmd
+    assert decode_set_joint_limit_request(got.payload) == (joint, math.radians(int(limit * 10) / 10))
+
+
+def test_small_requests_round_trip_over_their_whole_range() -> None:
+    def payload(wire: bytes) -> bytes:
+        (got,) = FrameParser().feed(wire)
+        return got.payload
+
+    for joint in range(1, 8):
+        for cmd in (Command.GET_JOINT_MIN_ANGLE, Command.GET_JOINT_MAX_ANGLE, Command.IS_SERVO_ENABLE):
+            assert decode_joint_request(payload(encode_joint_query(cmd, joint))) == joint
+        assert decode_release_servo_request(payload(encode_release_servo(joint))) == joint
+    for joint in range(8):  # 0 = every servo
+        assert decode_focus_servo_request(payload(encode_focus_servo(joint))) == joint
+    for mode, back in ((None, None), (0, 0), (1, 1), (False, 0), (True, 1)):
+        assert decode_release_all_servos_request(payload(encode_release_all_servos(mode))) == back
+    for mode in (0, 1):
+        assert decode_set_fresh_mode_request(payload(encode_set_fresh_mode(mode))) == mode
+    for flag in (0, 1, 254):
+        for speed in (1, 100):
+            assert decode_gripper_state_request(payload(encode_gripper_state(flag, speed))) == flag
+    for value in range(101):
+        assert decode_gripper_value_request(payload(encode_gripper_value(value, 50))) == value
+    for rgb in ((0, 0, 0), (255, 255, 255), (255, 0, 10), (1, 128, 254)):
+        assert decode_color_request(payload(encode_color(*rgb))) == rgb
+
+
+def test_coordinate_is_in_position_request_decodes_to_none() -> None:
+    assert decode_is_in_position_request(b"\x01" + bytes(12)) is None
+
+
+BAD_REQUESTS = [
+    pytest.param(lambda: decode_send_angles_request(bytes(14)), id="send_angles no speed"),
+    pytest.param(lambda: decode_send_angles_request(bytes(16)), id="send_angles 16 bytes"),
+    pytest.param(lambda: decode_send_angle_request(b"\x01\x00\x00"), id="send_angle 3 bytes"),
+    pytest.param(lambda: decode_send_angle_request(b"\x00\x00\x00\x32"), id="send_angle joint 0"),
+    pytest.param(lambda: decode_send_angle_request(b"\x08\x00\x00\x32"), id="send_angle joint 8"),
+    pytest.param(lambda: decode_is_in_position_request(b""), id="is_in_position empty"),
+    pytest.param(lambda: decode_is_in_position_request(b"\x02" + bytes(14)), id="is_in_position flag 2"),
+    pytest.param(lambda: decode_is_in_position_request(b"\x00" + bytes(13)), id="is_in_position short"),
+    pytest.param(lambda: decode_is_in_position_request(b"\x01" + bytes(14)), id="is_in_position coords 15"),
+    pytest.param(lambda: decode_joint_request(b""), id="joint query empty"),
+    pytest.param(lambda: decode_joint_request(b"\x00"), id="joint query 0"),
+    pytest.param(lambda: decode_joint_request(b"\x01\x01"), id="joint query 2 bytes"),
+    pytest.param(lambda: decode_release_servo_request(b"\x08"), id="release_servo 8"),
+    pytest.param(lambda: decode_release_servo_request(b"\x01\x00\x00"), id="release_servo 3 bytes"),
+    pytest.param(lambda: decode_focus_servo_request(b"\x08"), id="focus_servo 8"),
+    pytest.param(lambda: decode_release_all_servos_request(b"\x00\x00"), id="release_all 2 bytes"),
+    pytest.param(lambda: decode_set_fresh_mode_request(b"\x02"), id="fresh mode 2"),
+    pytest.param(lambda: decode_set_fresh_mode_request(b""), id="fresh mode empty"),
+    pytest.param(lambda: decode_set_joint_limit_request(b"\x01\x00"), id="joint limit 2 bytes"),
+    pytest.param(lambda: decode_set_joint_limit_request(b"\x09\x00\x00"), id="joint limit joint 9"),
+    pytest.param(lambda: decode_gripper_state_request(b"\x00"), id="gripper state 1 byte"),
+    pytest.param(lambda: decode_gripper_value_request(b"\x65\x32"), id="gripper value 101"),
+    pytest.param(lambda: decode_gripper_value_request(b"\x32\x32\x32\x32"), id="gripper value 4 bytes"),
+    pytest.param(lambda: decode_color_request(b"\x00\x00"), id="color 2 bytes"),
+]
+
+
+@pytest.mark.parametrize("decode", BAD_REQUESTS)
+def test_request_decoder_rejects_what_the_firmware_cannot_use(decode: Callable[[], object]) -> None:
+    with pytest.raises(ProtocolError):
+        decode()
+
+
+@PARSER
+@given(raw=st.lists(int16s, min_size=7, max_size=7))
+def test_angles_reply_round_trips_every_int16(raw: list[int]) -> None:
+    # A reading of whole hundredths (what a target sent on the wire becomes) reads back exactly.
+    payload = encode_angles_reply([math.radians(k / 100) for k in raw])
+    assert decode_angles_deg(payload) == [k / 100 for k in raw]
+    assert decode_angles(payload) == [math.radians(k / 100) for k in raw]
+
+
+@PARSER
+@given(q=st.lists(st.floats(-10.0, 10.0), min_size=7, max_size=7))
+def test_angles_reply_truncates_toward_zero_and_saturates(q: list[float]) -> None:
+    back = decode_angles_deg(encode_angles_reply(q))
+    for x, b in zip(q, back, strict=True):
+        deg = math.degrees(x)
+        if deg >= 327.67:
+            assert b == 327.67
+        elif deg <= -327.68:
+            assert b == -327.68
+        else:
+            assert abs(b) <= abs(deg) + 1e-6 and abs(deg - b) < 0.01 + 1e-6  # toward zero
+            assert b == 0.0 or math.copysign(1.0, b) == math.copysign(1.0, deg)
+
+
+def test_angles_reply_edges() -> None:
+    edges = [0.0, -0.0, math.radians(327.67), math.radians(-327.68), 1e3, -1e3, math.radians(-0.009)]
+    assert decode_angles_deg(encode_angles_reply(edges)) == [0.0, 0.0, 327.67, -327.68, 327.67, -327.68, 0.0]
+    # The truncation traps come back as sent: float noise is rounded off before truncating.
+    traps = [0.29, -1.15, 4.35, -0.57, 2.01, -0.07, 0.01]
+    assert decode_angles_deg(encode_angles_reply([math.radians(d) for d in traps])) == traps
+
+
+@PARSER
+@given(joint=joints, raw=int16s)
+def test_joint_limit_reply_round_trips(joint: int, raw: int) -> None:
+    payload = encode_joint_limit_reply(joint, math.radians(raw / 10))
+    assert decode_joint_limit_deg(payload, joint) == raw / 10
+    assert decode_joint_limit(payload, joint) == math.radians(raw / 10)
+
+
+def test_joint_limit_reply_saturates() -> None:
+    assert decode_joint_limit_deg(encode_joint_limit_reply(3, 1e4), 3) == 3276.7
+    assert decode_joint_limit_deg(encode_joint_limit_reply(3, -1e4), 3) == -3276.8
+    assert decode_joint_limit_deg(encode_joint_limit_reply(2, math.radians(-70.05)), 2) == -70.0
+
+
+def test_one_byte_replies_round_trip_over_their_whole_range() -> None:
+    for value in range(256):
+        assert decode_u8(encode_u8_reply(value, "flag"), "flag") == value
+        assert decode_version(encode_version_reply(value / 10), "version") == value / 10
+        assert decode_error_information(encode_u8_reply(value, "error")) == value
+    for bad in (-1, 256):
+        with pytest.raises(ProtocolError):
+            encode_u8_reply(bad, "flag")
+    with pytest.raises(ProtocolError):
+        encode_version_reply(25.6)
+    for joint in range(1, 8):
+        for state in (0, 1, 255):
+            assert decode_joint_flag(encode_joint_flag_reply(joint, state), joint) == state
+
+
+def test_seven_byte_replies_round_trip() -> None:
+    for values in ([0] * 7, [255] * 7, list(range(7)), [34] * 7):
+        assert decode_bytes7(encode_bytes7_reply(values, "temps"), "temps") == tuple(values)
+        volts = [v / 10 for v in values]
+        assert decode_voltages(encode_voltages_reply(volts)) == tuple(volts)
+    with pytest.raises(ProtocolError):
+        encode_bytes7_reply([0] * 6, "temps")
+    with pytest.raises(ProtocolError):
+        encode_voltages_reply([25.6] * 7)
+
+
+@PARSER
+@given(q=st.lists(st.floats(-60.0, 60.0), min_size=7, max_size=7))
+def test_encoder_and_speed_replies_round_trip_in_counts(q: list[float]) -> None:
+    def counts(c: int) -> int:
+        return max(-32768, min(32767, c))
+
+    per_rad = 4096 / (2 * math.pi)
+    encoders = tuple(counts(2048 + int(x * per_rad)) for x in q)
+    assert decode_int16s(encode_encoders_reply(q), 7, "encoders") == encoders
+    assert decode_int16s(encode_encoders_reply(q[:1]), 1, "encoder") == encoders[:1]
+    speeds = tuple(counts(int(abs(x) * per_rad)) for x in q)
+    assert decode_int16s(encode_servo_speeds_reply(q), 7, "speeds") == speeds
+
+
+def test_encoder_reply_edges() -> None:
+    half_turn = math.pi
+    assert decode_int16s(encode_encoders_reply([0.0, half_turn, -half_turn, 1e3, -1e3]), 5, "enc") == (
+        2048,
+        4096,
+        0,
+        32767,
+        -32768,
+    )
+    assert decode_int16s(encode_servo_speeds_reply([-half_turn, 1e3]), 2, "speeds") == (2048, 32767)
