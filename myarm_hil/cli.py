@@ -48,7 +48,7 @@ EXIT_INTERRUPTED = 130  # Ctrl-C, during planning or motion alike (128 + SIGINT,
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["emulate"]:
-        from myarm_hil.sim_backend.emulator import main as emulate_main
+        from myarm_hil.cli_emulate import main as emulate_main
 
         return int(emulate_main(argv[1:]))
     args = parser().parse_args(argv)
