@@ -37,7 +37,7 @@ from myarm_hil.kinematics.ik import reach_check
 from myarm_hil.kinematics.lie import adjoint, exp6, inv_T, log6, make_T, pose_error, rot_x
 
 SEED = 7
-TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z down, x along +x_s (task-spec §1)
+TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z down, x along +x_s (the task's grasp convention)
 GRASP = make_T(TOOL_DOWN, np.array([0.175, 0.025, 0.030]))
 HOVER_REPORT = make_T(TOOL_DOWN, np.array([0.175, -0.005, 0.280]))
 # Tool pointing straight up, low and close to the base: the wrist centre is 0.23 m from the
@@ -468,7 +468,7 @@ def test_ik_wrong_seed_shape_raises_kinematics_error(report: ArmModel, seed: np.
 def test_ik_rejects_a_target_that_is_not_a_rigid_transform(report: ArmModel, which: str) -> None:
     T = GRASP.copy()
     if which == "rotation":
-        # The report's rounded place rotation, never re-orthonormalised (task-spec §7.7).
+        # The course report's place rotation rounded to 3 digits, never re-orthonormalised.
         T[:3, :3] = np.array([[0.707, 0.707, 0.0], [0.0, 0.0, -1.0], [-0.707, 0.707, 0.0]])
     else:
         T[3, 3] = 2.0

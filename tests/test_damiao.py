@@ -1,5 +1,5 @@
 """The Damiao MIT-mode codec (myarm_hil.driver.damiao): golden frames worked out by hand from the
-documented packing (reference/myarm-serial-protocol.md §6), the scaling checked against
+documented MIT-mode packing (see the module docstring of myarm_hil.driver.damiao), the scaling checked against
 pymycobot's own DM_CAN functions (the vendor library as oracle), round trips, and one error
 for every frame the codec cannot carry."""
 

@@ -111,3 +111,13 @@ def test_the_rules_catch_a_forbidden_arrow() -> None:
     assert _allowed("sim_backend", "myarm_hil.driver.protocol")
     assert _allowed("rigs", "myarm_hil.sim_backend.emulator")
     assert _allowed("app", "myarm_hil.supervisor.records")
+
+
+def test_the_design_document_names_every_module() -> None:
+    design = (PACKAGE.parent / "docs" / "design.md").read_text(encoding="utf-8")
+    unnamed = [
+        str(path.relative_to(PACKAGE.parent))
+        for _, path in _modules()
+        if path.name != "__init__.py" and path.name not in design and f"{path.stem}.py" not in design
+    ]
+    assert not unnamed, f"docs/design.md does not name {unnamed}: add them to its module map"

@@ -1,6 +1,6 @@
 """Tests for myarm_hil.supervisor.scene: task frames, waypoints and keep-out geometry.
 
-The numbers are the default scene's (config/scene.toml, task-spec.md §1): box x 0…0.20,
+The numbers are the default scene's (config/scene.toml): box x 0…0.20,
 y 0.10…0.15, z 0…0.20; a 0.05 square hole through it along +y, tilted 45° about y; a 0.05 cube.
 """
 

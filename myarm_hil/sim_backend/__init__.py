@@ -1,1 +1,2 @@
-"""Backends without hardware: the in-process kinematic simulator (and, later, the emulator)."""
+"""Backends without hardware: the kinematic simulator (``sim://``), the myArm firmware emulator
+and the Damiao motor emulator."""
