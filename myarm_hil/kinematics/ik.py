@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,19 +104,7 @@ def ik(
     maximise ``score`` — by default the worst joint margin — keeping the pose.
     """
     value = score if score is not None else (lambda x: float(np.min(joint_margin(model, x))))
-    T_target = np.asarray(T_target, dtype=np.float64)
-    if T_target.shape != (4, 4) or not all_finite(T_target):
-        raise KinematicsError("T_target must be a finite 4×4 transform")
-    R = T_target[:3, :3]
-    if (
-        float(abs(R.T @ R - np.eye(3)).max()) > 1e-6
-        or np.linalg.det(R) < 0.0
-        or T_target[3].tolist() != [0.0, 0.0, 0.0, 1.0]
-    ):
-        raise KinematicsError(
-            "T_target is not a rigid transform (RᵀR ≠ I, det R < 0 or bottom row ≠ [0 0 0 1]); "
-            "re-orthonormalise rounded rotations first"
-        )
+    T_target = _rigid(T_target)
     far = reach_check(model, T_target)
     if far:
         return IKResult(
@@ -129,17 +117,11 @@ def ik(
             0,
             far,
         )
-    rng = np.random.default_rng(rng_seed)
-    seed_list = [checked_q(model, s) for s in seeds]
-    if model.n == FIRST_GUESS.size:
-        seed_list.append(FIRST_GUESS.copy())
     total_iterations = 0
     best: tuple[float, Array, float, float] | None = None  # (score, q, pos err, rot err)
     best_fail: tuple[float, Array, float, float] | None = None  # (score, q, ...)
     attempts = 0
-    n_tries = len(seed_list) + restarts
-    for attempt in range(n_tries):
-        seed = seed_list[attempt] if attempt < len(seed_list) else rng.uniform(model.q_min, model.q_max)
+    for seed in _seeds(model, seeds, restarts, rng_seed):
         attempts += 1
         q, it, converged = _newton(model, T_target, seed, tol_position, tol_rotation, max_iterations)
         total_iterations += it
@@ -159,29 +141,66 @@ def ik(
         if best_fail is None or v > best_fail[0]:
             best_fail = (v, q, ep, er)
     if best_fail is not None:
-        v, q, ep, er = best_fail
-        margin = float(np.min(joint_margin(model, q)))
-        why = (
-            f"best joint margin {math.degrees(margin):.2f}° < required "
-            f"{math.degrees(min_margin):.2f}° ({_worst_joint(model, q)})"
-            if margin < min_margin
-            else f"every solution fails the caller's check (best score {v:.4f} < {min_score:.4f})"
-        )
-        return IKResult(IKStatus.MARGIN, q, ep, er, margin, attempts, total_iterations, why)
+        return _short_of_margin(model, best_fail, min_margin, min_score, attempts, total_iterations)
     if best is None:
         raise KinematicsError("ik: no seeds and no restarts: nothing to try")
     _, q, ep, er = best
-    return IKResult(
-        IKStatus.NOT_CONVERGED,
-        q,
-        ep,
-        er,
-        float(np.min(joint_margin(model, q))),
-        attempts,
-        total_iterations,
+    why = (
         f"no solution inside the joint limits after {attempts} attempts "
-        f"(closest: {ep * 1000:.1f} mm, {math.degrees(er):.1f}° away)",
+        f"(closest: {ep * 1000:.1f} mm, {math.degrees(er):.1f}° away)"
     )
+    margin = float(np.min(joint_margin(model, q)))
+    return IKResult(IKStatus.NOT_CONVERGED, q, ep, er, margin, attempts, total_iterations, why)
+
+
+def _seeds(model: ArmModel, seeds: Iterable[Array], restarts: int, rng_seed: int) -> Iterator[Array]:
+    """The caller's seeds, :data:`FIRST_GUESS`, then ``restarts`` deterministic random
+    configurations inside the limits."""
+    given = [checked_q(model, s) for s in seeds]  # all checked before the first is tried
+    yield from given
+    if model.n == FIRST_GUESS.size:
+        yield FIRST_GUESS.copy()
+    rng = np.random.default_rng(rng_seed)
+    for _ in range(restarts):
+        yield rng.uniform(model.q_min, model.q_max)
+
+
+def _rigid(T_target: Array) -> Array:
+    """``T_target`` as a float array, checked to be a finite rigid transform (KinematicsError)."""
+    T_target = np.asarray(T_target, dtype=np.float64)
+    if T_target.shape != (4, 4) or not all_finite(T_target):
+        raise KinematicsError("T_target must be a finite 4×4 transform")
+    R = T_target[:3, :3]
+    if (
+        float(abs(R.T @ R - np.eye(3)).max()) > 1e-6
+        or np.linalg.det(R) < 0.0
+        or T_target[3].tolist() != [0.0, 0.0, 0.0, 1.0]
+    ):
+        raise KinematicsError(
+            "T_target is not a rigid transform (RᵀR ≠ I, det R < 0 or bottom row ≠ [0 0 0 1]); "
+            "re-orthonormalise rounded rotations first"
+        )
+    return T_target
+
+
+def _short_of_margin(
+    model: ArmModel,
+    best_fail: tuple[float, Array, float, float],
+    min_margin: float,
+    min_score: float,
+    attempts: int,
+    iterations: int,
+) -> IKResult:
+    """The result when solutions converged but none had the margin (or the caller's score)."""
+    v, q, ep, er = best_fail
+    margin = float(np.min(joint_margin(model, q)))
+    why = (
+        f"best joint margin {math.degrees(margin):.2f}° < required "
+        f"{math.degrees(min_margin):.2f}° ({_worst_joint(model, q)})"
+        if margin < min_margin
+        else f"every solution fails the caller's check (best score {v:.4f} < {min_score:.4f})"
+    )
+    return IKResult(IKStatus.MARGIN, q, ep, er, margin, attempts, iterations, why)
 
 
 def _worst_joint(model: ArmModel, q: Array) -> str:

@@ -247,6 +247,8 @@ class Supervisor:
     def _tick(self, k: int, t: float) -> TickRecord:
         """read → update → limit → write; raises SafetyViolation / BackendError for a check that
         fails before the command (the run latches it)."""
+        # One function, 60 lines, on purpose: the tick is the hot path (its instruction count is
+        # a tracked figure), and each step it calls out to is already its own method.
         dt = self.cfg.dt
         state = self._read()
         # The law at the step's midpoint: J there, V_d there. The arm moves at the command sent

@@ -139,6 +139,8 @@ def limit_command(
     allow_channel: bool = False,
 ) -> SafetyResult:
     """Turn a joint velocity request [rad/s] into the command actually sent."""
+    # Read top to bottom as the numbered steps of the module docstring; about 60 lines because it
+    # runs every tick and its joint-band and geometry steps are already functions of their own.
     model, cfg = ctx.model, ctx.cfg
     reasons: list[Limit] = []
     if not all_finite(dq_request):
