@@ -180,11 +180,6 @@ class DmBusEmulator:
         with self._lock:
             return self.motors[joint].state
 
-    @property
-    def gripper_opening(self) -> float:
-        with self._lock:
-            return self.sim.read().gripper
-
     def inject(self, kind: str, *, joint: int | None = None, count: int = 1, code: int = 0xB) -> None:
         """A fault on one joint's motor (``joint``, 0-based; None for ``bus_off``)."""
         if kind not in FAULT_KINDS:

@@ -11,7 +11,6 @@ computed once.
 from __future__ import annotations
 
 import bisect
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -218,8 +217,3 @@ class Trajectory:
         """V_d alone at time t."""
         i, local = self.locate(t)
         return self.segments[i].twist(local)
-
-
-def concat(parts: Sequence[Segment | Hold]) -> Trajectory:
-    """A trajectory of the given segments, dropping zero-length ones."""
-    return Trajectory(tuple(p for p in parts if p.duration > 0.0))

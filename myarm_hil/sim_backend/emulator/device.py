@@ -97,7 +97,6 @@ class FirmwareEmulator:
         self._faults: deque[Fault] = deque()
         # Every reply an injected fault changed: (time.monotonic(), kind, command byte).
         self.fault_log: deque[tuple[float, str, int]] = deque(maxlen=RECORD_LIMIT)
-        self._replies_sent = 0
         self._loop = LinkLoop(self._answer, self._emit)
         self._closed = False
 
@@ -223,7 +222,6 @@ class FirmwareEmulator:
             data, changed = damage(fault, reply.cmd, reply.data)
             if changed:
                 self.fault_log.append((time.monotonic(), fault.kind, reply.cmd))
-        self._replies_sent += 1
         self._loop.write(link, data)
 
     # ------------------------------------------------------------------ observation
@@ -330,11 +328,6 @@ class FirmwareEmulator:
         """Frames of known commands whose payload could not be used, by code."""
         with self._lock:
             return Counter(self._fw.malformed)
-
-    @property
-    def replies_sent(self) -> int:
-        """Reply frames written (faulted ones included, dropped ones not)."""
-        return self._replies_sent
 
     @property
     def faults_pending(self) -> int:
