@@ -21,7 +21,6 @@ from myarm_hil.supervisor.trajectory import (
     Hold,
     Segment,
     Trajectory,
-    concat,
     peak_rate,
     time_scaling,
 )
@@ -476,18 +475,15 @@ def test_empty_trajectory_is_rejected() -> None:
         Trajectory(())
 
 
-def test_concat_drops_zero_length_parts() -> None:
+def test_locate_finds_the_part_and_its_local_time() -> None:
     a = _two_pose_segment(duration=2.0)
-    empty = Hold("nothing", a.end, a.end_q, 0.0)
     rest = Hold("rest", a.end, a.end_q, 0.5)
-    traj = concat([empty, a, empty, rest])
+    traj = Trajectory((a, rest))
     assert [s.name for s in traj.segments] == ["ab", "rest"]
     assert traj.duration == pytest.approx(2.5)
     i, local = traj.locate(2.1)
     assert i == 1
     assert local == pytest.approx(0.1)
-    with pytest.raises(PlanError):
-        concat([empty])
 
 
 def test_segment_with_unknown_scaling_is_rejected_at_construction() -> None:
