@@ -428,7 +428,6 @@ def _summary(ran: _Ran, report: object) -> dict[str, object]:
     """The ``--json`` object: the run's summary, the plan's depth and notes, what the backend saw."""
     summary = {
         **ran.result.summary(),
-        "insertion_depth_m": ran.plan.task.depth,
         "plan_notes": list(ran.plan.notes),
     }
     if ran.interrupted:
@@ -477,7 +476,7 @@ def _print_summary(result: RunResult, plan: Plan) -> None:
     print(
         f"  cube       at ({final[0]:.4f}, {final[1]:.4f}, {final[2]:.4f}) m, "
         f"{ep * 1000:.4f} mm / {er * 1000:.4f} mrad from its goal "
-        f"(insertion depth {plan.task.depth * 1000:.1f} mm)"
+        + (f"(insertion depth {result.insertion.depth * 1000:.1f} mm)" if result.insertion else "")
     )
     print(
         f"  tracking   peak {result.peak_position_error * 1000:.3f} mm, "

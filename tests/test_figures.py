@@ -29,7 +29,7 @@ from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
 from myarm_hil.supervisor.records import TickRecord
-from myarm_hil.supervisor.scene import hole_half_length, insertion_axis
+from myarm_hil.supervisor.scene import channel, insertion_axis
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -236,7 +236,7 @@ def test_the_3d_path_has_equal_axes_and_the_scene(
     across = local - np.outer(local @ scene.hole_axis, scene.hole_axis)
     np.testing.assert_allclose(np.abs(across).max(axis=1), 0.5 * scene.hole_size, atol=1e-9)
     along = (hole - scene.T_s_hole[:3, 3]) @ insertion_axis(scene)
-    np.testing.assert_allclose(np.abs(along), hole_half_length(scene), atol=1e-9)
+    np.testing.assert_allclose(np.abs(along), 0.5 * channel(scene).length, atol=1e-9)
     # The cube where it started and where the run left it.
     for label, T in (
         ("cube at the start", run.records[0].T_s_cube),

@@ -18,10 +18,10 @@ from myarm_hil.kinematics.lie import exp3, inv_T, make_T, rot_x, rot_y, rot_z
 from myarm_hil.supervisor.scene import (
     box_distance,
     centred_depth,
+    channel,
     cube_in_hole,
     cube_points,
     grasp_pose,
-    hole_half_length,
     in_box,
     in_channel,
     insertion_axis,
@@ -62,13 +62,13 @@ def test_insertion_axis_follows_the_hole_frame(scene: SceneConfig) -> None:
 
 
 def test_hole_half_length(scene: SceneConfig) -> None:
-    assert hole_half_length(scene) == pytest.approx(0.025, abs=1e-15)
+    assert 0.5 * channel(scene).length == pytest.approx(0.025, abs=1e-15)
 
 
 def test_hole_half_length_of_a_turned_hole(scene: SceneConfig) -> None:
     # Along x the box is 0.20 thick.
     turned = dataclasses.replace(scene, T_s_hole=make_T(rot_z(-math.pi / 2), scene.T_s_hole[:3, 3]))
-    assert hole_half_length(turned) == pytest.approx(0.10, abs=1e-15)
+    assert 0.5 * channel(turned).length == pytest.approx(0.10, abs=1e-15)
 
 
 def test_centred_depth(scene: SceneConfig) -> None:

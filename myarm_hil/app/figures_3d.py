@@ -13,7 +13,7 @@ from myarm_hil.config import SceneConfig
 from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import TickRecord
-from myarm_hil.supervisor.scene import hole_half_length
+from myarm_hil.supervisor.scene import channel
 
 # Waypoints closer than this share one label ("hover = lift") [m].
 _SAME_POINT = 1e-3
@@ -45,10 +45,9 @@ def _hole_squares(scene: SceneConfig) -> tuple[Array, Array]:
     v = np.cross(axis, u)
     h = 0.5 * scene.hole_size
     square = np.array([h * (su * u + sv * v) for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
-    L = hole_half_length(scene)
-    R, p = scene.T_s_hole[:3, :3], scene.T_s_hole[:3, 3]
-    entry = (square - L * axis) @ R.T + p
-    exit_ = (square + L * axis) @ R.T + p
+    ch, R = channel(scene), scene.T_s_hole[:3, :3]
+    entry = square @ R.T + ch.entry
+    exit_ = square @ R.T + ch.exit
     return entry, exit_
 
 

@@ -38,7 +38,7 @@ from myarm_hil.kinematics.lie import Array, quaternion_to_R, quaternion_xyzw
 from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import TickRecord
-from myarm_hil.supervisor.scene import hole_half_length
+from myarm_hil.supervisor.scene import channel
 
 FLUSH_TIMEOUT_S = 3.0  # at the end of a run, the longest a viewer may keep it waiting
 _PATH_EVERY = 5  # ticks between re-logs of the growing actual path
@@ -203,11 +203,11 @@ class Painter:
             static=True,
         )
         axis = np.abs(sc.hole_axis)
-        half = 0.5 * sc.hole_size * (1.0 - axis) + hole_half_length(sc) * axis
+        half = 0.5 * sc.hole_size * (1.0 - axis) + 0.5 * channel(sc).length * axis
         rec.log(
             f"{p}world/box/hole",
             rr.Boxes3D(
-                centers=[sc.T_s_hole[:3, 3]],
+                centers=[channel(sc).midpoint],
                 half_sizes=[half],
                 quaternions=[quaternion_xyzw(sc.T_s_hole[:3, :3])],
                 colors=[(230, 80, 60, 255)],

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from myarm_hil.config.reader import DEFAULT_SCENE, Num, Table, field_defaults, read_toml
+from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.lie import Array, make_T, rpy_to_R
 from myarm_hil.task import STEP_NAMES
 
@@ -107,7 +108,66 @@ def load_scene(path: str | Path = DEFAULT_SCENE) -> SceneConfig:
         "durations": _timing(top.table("timing", required=False), d["durations"]),
     }
     top.finish()
+    _refuse_overlaps(file, table_z, fields)
     return SceneConfig(source=file, table_z=table_z, **fields)
+
+
+# Objects may touch (the cube rests on the table); deeper than this [m] they overlap.
+_OVERLAP_TOL = 1e-6
+
+
+def _refuse_overlaps(file: str, table_z: float, f: dict[str, Any]) -> None:
+    """The cube and the box apart and both on or above the table, and the hole's centre in the
+    box (its channel is the axis line through that centre inside the box).
+
+    Raises ConfigError naming both objects and by how much [mm] they overlap."""
+    cube_half = np.full(3, 0.5 * f["cube_size"])
+    objects = {"cube": (f["T_s_cube"], cube_half), "box": (f["T_s_box"], 0.5 * f["box_size"])}
+    for name, (T, half) in objects.items():
+        below = table_z - _lowest(T, half)
+        if below > _OVERLAP_TOL:
+            raise ConfigError(
+                file,
+                f"{name}.position",
+                T[:3, 3].tolist(),
+                f"the {name} is {below * 1000:.1f} mm under the table "
+                f"(z = {table_z} m): the objects must not overlap",
+            )
+    depth = _obb_overlap(*objects["cube"], *objects["box"])
+    if depth > _OVERLAP_TOL:
+        raise ConfigError(
+            file,
+            "cube.position",
+            f["T_s_cube"][:3, 3].tolist(),
+            f"the cube overlaps the box by {depth * 1000:.1f} mm: the objects must not overlap",
+        )
+    T_s_box, c_hole = f["T_s_box"], f["T_s_hole"][:3, 3]
+    if np.any(np.abs(T_s_box[:3, :3].T @ (c_hole - T_s_box[:3, 3])) > 0.5 * f["box_size"] + _OVERLAP_TOL):
+        raise ConfigError(
+            file, "hole.position", c_hole.tolist(), "must be inside the box (the hole goes through it)"
+        )
+
+
+def _lowest(T: Array, half: Array) -> float:
+    """The lowest z [m] of a box of half-extents ``half`` at pose T."""
+    return float(T[2, 3] - np.abs(T[2, :3]) @ half)
+
+
+def _obb_overlap(T_a: Array, half_a: Array, T_b: Array, half_b: Array) -> float:
+    """How deep two oriented boxes overlap [m]: the smallest overlap of their projections on the
+    separating-axis candidates (both boxes' face normals and their cross products); ≤ 0 apart."""
+    A, B = T_a[:3, :3], T_b[:3, :3]
+    axes = [*A.T, *B.T, *(np.cross(a, b) for a in A.T for b in B.T)]
+    d = T_b[:3, 3] - T_a[:3, 3]
+    depth = math.inf
+    for axis in axes:
+        n = float(np.linalg.norm(axis))
+        if n < 1e-9:  # parallel edges: the face normals already cover this direction
+            continue
+        u = axis / n
+        reach = np.abs(A.T @ u) @ half_a + np.abs(B.T @ u) @ half_b
+        depth = min(depth, float(reach - abs(d @ u)))
+    return depth
 
 
 def _pose(t: Table) -> Array:

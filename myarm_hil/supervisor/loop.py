@@ -45,6 +45,7 @@ from myarm_hil.supervisor.fsm import (
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import FAULT_LOG_TICKS, Fault, RunResult, RunStats, Sink, TickRecord
 from myarm_hil.supervisor.safety import Limit, SafetyContext, SafetyResult, limit_command
+from myarm_hil.supervisor.scene import insertion_shortfall, measure_insertion
 from myarm_hil.supervisor.trajectory import Hold, Reference, Trajectory
 
 log = logging.getLogger(__name__)
@@ -227,6 +228,7 @@ class Supervisor:
             transitions=list(self.fsm.log),
             safety_interventions=stats.interventions,
             segment_stats=stats.segments,
+            insertion=None if self.plan.poses is None else measure_insertion(self.scene, self.T_s_cube),
         )
 
     @property
@@ -439,8 +441,12 @@ class Supervisor:
         self._fire(grip.done, t, f"grasp point {d * 1000:.2f} mm from the cube centre")
 
     def _let_go(self, grip: Grip, t: float) -> None:
-        """The gripper opened: the cube stays where it is."""
+        """The gripper opened: the cube stays where it is, which must be deep enough in the hole."""
         self.T_ee_cube = None
+        short = insertion_shortfall(self.scene, measure_insertion(self.scene, self.T_s_cube))
+        if short is not None:
+            self._latch(t, "insertion", short)
+            return
         ep, er = pose_error(self.T_s_cube_goal, self.T_s_cube)
         self._fire(grip.done, t, f"cube {ep * 1000:.3f} mm / {er * 1000:.3f} mrad from its goal")
 

@@ -15,6 +15,7 @@ from myarm_hil.kinematics.lie import Array, pose_error
 from myarm_hil.supervisor.controller import ControlOutput
 from myarm_hil.supervisor.fsm import State, Transition
 from myarm_hil.supervisor.safety import SafetyResult
+from myarm_hil.supervisor.scene import Insertion
 from myarm_hil.supervisor.trajectory import Reference
 
 # Tick records a latched fault keeps.
@@ -91,6 +92,8 @@ class RunResult:
     transitions: list[Transition]
     safety_interventions: dict[str, int]
     segment_stats: dict[str, SegmentStats] = field(default_factory=dict)
+    # Measured from the cube's final pose and the box's entry face; None for a move (no task).
+    insertion: Insertion | None = None
 
     @property
     def states(self) -> list[str]:
@@ -113,6 +116,8 @@ class RunResult:
             "cube_orientation_error_rad": er,
             "cube_final_position_m": [float(x) for x in self.T_s_cube_final[:3, 3]],
             "cube_goal_position_m": [float(x) for x in self.T_s_cube_goal[:3, 3]],
+            "insertion_depth_m": None if self.insertion is None else self.insertion.depth,
+            "cube_in_channel": None if self.insertion is None else self.insertion.in_channel,
             "peak_position_error_m": self.peak_position_error,
             "peak_orientation_error_rad": self.peak_rotation_error,
             "min_joint_margin_rad": self.min_joint_margin,

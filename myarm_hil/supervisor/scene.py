@@ -5,13 +5,15 @@ rigidly at the grasp, ``T_ee_cube = T_s_ee(grasp)⁻¹ · T_s_cube``, so the too
 cube on a goal pose is ``T_s_cube_goal · T_ee_cube⁻¹``.
 
 Depth convention: ``depth`` is how far the cube's leading face is past the hole's entry face
-along the insertion axis [m]: 0 at the entrance, the cube size when centred in a hole as long
-as the cube (the task's nominal goal), negative in front of the hole.
+along the insertion axis [m], the entry face being the box face the axis line through the hole
+centre crosses first (:func:`channel`): 0 at the entrance, the cube size when centred in a
+channel as long as the cube (the task's nominal goal), negative in front of the hole.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,15 +30,49 @@ def insertion_axis(scene: SceneConfig) -> Array:
     return np.asarray(scene.T_s_hole[:3, :3] @ scene.hole_axis, dtype=np.float64)
 
 
-def hole_half_length(scene: SceneConfig) -> float:
-    """Half the box's thickness along the insertion axis through the hole centre [m]."""
-    a_box = scene.T_s_box[:3, :3].T @ insertion_axis(scene)
-    return float(np.sum(np.abs(a_box) * scene.box_size * 0.5))
+@dataclass(frozen=True, eq=False)
+class Channel:
+    """The hole's channel: the insertion axis line through the hole centre, from the box face
+    it enters by to the face it leaves by (world frame, m)."""
+
+    axis: Array  # unit insertion direction
+    entry: Array  # where the line enters the box
+    exit: Array  # where it leaves it
+    length: float  # |exit − entry| [m]
+
+    @property
+    def midpoint(self) -> Array:
+        return np.asarray(0.5 * (self.entry + self.exit))
+
+
+def channel(scene: SceneConfig) -> Channel:
+    """The channel as the segment of the insertion axis inside the box: a slab intersection of
+    the line through the hole centre with the box's three pairs of faces, in the box frame.
+
+    Raises ValueError when the line misses the box (the scene loader puts the hole centre inside
+    the box, so a loaded scene never does)."""
+    a = insertion_axis(scene)
+    R_s_box, c_box = scene.T_s_box[:3, :3], scene.T_s_box[:3, 3]
+    origin = R_s_box.T @ (scene.T_s_hole[:3, 3] - c_box)
+    d = R_s_box.T @ a
+    half = 0.5 * scene.box_size
+    t_in, t_out = -math.inf, math.inf
+    for o, di, h in zip(origin.tolist(), d.tolist(), half.tolist(), strict=True):
+        if abs(di) < 1e-12:  # parallel to this pair of faces: inside the slab or never
+            if abs(o) > h:
+                t_in, t_out = math.inf, -math.inf
+            continue
+        t1, t2 = (-h - o) / di, (h - o) / di
+        t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+    if not t_in < t_out:
+        raise ValueError("the hole's axis through its centre misses the box")
+    centre = scene.T_s_hole[:3, 3]
+    return Channel(a, centre + t_in * a, centre + t_out * a, t_out - t_in)
 
 
 def centred_depth(scene: SceneConfig) -> float:
-    """The depth [m] that puts the cube centre on the hole centre (the task's nominal goal)."""
-    return hole_half_length(scene) + 0.5 * scene.cube_size
+    """The depth [m] that puts the cube centre on the channel's midpoint (the task's nominal goal)."""
+    return 0.5 * channel(scene).length + 0.5 * scene.cube_size
 
 
 def grasp_pose(scene: SceneConfig, yaw: float) -> Array:
@@ -48,8 +84,9 @@ def grasp_pose(scene: SceneConfig, yaw: float) -> Array:
 def cube_in_hole(scene: SceneConfig, depth: float, place_yaw: float) -> Array:
     """Cube pose with its leading face ``depth`` [m] past the entry face, turned by ``place_yaw``
     [rad] about the insertion axis (one of the cube's 90° symmetries in a square hole)."""
-    a = insertion_axis(scene)
-    centre = scene.T_s_hole[:3, 3] + a * (depth - hole_half_length(scene) - 0.5 * scene.cube_size)
+    ch = channel(scene)
+    a = ch.axis
+    centre = ch.entry + a * (depth - 0.5 * scene.cube_size)
     R = exp3(a * place_yaw) @ scene.T_s_hole[:3, :3] @ scene.R_hole_cube
     return make_T(R, centre)
 
@@ -174,3 +211,41 @@ class KeepOut:
             return mask
         in_channel = off_axis(local[:, 3:], self.axis) <= self.channel_half - np.asarray(channel_radius)
         return np.asarray(mask & ~in_channel)
+
+
+# ------------------------------------------------------------------------- the achieved insertion
+
+# How far short of ``min_insertion_depth`` a measured depth may be [m]: the cube follows the
+# tool, which tracks its reference to well under this, so a plan at the minimum is not refused.
+DEPTH_TOLERANCE = 1e-4
+
+
+@dataclass(frozen=True)
+class Insertion:
+    """Where a cube pose is in the channel (see :func:`measure_insertion`)."""
+
+    depth: float  # how far the cube's leading point is past the entry face, along the axis [m]
+    in_channel: bool  # across the axis within the channel (± tol), leading face in the box
+
+
+def measure_insertion(scene: SceneConfig, T_s_cube: Array, tol: float = 1e-3) -> Insertion:
+    """The insertion a cube at ``T_s_cube`` has achieved: the depth of its corner furthest along
+    the axis past the channel's entry point (for a cube square to the axis, its leading face),
+    and whether it is in the channel: every corner within the square section (± ``tol`` [m]) and
+    the leading face past the entry, not past the exit."""
+    ch = channel(scene)
+    corners = cube_points(scene.cube_size, per_edge=2) @ T_s_cube[:3, :3].T + T_s_cube[:3, 3]
+    depth = float(((corners - ch.entry) @ ch.axis).max())
+    across = bool(in_channel(scene, corners, 0.0, tol).all())
+    return Insertion(depth, across and 0.0 < depth <= ch.length)
+
+
+def insertion_shortfall(scene: SceneConfig, achieved: Insertion) -> str | None:
+    """Why ``achieved`` does not meet the scene's insertion rule (at least
+    ``min_insertion_depth``, less :data:`DEPTH_TOLERANCE`, and in the channel), or None."""
+    depth_mm, min_mm = achieved.depth * 1000, scene.min_insertion_depth * 1000
+    if not achieved.in_channel:
+        return f"cube not in the hole's channel (leading face {depth_mm:.1f} mm past the entry face)"
+    if achieved.depth < scene.min_insertion_depth - DEPTH_TOLERANCE:
+        return f"insertion depth {depth_mm:.1f} mm, below min_insertion_depth {min_mm:.1f} mm"
+    return None
