@@ -39,6 +39,7 @@ class Channel:
     entry: Array  # where the line enters the box
     exit: Array  # where it leaves it
     length: float  # |exit − entry| [m]
+    normal: Array  # the entry face's unit normal, pointing into the box
 
     @property
     def midpoint(self) -> Array:
@@ -57,17 +58,20 @@ def channel(scene: SceneConfig) -> Channel:
     d = R_s_box.T @ a
     half = 0.5 * scene.box_size
     t_in, t_out = -math.inf, math.inf
-    for o, di, h in zip(origin.tolist(), d.tolist(), half.tolist(), strict=True):
+    normal = np.zeros(3)
+    for i, (o, di, h) in enumerate(zip(origin.tolist(), d.tolist(), half.tolist(), strict=True)):
         if abs(di) < 1e-12:  # parallel to this pair of faces: inside the slab or never
             if abs(o) > h:
                 t_in, t_out = math.inf, -math.inf
             continue
         t1, t2 = (-h - o) / di, (h - o) / di
-        t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+        if min(t1, t2) > t_in:  # the entry face so far: its normal points along the axis's side
+            t_in, normal = min(t1, t2), math.copysign(1.0, di) * R_s_box[:, i]
+        t_out = min(t_out, max(t1, t2))
     if not t_in < t_out:
         raise ValueError("the hole's axis through its centre misses the box")
     centre = scene.T_s_hole[:3, 3]
-    return Channel(a, centre + t_in * a, centre + t_out * a, t_out - t_in)
+    return Channel(a, centre + t_in * a, centre + t_out * a, t_out - t_in, normal)
 
 
 def centred_depth(scene: SceneConfig) -> float:
@@ -79,6 +83,18 @@ def grasp_pose(scene: SceneConfig, yaw: float) -> Array:
     """Tool pose at the grasp, rotated by ``yaw`` [rad] about the tool axis."""
     T_cube_tool = make_T(scene.R_cube_tool @ rot_z(yaw), scene.grasp_offset)
     return np.asarray(scene.T_s_cube @ T_cube_tool)
+
+
+def clear_depth(scene: SceneConfig, place_yaw: float, gap: float) -> float:
+    """The depth [m] (negative) at which the cube, turned by ``place_yaw`` [rad], is ``gap`` [m]
+    in front of the entry face's plane at its nearest corner. For a channel square to the face
+    that is ``-gap``; for an angled one the cube's leading face is not parallel to the box face,
+    and one corner of it leads."""
+    ch = channel(scene)
+    R = cube_in_hole(scene, 0.0, place_yaw)[:3, :3]
+    lead = float((cube_points(scene.cube_size, per_edge=2) @ R.T @ ch.normal).max())
+    # Corner k at depth D is at (D − size/2)·(a·n) + (R x_k)·n past the face plane; solve for −gap.
+    return (-gap - lead) / float(ch.axis @ ch.normal) + 0.5 * scene.cube_size
 
 
 def cube_in_hole(scene: SceneConfig, depth: float, place_yaw: float) -> Array:
@@ -118,7 +134,7 @@ def task_poses(scene: SceneConfig, grasp_yaw: float, place_yaw: float, depth: fl
         return out
 
     T_cube_goal = cube_in_hole(scene, depth, place_yaw)
-    T_cube_semi = cube_in_hole(scene, -scene.semi_final_standoff, place_yaw)
+    T_cube_semi = cube_in_hole(scene, clear_depth(scene, place_yaw, scene.semi_final_standoff), place_yaw)
     T_semi = T_cube_semi @ T_cube_ee
     T_place = T_cube_goal @ T_cube_ee
     tool = {
@@ -237,7 +253,7 @@ def measure_insertion(scene: SceneConfig, T_s_cube: Array, tol: float = 1e-3) ->
     corners = cube_points(scene.cube_size, per_edge=2) @ T_s_cube[:3, :3].T + T_s_cube[:3, 3]
     depth = float(((corners - ch.entry) @ ch.axis).max())
     across = bool(in_channel(scene, corners, 0.0, tol).all())
-    return Insertion(depth, across and 0.0 < depth <= ch.length)
+    return Insertion(depth, across and 0.0 < depth <= ch.length + tol)
 
 
 def insertion_shortfall(scene: SceneConfig, achieved: Insertion) -> str | None:
