@@ -15,8 +15,14 @@ import math
 import numpy as np
 import pytest
 
-from myarm_hil.config import SceneConfig
-from myarm_hil.kinematics.lie import make_T, rot_x, rot_y, rot_z
+from myarm_hil.backend import SimClock
+from myarm_hil.config import SceneConfig, load_robot, load_supervisor
+from myarm_hil.kinematics.lie import make_T, rot_x, rot_y, rot_z, rpy_to_R
+from myarm_hil.sim_backend.kinematic import KinematicSim
+from myarm_hil.supervisor.loop import Supervisor
+from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.records import RunResult
 from myarm_hil.supervisor.scene import (
     DEPTH_TOLERANCE,
     centred_depth,
@@ -179,3 +185,50 @@ def test_clear_depth_leaves_the_gap_at_the_nearest_corner(
         assert float(((corners - ch.entry) @ ch.normal).max()) == pytest.approx(-0.005, abs=1e-12)
     if angle == 0.0:
         assert clear_depth(sc, 0.0, 0.005) == pytest.approx(-0.005, abs=1e-12)
+
+
+# ------------------------------------------------------------------------- runs on sim://
+
+MODEL, CFG = load_robot(), load_supervisor()
+# Hole tilts (roll, pitch, yaw of the hole frame [deg]) that plan today: the channel 5° below
+# horizontal, turned 5° in the horizontal plane, 3° above. (30°–60° tilts are refused by the
+# planner: out of reach or the wrist under the table; 5° above is refused at its dry run.)
+PLANNED_TILTS = [(-5.0, 45.0, 0.0), (0.0, 45.0, 5.0), (3.0, 45.0, 0.0)]
+
+
+def _run(scene: SceneConfig, plan: Plan) -> RunResult:
+    clock = SimClock()
+    with KinematicSim(MODEL, clock=clock) as sim:
+        return Supervisor(sim, MODEL, scene, CFG, plan, clock=clock).run()
+
+
+@pytest.mark.parametrize("rpy", PLANNED_TILTS)
+def test_the_reported_depth_is_the_cube_s(scene: SceneConfig, rpy: tuple[float, float, float]) -> None:
+    sc = dataclasses.replace(scene, T_s_hole=make_T(rpy_to_R(*np.radians(rpy)), scene.T_s_hole[:3, 3]))
+    plan = make_plan(MODEL, sc, CFG)
+    assert plan.poses is not None
+    result = _run(sc, plan)
+    summary = result.summary()
+    assert summary["result"] == "done"
+    assert summary["cube_in_channel"] is True
+    # By hand from the cube's final pose: its centre past the entry point along the axis, plus
+    # half the cube (it stays square to the axis within the tracking error).
+    T = result.T_s_cube_final
+    ch = channel(sc)
+    by_hand = float((T[:3, 3] - ch.entry) @ ch.axis) + 0.5 * sc.cube_size
+    assert summary["insertion_depth_m"] == pytest.approx(by_hand, abs=1e-4)
+    assert summary["insertion_depth_m"] == pytest.approx(plan.poses.depth, abs=1e-4)
+    assert summary["insertion_depth_m"] >= sc.min_insertion_depth - DEPTH_TOLERANCE
+
+
+def test_a_run_short_of_the_minimum_is_not_done(scene: SceneConfig) -> None:
+    plan = make_plan(MODEL, scene, CFG)
+    assert plan.poses is not None
+    # The same plan (23.1 mm deep) judged by a scene that asks for 30 mm: the release latches.
+    deeper = dataclasses.replace(scene, min_insertion_depth=0.03)
+    result = _run(deeper, plan)
+    assert result.result == "fault"
+    assert result.fault is not None and result.fault.code == "insertion"
+    assert result.fault.message == "insertion depth 23.1 mm, below min_insertion_depth 30.0 mm"
+    assert result.states[-2:] == ["release", "fault"]
+    assert result.summary()["insertion_depth_m"] == pytest.approx(plan.poses.depth, abs=1e-4)

@@ -9,11 +9,13 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from myarm_hil.config import SceneConfig
+from myarm_hil.config import DEFAULT_SCENE, SceneConfig, load_scene
+from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.lie import exp3, inv_T, make_T, rot_x, rot_y, rot_z
 from myarm_hil.supervisor.scene import (
     box_distance,
@@ -338,3 +340,97 @@ def test_cube_in_the_hole_is_in_the_channel(scene: SceneConfig) -> None:
     # The same cube turned by 45° about the axis has corners in the walls.
     pts = _cube_world(scene, cube_in_hole(scene, 0.01, math.pi / 4))
     assert not np.all(in_channel(scene, pts, 0.0))
+
+
+# ------------------------------------------------------------------------- overlapping objects
+
+
+def _scene_with(tmp_path: Path, *edits: tuple[str, str]) -> Path:
+    text = DEFAULT_SCENE.read_text(encoding="utf-8")
+    for old, new in edits:
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    path = tmp_path / "scene.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+CUBE_AT = "position = [0.175, 0.025, 0.025]"
+BOX_AT = "position = [0.10, 0.125, 0.10]\nsize"
+CUBE_RPY = "rpy_deg = [0, 0, 0]\n\n[box]"
+
+
+@pytest.mark.parametrize(
+    ("edits", "key", "allowed"),
+    [
+        # The cube 20 mm into the box's front face (y 0.10): its back face at y 0.12.
+        (
+            [(CUBE_AT, "position = [0.175, 0.095, 0.025]")],
+            "cube.position",
+            "the cube overlaps the box by 20.0 mm",
+        ),
+        # The cube turned 45° about z at the box's corner (x 0.20, y 0.10): along the cube's
+        # face normal (1, −1, 0)/√2 they overlap by (0.20 − 0.10)/√2 − (0.21 − 0.08)/√2 + 0.025.
+        (
+            [(CUBE_AT, "position = [0.21, 0.08, 0.025]"), (CUBE_RPY, "rpy_deg = [0, 0, 45]\n\n[box]")],
+            "cube.position",
+            "the cube overlaps the box by 3.8 mm",
+        ),
+        (
+            [(CUBE_AT, "position = [0.175, 0.025, 0.015]")],
+            "cube.position",
+            "the cube is 10.0 mm under the table",
+        ),
+        (
+            [(BOX_AT, "position = [0.10, 0.125, 0.09]\nsize")],
+            "box.position",
+            "the box is 10.0 mm under the table",
+        ),
+        # The box turned 10° about x: its lower edge dips 0.025 sin 10° + 0.10 cos 10° − 0.10 under.
+        (
+            [
+                (
+                    "size = [0.20, 0.05, 0.20]\nrpy_deg = [0, 0, 0]",
+                    "size = [0.20, 0.05, 0.20]\nrpy_deg = [10, 0, 0]",
+                )
+            ],
+            "box.position",
+            "the box is 2.8 mm under the table",
+        ),
+    ],
+)
+def test_the_loader_refuses_overlapping_objects(
+    tmp_path: Path, edits: list[tuple[str, str]], key: str, allowed: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_scene(_scene_with(tmp_path, *edits))
+    assert info.value.key == key
+    assert info.value.allowed.startswith(allowed)
+    assert "must not overlap" in info.value.allowed
+
+
+def test_the_loader_accepts_a_turned_cube_clear_of_the_box_corner(tmp_path: Path) -> None:
+    # Their extents along the box's axes overlap; along the cube's face normal (1, −1, 0)/√2 they
+    # are (0.22 − 0.08)/√2 − 0.025 − (0.20 − 0.10)/√2 = 3.3 mm apart.
+    edits = ((CUBE_AT, "position = [0.22, 0.08, 0.025]"), (CUBE_RPY, "rpy_deg = [0, 0, 45]\n\n[box]"))
+    assert load_scene(_scene_with(tmp_path, *edits)).cube_size == pytest.approx(0.05)
+
+
+def test_the_loader_accepts_touching_objects(tmp_path: Path) -> None:
+    # The cube's back face on the box's front face (y 0.10), its bottom on the table.
+    scene = load_scene(_scene_with(tmp_path, (CUBE_AT, "position = [0.175, 0.075, 0.025]")))
+    np.testing.assert_allclose(scene.T_s_cube[:3, 3], [0.175, 0.075, 0.025])
+
+
+def test_the_loader_refuses_a_hole_outside_the_box(tmp_path: Path) -> None:
+    path = _scene_with(
+        tmp_path,
+        (
+            "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 45, 0]",
+            "position = [0.10, 0.20, 0.10]\nrpy_deg = [0, 45, 0]",
+        ),
+    )
+    with pytest.raises(ConfigError) as info:
+        load_scene(path)
+    assert info.value.key == "hole.position"
+    assert "inside the box" in info.value.allowed
