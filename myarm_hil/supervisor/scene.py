@@ -247,8 +247,8 @@ class Insertion:
 def measure_insertion(scene: SceneConfig, T_s_cube: Array, tol: float = 1e-3) -> Insertion:
     """The insertion a cube at ``T_s_cube`` has achieved: the depth of its corner furthest along
     the axis past the channel's entry point (for a cube square to the axis, its leading face),
-    and whether it is in the channel: every corner within the square section (± ``tol`` [m]) and
-    the leading face past the entry, not past the exit."""
+    and whether it is in the channel: every corner within the square section and the leading
+    face past the entry and not past the exit (both ± ``tol`` [m])."""
     ch = channel(scene)
     corners = cube_points(scene.cube_size, per_edge=2) @ T_s_cube[:3, :3].T + T_s_cube[:3, 3]
     depth = float(((corners - ch.entry) @ ch.axis).max())
