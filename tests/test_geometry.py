@@ -17,6 +17,7 @@ import pytest
 
 from myarm_hil.backend import SimClock
 from myarm_hil.config import SceneConfig, load_robot, load_supervisor
+from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.lie import make_T, rot_x, rot_y, rot_z, rpy_to_R
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.loop import Supervisor
@@ -110,9 +111,13 @@ def test_channel_off_the_box_centre(scene: SceneConfig) -> None:
     assert centred_depth(sc) == pytest.approx(0.5 * (t_out - t_in) + 0.025, abs=1e-12)
 
 
-def test_a_line_that_misses_the_box(scene: SceneConfig) -> None:
-    sc = _angled(scene, np.eye(3), np.eye(3), offset=np.array([0.5, 0.0, 0.0]))
-    with pytest.raises(ValueError, match="misses the box"):
+@pytest.mark.parametrize("offset", [(0.5, 0.0, 0.0), (0.0, 0.05, 0.0)])
+def test_a_hole_centre_outside_the_box_is_refused(
+    scene: SceneConfig, offset: tuple[float, float, float]
+) -> None:
+    # Off to the side (the line misses the box) or behind it on the axis (the line crosses it).
+    sc = _angled(scene, np.eye(3), np.eye(3), offset=np.array(offset))
+    with pytest.raises(PlanError, match=r"^hole: its centre .* m is outside the box"):
         channel(sc)
 
 

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from myarm_hil.config import SceneConfig
+from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.lie import Array, exp3, inv_T, make_T, rot_z
 
 Mask = NDArray[np.bool_]
@@ -46,12 +47,16 @@ class Channel:
         return np.asarray(0.5 * (self.entry + self.exit))
 
 
+# A hole centre this close to the box's surface [m] is on it (and its channel may be empty).
+_ON_FACE = 1e-9
+
+
 def channel(scene: SceneConfig) -> Channel:
     """The channel as the segment of the insertion axis inside the box: a slab intersection of
     the line through the hole centre with the box's three pairs of faces, in the box frame.
 
-    Raises ValueError when the line misses the box (the scene loader puts the hole centre inside
-    the box, so a loaded scene never does)."""
+    Raises PlanError when the hole centre is outside the box (the scene loader refuses such a
+    scene; one made in code may still have it, e.g. a box moved without its hole)."""
     a = insertion_axis(scene)
     R_s_box, c_box = scene.T_s_box[:3, :3], scene.T_s_box[:3, 3]
     origin = R_s_box.T @ (scene.T_s_hole[:3, 3] - c_box)
@@ -68,9 +73,12 @@ def channel(scene: SceneConfig) -> Channel:
         if min(t1, t2) > t_in:  # the entry face so far: its normal points along the axis's side
             t_in, normal = min(t1, t2), math.copysign(1.0, di) * R_s_box[:, i]
         t_out = min(t_out, max(t1, t2))
-    if not t_in < t_out:
-        raise ValueError("the hole's axis through its centre misses the box")
     centre = scene.T_s_hole[:3, 3]
+    if not t_in - _ON_FACE <= 0.0 <= t_out + _ON_FACE:
+        where = ", ".join(f"{x:.3f}" for x in centre)
+        raise PlanError(
+            "hole", f"its centre ({where}) m is outside the box: the hole must go through the box"
+        )
     return Channel(a, centre + t_in * a, centre + t_out * a, t_out - t_in, normal)
 
 
