@@ -197,7 +197,7 @@ def test_clear_depth_leaves_the_gap_at_the_nearest_corner(
 MODEL, CFG = load_robot(), load_supervisor()
 # Hole tilts (roll, pitch, yaw of the hole frame [deg]) that plan today: rolled −5°, −30° and 3°
 # (the channel that far off the box's face normal, downward or upward), and turned 5° about z.
-# The planner refuses rolls of 5° and 30° up, 45°, and turns of −5° … 85° (out of reach, the
+# The planner refuses rolls of 5°, 30°, 45° up, turns of −5°, ±30°, 45°, 60°, 85° (out of reach, the
 # joint limits, the wrist under the table, or the dry run's safety interventions): that is the
 # planner's search, not this geometry.
 PLANNED_TILTS = [(-5.0, 45.0, 0.0), (-30.0, 45.0, 0.0), (3.0, 45.0, 0.0), (0.0, 45.0, 5.0)]
