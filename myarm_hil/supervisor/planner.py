@@ -34,13 +34,8 @@ from myarm_hil.supervisor.dry_run import BackendFactory, refine, sim_backend
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.plan import Plan, Waypoint
 from myarm_hil.supervisor.poses import choose_poses
-from myarm_hil.supervisor.safety import Limit, SafetyContext, check_geometry, in_clearance, leaves_clearance
-from myarm_hil.supervisor.segments import (
-    JOINT_PATH_PIECES,
-    joint_path_segment,
-    nominal_duration,
-    task_segments,
-)
+from myarm_hil.supervisor.safety import SafetyContext, check_geometry
+from myarm_hil.supervisor.segments import move_segment, task_segments
 from myarm_hil.supervisor.trajectory import Segment, Trajectory
 from myarm_hil.task import WAYPOINTS, step, steps_of
 
@@ -91,43 +86,6 @@ def make_plan(
     return refine(model, scene, cfg, segments, build, notes, say, backend_factory)
 
 
-def _check_move_path(
-    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, q_start: Array, q_goal: Array, name: str
-) -> None:
-    """Refuse (PlanError) a goal outside the planning joint margin, no motion at all, or a joint
-    path that sweeps a link, the tool or the gripper into the table or the box (checked every
-    degree of joint travel)."""
-    margin = joint_margin(model, q_goal)
-    if float(np.min(margin)) < cfg.plan_min_joint_margin:
-        i = int(np.argmin(margin))
-        raise PlanError(
-            name,
-            f"goal J{i + 1} = {math.degrees(q_goal[i]):.1f}° is {math.degrees(margin[i]):.2f}° from its "
-            f"limit; the plan keeps {math.degrees(cfg.plan_min_joint_margin):.1f}°",
-        )
-    ctx = SafetyContext.build(model, scene, cfg)
-    travel = float(np.max(np.abs(q_goal - q_start)))
-    if travel < 1e-6:
-        raise PlanError(name, "already there (no joint moves more than 1 µrad)")
-    steps = max(1, math.ceil(math.degrees(travel)))
-    # A start inside the clearance of the table or the box, not touching (where a stop from
-    # speed can leave the arm), is allowed if the path leaves it as the safety layer lets it:
-    # farther out at every degree until it is clear.
-    P_in = None  # the sample before, while the path is still inside the clearance
-    for k in range(steps + 1):
-        q = q_start + (q_goal - q_start) * (k / steps)
-        P = joint_transforms(model, q)
-        problem = check_geometry(ctx, P, None, False)
-        if problem is not None:
-            if k == 0:
-                allowed = problem[0] in (Limit.TABLE, Limit.KEEP_OUT) and in_clearance(ctx, P)
-            else:
-                allowed = P_in is not None and leaves_clearance(ctx, P_in, P)
-            if not allowed:
-                raise PlanError(name, f"the joint path to {name} at {100.0 * k / steps:.0f} %: {problem[1]}")
-        P_in = P if problem is not None else None
-
-
 def make_move_plan(
     model: ArmModel,
     scene: SceneConfig,
@@ -140,22 +98,20 @@ def make_move_plan(
     progress: Callable[[str], None] | None = None,
     backend_factory: BackendFactory = sim_backend,
 ) -> Plan:
-    """Plan one motion outside the task, from ``q_start`` to ``q_goal`` [rad] along the joint-space
-    path (traced as screw pieces, like the task's home and return segments).
+    """Plan one motion outside the task, from ``q_start`` to ``q_goal`` [rad] along a joint-space
+    path (traced as screw pieces, like the task's home and return segments): to home, around the
+    table and the box when the straight path is blocked; to any other goal, the straight path
+    (:func:`~myarm_hil.supervisor.segments.move_segment`).
 
     Refused with PlanError when the goal leaves the planning joint margin or the path sweeps a
-    link, the tool or the gripper into the table or the box (checked every degree of joint
-    travel); the dry run on ``backend_factory``'s backend then checks tracking, speed and the
-    safety layer as for the task. The segment's nominal duration is the scene's for ``name``
-    (the home step's when the scene has none).
+    link, the tool or the gripper into the table or the box; the dry run on ``backend_factory``'s
+    backend then checks tracking, speed and the safety layer as for the task. The segment's
+    nominal duration is the scene's for ``name`` (the home step's when the scene has none).
     """
     q_start = np.asarray(q_start, dtype=np.float64)
     q_goal = np.asarray(q_goal, dtype=np.float64)
-    _check_move_path(model, scene, cfg, q_start, q_goal, name)
-    dur = nominal_duration(model, cfg, q_start, q_goal, scene.durations.get(name, scene.durations["home"]))
-    segments = {
-        name: joint_path_segment(model, name, q_start, q_goal, JOINT_PATH_PIECES, dur, cfg.time_scaling)
-    }
+    nominal = scene.durations.get(name, scene.durations["home"])
+    segments = {name: move_segment(model, scene, cfg, name, q_start, q_goal, nominal)}
     goal = _waypoint(model, name, fk(model, q_goal), q_goal.copy())
     notes: list[str] = []
 

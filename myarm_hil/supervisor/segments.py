@@ -1,5 +1,6 @@
-"""The plan's segments: screw segments between waypoints, joint-space paths traced as screw
-pieces, straight lines continued by IK, and their nominal durations.
+"""The plan's segments: screw segments between waypoints, joint-space paths (straight, or
+searched around the table and the box: :mod:`~myarm_hil.supervisor.joint_paths`) traced as
+screw pieces, straight lines continued by IK, and their nominal durations.
 
 A segment is named after the waypoint it ends at and starts where the one before ends. Durations
 are stretched so that the nominal joint path never asks more than ``velocity_share`` of a joint's
@@ -15,9 +16,11 @@ import numpy as np
 
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError
-from myarm_hil.kinematics.arm import ArmModel, fk
+from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin, joint_transforms
 from myarm_hil.kinematics.ik import ik
 from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
+from myarm_hil.supervisor.joint_paths import PathRules, joint_path
+from myarm_hil.supervisor.safety import Limit, SafetyContext, check_geometry, in_clearance, leaves_clearance
 from myarm_hil.supervisor.scene import TaskPoses
 from myarm_hil.supervisor.trajectory import Segment, peak_rate
 from myarm_hil.task import STEP_NAMES, WAYPOINTS, step
@@ -32,6 +35,42 @@ def joint_path_segment(
     """The straight joint-space path q_a → q_b [rad] as ``pieces`` screw pieces through FK samples."""
     qs = tuple(q_a + (q_b - q_a) * (k / pieces) for k in range(pieces + 1))
     return Segment(name, tuple(fk(model, q) for q in qs), qs, duration, scaling)
+
+
+def finer_joint_path(model: ArmModel, seg: Segment, pieces: int) -> Segment:
+    """``seg``'s joint path (its ``q_path``, corners kept) in ``pieces`` screw pieces through FK
+    samples: each of its pieces cut into pieces // seg.pieces equal parts (at least one)."""
+    parts = max(1, pieces // seg.pieces)
+    qs = [seg.q_path[0]]
+    for q_a, q_b in itertools.pairwise(seg.q_path):
+        qs.extend(q_a + (q_b - q_a) * (k / parts) for k in range(1, parts + 1))
+    return Segment(seg.name, tuple(fk(model, q) for q in qs), tuple(qs), seg.duration, seg.scaling)
+
+
+def joint_space_segment(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    name: str,
+    q_a: Array,
+    q_b: Array,
+    nominal: float,
+    rules: PathRules | None = None,
+) -> Segment:
+    """The joint path q_a → q_b [rad] that stays out of the table and the box
+    (:func:`~myarm_hil.supervisor.joint_paths.joint_path`: the straight one when it may, in
+    JOINT_PATH_PIECES screw pieces, else a searched one, one piece per point of it), lasting
+    ``nominal`` [s] or longer where the plan's joint speed bound needs it. Raises PlanError as
+    ``joint_path`` does."""
+    path = joint_path(model, scene, cfg, q_a, q_b, name, rules=rules)
+    if not path.searched:
+        dur = nominal_duration(model, cfg, q_a, q_b, nominal)
+        return joint_path_segment(model, name, q_a, q_b, JOINT_PATH_PIECES, dur, cfg.time_scaling)
+    qs = path.waypoints
+    # Every piece gets an equal share of the scaling: the longest piece sets the peak speed.
+    longest = np.max(np.abs(np.diff(np.array(qs), axis=0)), axis=0) * (len(qs) - 1)
+    dur = nominal_duration(model, cfg, np.zeros_like(q_a), longest, nominal)
+    return Segment(name, tuple(fk(model, q) for q in qs), qs, dur, cfg.time_scaling)
 
 
 def cartesian_segment(model: ArmModel, seg: Segment, pieces: int, min_margin: float) -> Segment:
@@ -82,20 +121,88 @@ def task_segments(
         if name not in WAYPOINTS:  # the joint-space steps end at home
             q_of[name], T_of[name] = model.home_q, T_home
     segments: dict[str, Segment] = {}
+    rules = PathRules.build(model, scene, cfg)
     for a, name in itertools.pairwise(order):
         scaling = cfg.time_scaling
-        dur = nominal_duration(model, cfg, q_of[a], q_of[name], scene.durations[name])
         if step(name).joint_space:
             # Joint-space paths: the start may be singular (q = 0), and home must come back on
             # the same branch (a screw motion home can end on another IK branch, J3 and J5 near 180°).
             if a == "start" and float(np.max(np.abs(q_start - model.home_q))) < 1e-3:
                 continue
-            segments[name] = joint_path_segment(
-                model, name, q_of[a], q_of[name], JOINT_PATH_PIECES, dur, scaling
+            if a == "start":
+                _check_start(rules, q_start)
+            segments[name] = joint_space_segment(
+                model, scene, cfg, name, q_of[a], q_of[name], scene.durations[name], rules
             )
         else:
+            dur = nominal_duration(model, cfg, q_of[a], q_of[name], scene.durations[name])
             segments[name] = Segment(name, (T_of[a], T_of[name]), (q_of[a], q_of[name]), dur, scaling)
     return segments
+
+
+def move_segment(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    name: str,
+    q_start: Array,
+    q_goal: Array,
+    nominal: float,
+) -> Segment:
+    """One joint-space motion outside the task, ``q_start`` → ``q_goal`` [rad], lasting ``nominal``
+    [s] or longer: the way home as :func:`joint_space_segment` (around the table and the box
+    when the straight path is blocked, as a stop may leave the arm anywhere); a move to any other
+    goal is the straight path the operator named, refused when it is blocked. Raises PlanError
+    when the goal leaves the planning joint margin, for no motion at all, or when the path
+    sweeps a link, the tool or the gripper into the table or the box."""
+    margin = joint_margin(model, q_goal)
+    if float(np.min(margin)) < cfg.plan_min_joint_margin:
+        i = int(np.argmin(margin))
+        raise PlanError(
+            name,
+            f"goal J{i + 1} = {math.degrees(q_goal[i]):.1f}° is {math.degrees(margin[i]):.2f}° from its "
+            f"limit; the plan keeps {math.degrees(cfg.plan_min_joint_margin):.1f}°",
+        )
+    if float(np.max(np.abs(q_goal - q_start))) < 1e-6:
+        raise PlanError(name, "already there (no joint moves more than 1 µrad)")
+    if np.array_equal(q_goal, model.home_q):
+        return joint_space_segment(model, scene, cfg, name, q_start, q_goal, nominal)
+    _check_straight_move(model, scene, cfg, q_start, q_goal, name)
+    dur = nominal_duration(model, cfg, q_start, q_goal, nominal)
+    return joint_path_segment(model, name, q_start, q_goal, JOINT_PATH_PIECES, dur, cfg.time_scaling)
+
+
+def _check_straight_move(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, q_start: Array, q_goal: Array, name: str
+) -> None:
+    """Refuse (PlanError) a straight joint path that sweeps a link, the tool or the gripper into
+    the table or the box (checked every degree of joint travel)."""
+    ctx = SafetyContext.build(model, scene, cfg)
+    steps = max(1, math.ceil(math.degrees(float(np.max(np.abs(q_goal - q_start))))))
+    # A start inside the clearance of the table or the box, not touching (where a stop from
+    # speed can leave the arm), is allowed if the path leaves it as the safety layer lets it:
+    # farther out at every degree until it is clear.
+    P_in = None  # the sample before, while the path is still inside the clearance
+    for k in range(steps + 1):
+        q = q_start + (q_goal - q_start) * (k / steps)
+        P = joint_transforms(model, q)
+        problem = check_geometry(ctx, P, None, False)
+        if problem is not None:
+            if k == 0:
+                allowed = problem[0] in (Limit.TABLE, Limit.KEEP_OUT) and in_clearance(ctx, P)
+            else:
+                allowed = P_in is not None and leaves_clearance(ctx, P_in, P)
+            if not allowed:
+                raise PlanError(name, f"the joint path to {name} at {100.0 * k / steps:.0f} %: {problem[1]}")
+        P_in = P if problem is not None else None
+
+
+def _check_start(rules: PathRules, q_start: Array) -> None:
+    """Refuse (PlanError naming the start and the joint) a task's start inside the planning
+    joint margin: the whole run must keep it, and from there it cannot."""
+    why = rules.margin_problem(q_start)
+    if why is not None:
+        raise PlanError("start", f"the start pose is inside the joint margin: {why}")
 
 
 def rechain(model: ArmModel, segments: dict[str, Segment], name: str) -> None:

@@ -1,0 +1,383 @@
+"""Joint paths that stay out of the table and the box: the straight joint path when it is valid,
+otherwise one searched by OMPL (RRTConnect, then shortcut and smoothed) with this project's own
+validity rules.
+
+The rules, for every configuration along a path (:class:`PathRules`):
+
+- joint limits: every joint at least ``plan_min_joint_margin`` inside its limits;
+- geometry: the safety layer's own check (:func:`~myarm_hil.supervisor.safety.check_geometry`:
+  links and tool above the table and out of the box with ``clearance``, tool in the workspace);
+- singularity: cond(J) below ``cond_slow``, where the safety layer starts to slow the arm.
+
+A start that breaks a rule may be left, as the safety layer lets the arm leave it: inside the
+clearance without touching, farther out at every sample (:func:`~myarm_hil.supervisor.safety.
+leaves_clearance`); inside the joint margin, farther in; at cond(J) ≥ ``cond_slow``, lower at
+every sample. The goal must keep every rule.
+
+A path is checked densely: between two samples no body point travels more than the clearance
+(a bound from each joint's lever arm, :func:`lever_arms`), so no point comes nearer than half a
+clearance to what it must clear. A searched path keeps a second clearance from the table and the
+box (shortcuts run along the obstacles, and the arm tracks its reference within
+``plan_max_position_error``), and its result is checked densely again under the rules above.
+
+OMPL is an optional extra (``pip install 'myarm-hil[plan]'``): without it the straight path is
+used when it is valid and any other case is refused saying so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import importlib.util
+import itertools
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from myarm_hil.config import SceneConfig, SupervisorConfig
+from myarm_hil.errors import PlanError
+from myarm_hil.kinematics.arm import (
+    ArmModel,
+    condition_number,
+    jacobian_from_transforms,
+    joint_margin,
+    joint_transforms,
+)
+from myarm_hil.kinematics.lie import Array
+from myarm_hil.supervisor.safety import Limit, SafetyContext, check_geometry, in_clearance, leaves_clearance
+
+# The search: OMPL's seed (plans are deterministic), how many configurations it may check, and a
+# wall-clock cap [s] far above what that budget takes, so that the budget, not the clock, decides.
+SEED = 17
+CHECK_BUDGET = 20_000
+TIME_CAP = 120.0
+# Searches when the result fails the dense check, each checking its edges twice as finely.
+_ATTEMPTS = 3
+# The search checks its edges every this much joint travel [rad] (Euclidean) at first; the
+# result is then checked densely (above).
+_SEARCH_STEP = math.radians(1.0)
+# A searched path's pieces [rad] (Euclidean joint travel): short enough that cutting the
+# smoothed corners between them stays within the rules (checked).
+_PIECE = math.radians(4.0)
+# RRTConnect's longest edge [rad]: short edges spend the budget on exploring, not on checking.
+_RANGE = 0.5
+INSTALL_HINT = "pip install 'myarm-hil[plan]'"
+
+
+@dataclass(frozen=True)
+class JointPath:
+    """A joint path [rad]: its corners, first ``q_a``, last ``q_b``; ``searched`` when it is not
+    the straight path (then ``checks`` is how many configurations the search checked)."""
+
+    waypoints: tuple[Array, ...]
+    searched: bool = False
+    checks: int = 0
+
+
+def have_ompl() -> bool:
+    """True when OMPL's Python package can be imported."""
+    return importlib.util.find_spec("ompl") is not None
+
+
+def lever_arms(model: ArmModel) -> Array:
+    """Per joint, a bound [m] on the distance of any body point (chain points, tool) from that
+    joint's axis in every configuration: Σ r_i |Δq_i| bounds how far any point travels.
+
+    A point p_i on axis i (at q = 0) and one on axis i + 1 are both fixed in the link between
+    the two joints, so their distance never changes; a chain point is fixed in the
+    link after the last joint it moves with. So the distance from axis i to a point is at most
+    the sum of those fixed distances from axis i out along the chain to it.
+    """
+    S = model.screw_axes
+    n = model.n
+    anchors = [(c.joints, c.p0) for c in model.chain] + [(n, model.M[:3, 3])]
+    # On each axis, the point nearest the first anchor it moves (any point of the axis would do:
+    # this one keeps the sums short).
+    axis_pts = []
+    for i in range(n):
+        on_axis, w = np.cross(S[:3, i], S[3:, i]), S[:3, i]
+        ref = next(p0 for joints, p0 in anchors if joints > i)
+        axis_pts.append(on_axis + w * float(w @ (ref - on_axis)))
+    hops = [float(np.linalg.norm(axis_pts[i + 1] - axis_pts[i])) for i in range(n - 1)]
+    r = np.zeros(n)
+    for joints, p0 in anchors:
+        if joints == 0:
+            continue
+        reach = float(np.linalg.norm(p0 - axis_pts[joints - 1]))
+        for i in range(joints - 1, -1, -1):  # out along the chain, from the anchor's last axis
+            r[i] = max(r[i], reach)
+            if i > 0:
+                reach += hops[i - 1]
+    return r
+
+
+@dataclass(frozen=True, eq=False)
+class PathRules:
+    """The validity rules of a joint path for one robot, scene and configuration (see the module
+    docstring); ``ctx`` is the safety layer's, ``wide`` the same with a second clearance."""
+
+    ctx: SafetyContext
+    wide: SafetyContext
+    step: float  # [m]: the most a body point travels between two checked samples
+    lever: Array  # (n,) [m]: lever_arms
+
+    @staticmethod
+    def build(model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> PathRules:
+        wide = dataclasses.replace(cfg, clearance=2.0 * cfg.clearance)
+        return PathRules(
+            SafetyContext.build(model, scene, cfg),
+            SafetyContext.build(model, scene, wide),
+            max(cfg.clearance, 1e-3),
+            lever_arms(model),
+        )
+
+    @property
+    def cfg(self) -> SupervisorConfig:
+        return self.ctx.cfg
+
+    def margin_problem(self, q: Array) -> str | None:
+        """Which joint is inside the planning margin, and by how much; None when none is."""
+        model, keep = self.ctx.model, self.cfg.plan_min_joint_margin
+        margin = joint_margin(model, q)
+        i = int(np.argmin(margin))
+        if margin[i] >= keep:
+            return None
+        return (
+            f"J{i + 1} = {math.degrees(q[i]):.1f}° is {math.degrees(margin[i]):.2f}° from its limit "
+            f"(the plan keeps {math.degrees(keep):.1f}°)"
+        )
+
+    def cond(self, P: Array) -> float:
+        return condition_number(jacobian_from_transforms(self.ctx.model, P))
+
+    def clear(self, q: Array) -> bool:
+        """True when ``q`` keeps every rule with the second clearance (a searched state)."""
+        if self.margin_problem(q) is not None:
+            return False
+        P = joint_transforms(self.ctx.model, q)
+        return check_geometry(self.wide, P, None, False) is None and self.cond(P) < self.cfg.cond_slow
+
+    def samples(self, q_a: Array, q_b: Array) -> int:
+        """How many pieces the straight path q_a → q_b is checked in."""
+        travel = float(self.lever @ np.abs(q_b - q_a))
+        return max(1, math.ceil(travel / self.step))
+
+
+@dataclass
+class _Leaving:
+    """Which rules the path is still leaving from its start (see the module docstring)."""
+
+    margin: float | None = None  # the last sample's smallest margin [rad] while inside
+    cond: float | None = None
+    P_in: Array | None = None  # the last sample's products while inside the clearance
+
+
+def path_problem(rules: PathRules, waypoints: Sequence[Array]) -> tuple[int, float, str] | None:
+    """The first sample of the joint path through ``waypoints`` that breaks a rule: (the piece,
+    the fraction along it, why); None when the whole path keeps them."""
+    leaving = _Leaving()
+    first = True
+    for piece, (q_a, q_b) in enumerate(itertools.pairwise(waypoints)):
+        steps = rules.samples(q_a, q_b)
+        for k in range(0 if first else 1, steps + 1):
+            why = _sample_problem(rules, q_a + (q_b - q_a) * (k / steps), leaving, first)
+            first = False
+            if why is not None:
+                return piece, k / steps, why
+    return None
+
+
+def _sample_problem(rules: PathRules, q: Array, leaving: _Leaving, first: bool) -> str | None:
+    """Why the sample ``q`` breaks a rule, given what the path is still leaving (updated)."""
+    ctx, cfg = rules.ctx, rules.cfg
+    why = rules.margin_problem(q)
+    smallest = float(np.min(joint_margin(ctx.model, q)))
+    if why is None:
+        leaving.margin = None
+    elif first or (leaving.margin is not None and smallest > leaving.margin):
+        leaving.margin = smallest
+    else:
+        return why
+    P = joint_transforms(ctx.model, q)
+    problem = check_geometry(ctx, P, None, False)
+    if problem is None:
+        leaving.P_in = None
+    elif (first and problem[0] in (Limit.TABLE, Limit.KEEP_OUT) and in_clearance(ctx, P)) or (
+        leaving.P_in is not None and leaves_clearance(ctx, leaving.P_in, P)
+    ):
+        leaving.P_in = P
+    else:
+        return problem[1]
+    c = rules.cond(P)
+    if c < cfg.cond_slow:
+        leaving.cond = None
+    elif first or (leaving.cond is not None and c < leaving.cond):
+        leaving.cond = c
+    else:
+        return f"near a singularity: cond(J) = {c:.0f} ≥ cond_slow = {cfg.cond_slow:.0f}"
+    return None
+
+
+def joint_path(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    q_a: Array,
+    q_b: Array,
+    name: str,
+    *,
+    rules: PathRules | None = None,
+    time_cap: float = TIME_CAP,
+) -> JointPath:
+    """A joint path from ``q_a`` to ``q_b`` [rad] that keeps the rules (module docstring): the
+    straight one when it does, else one searched by OMPL.
+
+    Raises PlanError naming ``name`` and the rule: when the goal breaks one; when the start
+    breaks one it cannot leave (which joint, or which part and object); when no path is found
+    (with the straight path's first failure); when OMPL is needed and not installed.
+    """
+    rules = rules or PathRules.build(model, scene, cfg)
+    q_a, q_b = np.asarray(q_a, dtype=np.float64), np.asarray(q_b, dtype=np.float64)
+    goal = _goal_problem(rules, q_b)
+    if goal is not None:
+        raise PlanError(name, f"the goal of the joint path to {name}: {goal}")
+    straight = path_problem(rules, (q_a, q_b))
+    if straight is None:
+        return JointPath((q_a, q_b))
+    _, at, why = straight
+    where = f"the joint path to {name} at {100.0 * at:.0f} %: {why}"
+    if at == 0.0:
+        raise PlanError(name, f"the start cannot be left: {where}")
+    if not have_ompl():
+        raise PlanError(name, f"{where}; a path around needs OMPL: {INSTALL_HINT}")
+    exit_q = _exit(rules, q_a, q_b, at)
+    if exit_q is None:
+        raise PlanError(name, f"the start cannot be left toward the goal: {where}")
+    prefix = (q_a,) if np.array_equal(exit_q, q_a) else (q_a, exit_q)
+    checks = 0
+    step = _SEARCH_STEP
+    for _ in range(_ATTEMPTS):
+        found, used = _search(rules, exit_q, q_b, step, time_cap)
+        checks += used
+        if found is None:
+            break
+        waypoints = _even(np.array([*prefix, *found[1:]]))
+        if path_problem(rules, waypoints) is None:
+            return JointPath(waypoints, searched=True, checks=checks)
+        step /= 2.0  # a sample between the search's checks broke a rule: check finer
+    raise PlanError(
+        name,
+        f"no joint path found around the table and the box ({where}; the search checked "
+        f"{checks} configurations)",
+    )
+
+
+def _even(corners: Array) -> tuple[Array, ...]:
+    """The polyline through ``corners`` (m, n) resampled in pieces of one length, none longer than
+    _PIECE: a segment plays its pieces in equal shares of its time, so equal pieces keep the
+    joint speed from jumping between them. Its first and last points are the corners'."""
+    keep = np.concatenate(([True], np.linalg.norm(np.diff(corners, axis=0), axis=1) > 1e-12))
+    keep[-1] = True
+    corners = corners[keep]
+    lengths = np.linalg.norm(np.diff(corners, axis=0), axis=1)
+    at = np.concatenate(([0.0], np.cumsum(lengths)))
+    pieces = max(1, math.ceil(at[-1] / _PIECE))
+    s = np.linspace(0.0, at[-1], pieces + 1)
+    out = np.array([np.interp(s, at, corners[:, i]) for i in range(corners.shape[1])]).T
+    out[0], out[-1] = corners[0], corners[-1]
+    return tuple(out)
+
+
+def _goal_problem(rules: PathRules, q: Array) -> str | None:
+    """Why the goal breaks a rule (it may not be left: the arm ends there)."""
+    why = rules.margin_problem(q)
+    if why is not None:
+        return why
+    P = joint_transforms(rules.ctx.model, q)
+    problem = check_geometry(rules.ctx, P, None, False)
+    if problem is not None:
+        return problem[1]
+    c = rules.cond(P)
+    if c >= rules.cfg.cond_slow:
+        return f"near a singularity: cond(J) = {c:.0f} ≥ cond_slow = {rules.cfg.cond_slow:.0f}"
+    return None
+
+
+def _exit(rules: PathRules, q_a: Array, q_b: Array, fails_at: float) -> Array | None:
+    """The first sample of the straight path q_a → q_b, before ``fails_at`` (the fraction where
+    it breaks a rule), that a search may start from; None when there is none."""
+    steps = rules.samples(q_a, q_b)
+    for k in range(steps + 1):
+        if k / steps >= fails_at:
+            return None
+        q = q_a + (q_b - q_a) * (k / steps)
+        if rules.clear(q):
+            return q
+    return None
+
+
+@functools.cache
+def _ompl() -> tuple[Any, Any, Any]:
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+
+    return ob, og, ou
+
+
+def _search(
+    rules: PathRules, q_a: Array, q_b: Array, step: float, time_cap: float
+) -> tuple[list[Array] | None, int]:
+    """RRTConnect from ``q_a`` to ``q_b`` (both :meth:`PathRules.clear`) inside the joint limits
+    less the margin, edges checked every ``step`` [rad]; the path shortcut and smoothed, as its
+    corners, or None; and how many configurations were checked."""
+    ob, og, ou = _ompl()
+    model, keep = rules.ctx.model, rules.cfg.plan_min_joint_margin
+    n = model.n
+    level = ou.getLogLevel()
+    ou.setLogLevel(ou.LogLevel.LOG_NONE)  # OMPL's console; what fails is said by PlanError
+    try:
+        ou.RNG.setSeed(SEED)
+        space = ob.RealVectorStateSpace(n)
+        bounds = ob.RealVectorBounds(n)
+        for i in range(n):
+            bounds.setLow(i, float(model.q_min[i] + keep))
+            bounds.setHigh(i, float(model.q_max[i] - keep))
+        space.setBounds(bounds)
+        ss = og.SimpleSetup(space)
+        checked = [0]
+
+        def valid(state: Any) -> bool:
+            checked[0] += 1
+            return rules.clear(np.array([state[i] for i in range(n)]))
+
+        ss.setStateValidityChecker(valid)
+        si = ss.getSpaceInformation()
+        si.setStateValidityCheckingResolution(step / space.getMaximumExtent())
+        planner = og.RRTConnect(si)
+        planner.setRange(_RANGE)
+        ss.setPlanner(planner)
+        start, goal = space.allocState(), space.allocState()
+        for i in range(n):
+            start[i], goal[i] = float(q_a[i]), float(q_b[i])
+        ss.setStartAndGoalStates(start, goal)
+        deadline = time.monotonic() + time_cap
+        ss.solve(
+            ob.PlannerTerminationCondition(lambda: checked[0] > CHECK_BUDGET or time.monotonic() > deadline)
+        )
+        if not ss.haveExactSolutionPath():
+            return None, checked[0]
+        path = ss.getSolutionPath()
+        simplifier = og.PathSimplifier(si)
+        simplifier.simplifyMax(path)
+        simplifier.smoothBSpline(path, 3)
+        corners = [np.array([path.getState(j)[i] for i in range(n)]) for j in range(path.getStateCount())]
+        corners[0], corners[-1] = q_a.copy(), q_b.copy()
+        ss.clear()
+        return corners, checked[0]
+    finally:
+        ou.setLogLevel(level)
