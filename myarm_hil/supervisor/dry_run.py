@@ -24,7 +24,7 @@ from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import RunResult
-from myarm_hil.supervisor.segments import JOINT_PATH_PIECES, cartesian_segment, joint_path_segment, rechain
+from myarm_hil.supervisor.segments import JOINT_PATH_PIECES, cartesian_segment, finer_joint_path, rechain
 from myarm_hil.supervisor.trajectory import Segment
 from myarm_hil.task import STEPS
 
@@ -188,7 +188,5 @@ def _mend(
         rechain(model, segments, name)
     else:
         say(f"{name}: {why}; {pieces} screw pieces")
-        segments[name] = joint_path_segment(
-            model, name, seg.q_path[0], seg.q_path[-1], pieces, seg.duration, seg.scaling
-        )
+        segments[name] = finer_joint_path(model, seg, pieces)
     return pieces
