@@ -76,7 +76,9 @@ def test_the_starts_are_free_and_their_straight_way_home_crosses_the_box(
         assert problem is not None and "inside the box" in problem[2], problem
 
 
-def test_the_rules_on_hand_made_configurations(model: ArmModel, cfg: SupervisorConfig, rules: PathRules) -> None:
+def test_the_rules_on_hand_made_configurations(
+    model: ArmModel, cfg: SupervisorConfig, rules: PathRules
+) -> None:
     home = model.home_q
     assert rules.clear(home) and path_problem(rules, (home, home)) is None
     # inside the joint margin: the joint and how far, as the only problem
@@ -168,13 +170,15 @@ def test_a_start_in_collision_or_inside_the_margin_is_refused_naming_it(
 ) -> None:
     r = ik(model, make_T(np.diag([1.0, -1.0, -1.0]), np.array([0.15, 0.0, 0.004])), [model.home_q])
     assert r.ok
-    with pytest.raises(PlanError, match=r"the start cannot be left: .* at 0 %: tool -?0.00\d m above the table"):
+    touching = r"the start cannot be left: .* at 0 %: tool -?0.00\d m above the table"
+    with pytest.raises(PlanError, match=touching):
         make_plan(model, scene, cfg, r.q)
     q = model.home_q.copy()
     q[3] = model.q_min[3] + math.radians(1.5)
     with pytest.raises(PlanError) as info:
         make_plan(model, scene, cfg, q)
-    assert info.value.where == "start" and "J4 = " in info.value.reason and "1.50° from its limit" in str(info.value)
+    assert info.value.where == "start" and "J4 = " in info.value.reason
+    assert "1.50° from its limit" in str(info.value)
 
 
 def test_without_ompl_the_straight_path_serves_and_a_blocked_one_says_what_to_install(
@@ -184,5 +188,6 @@ def test_without_ompl_the_straight_path_serves_and_a_blocked_one_says_what_to_in
     q = model.home_q.copy()
     q[0] = math.radians(-30.0)
     assert not joint_path(model, scene, cfg, q, model.home_q, "home").searched
-    with pytest.raises(PlanError, match=r"inside the box; a path around needs OMPL: pip install 'myarm-hil\[plan\]'"):
+    hint = r"inside the box; a path around needs OMPL: pip install 'myarm-hil\[plan\]'"
+    with pytest.raises(PlanError, match=hint):
         joint_path(model, scene, cfg, _turned(model, 150.0), model.home_q, "home")
