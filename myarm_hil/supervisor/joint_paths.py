@@ -14,9 +14,10 @@ clearance without touching, farther out at every sample (:func:`~myarm_hil.super
 leaves_clearance`); inside the joint margin, farther in; at cond(J) ≥ ``cond_slow``, lower at
 every sample. The goal must keep every rule.
 
-A path is checked densely: between two samples no body point travels more than the clearance
-(a bound from each joint's lever arm, :func:`lever_arms`), so no point comes nearer than half a
-clearance to what it must clear. A searched path keeps a second clearance from the table and the
+A path is checked densely (:func:`path_problem`): between two samples no body point travels
+more than the clearance or, farther from the obstacles, than its slack to them (a bound from
+each joint's lever arm, :func:`lever_arms`), so no point comes nearer than half a clearance to
+what it must clear; cond(J) is sampled at least every degree of joint travel. A searched path keeps a second clearance from the table and the
 box (shortcuts run along the obstacles, and the arm tracks its reference within
 ``plan_max_position_error``), and its result is checked densely again under the rules above.
 
@@ -48,7 +49,14 @@ from myarm_hil.kinematics.arm import (
     joint_transforms,
 )
 from myarm_hil.kinematics.lie import Array
-from myarm_hil.supervisor.safety import Limit, SafetyContext, check_geometry, in_clearance, leaves_clearance
+from myarm_hil.supervisor.safety import (
+    Limit,
+    SafetyContext,
+    body_clearance,
+    check_geometry,
+    in_clearance,
+    leaves_clearance,
+)
 
 # The search: OMPL's seed (plans are deterministic), how many configurations it may check, and a
 # wall-clock cap [s] far above what that budget takes, so that the budget, not the clock, decides.
@@ -60,6 +68,9 @@ _ATTEMPTS = 3
 # The search checks its edges every this much joint travel [rad] (Euclidean) at first; the
 # result is then checked densely (above).
 _SEARCH_STEP = math.radians(1.0)
+# The most joint travel [rad] between two samples of a checked path, for cond(J), which has no
+# bound like the geometry's slack.
+_COND_STEP = math.radians(1.0)
 # A searched path's pieces [rad] (Euclidean joint travel): short enough that cutting the
 # smoothed corners between them stays within the rules (checked).
 _PIECE = math.radians(4.0)
@@ -162,7 +173,7 @@ class PathRules:
         return check_geometry(self.wide, P, None, False) is None and self.cond(P) < self.cfg.cond_slow
 
     def samples(self, q_a: Array, q_b: Array) -> int:
-        """How many pieces the straight path q_a → q_b is checked in."""
+        """How many pieces of ``step`` body travel the straight path q_a → q_b has."""
         travel = float(self.lever @ np.abs(q_b - q_a))
         return max(1, math.ceil(travel / self.step))
 
@@ -178,21 +189,43 @@ class _Leaving:
 
 def path_problem(rules: PathRules, waypoints: Sequence[Array]) -> tuple[int, float, str] | None:
     """The first sample of the joint path through ``waypoints`` that breaks a rule: (the piece,
-    the fraction along it, why); None when the whole path keeps them."""
+    the fraction along it, why); None when the whole path keeps them.
+
+    Samples are as far apart as the geometry allows: a body point that is ``slack`` [m] clear of
+    the table, the box (with the clearance) and, for the tool, the workspace's walls cannot
+    break them before it has travelled that far, so the next sample is taken after the larger
+    of that and the clearance of travel (:meth:`PathRules.samples`); and at least every degree
+    of joint travel, for cond(J)."""
     leaving = _Leaving()
     first = True
+    slack = 0.0
     for piece, (q_a, q_b) in enumerate(itertools.pairwise(waypoints)):
-        steps = rules.samples(q_a, q_b)
-        for k in range(0 if first else 1, steps + 1):
-            why = _sample_problem(rules, q_a + (q_b - q_a) * (k / steps), leaving, first)
+        dq = q_b - q_a
+        travel, turn = float(rules.lever @ np.abs(dq)), float(np.max(np.abs(dq)))
+        u = 0.0 if first else _advance(rules, travel, turn, slack)
+        while True:
+            u = min(u, 1.0)
+            why, slack = _sample_problem(rules, q_a + dq * u, leaving, first)
             first = False
             if why is not None:
-                return piece, k / steps, why
+                return piece, u, why
+            if u >= 1.0:
+                break
+            u += _advance(rules, travel, turn, slack)
     return None
 
 
-def _sample_problem(rules: PathRules, q: Array, leaving: _Leaving, first: bool) -> str | None:
-    """Why the sample ``q`` breaks a rule, given what the path is still leaving (updated)."""
+def _advance(rules: PathRules, travel: float, turn: float, slack: float) -> float:
+    """The fraction of a piece (``travel`` [m] of body travel, ``turn`` [rad] of its largest
+    joint travel) to the next sample, after one with ``slack`` [m]."""
+    if turn == 0.0:
+        return 1.0
+    return min(max(rules.step, slack) / max(travel, 1e-12), _COND_STEP / turn)
+
+
+def _sample_problem(rules: PathRules, q: Array, leaving: _Leaving, first: bool) -> tuple[str | None, float]:
+    """Why the sample ``q`` breaks a rule, given what the path is still leaving (updated), and
+    its slack [m] (0 while it is leaving the clearance)."""
     ctx, cfg = rules.ctx, rules.cfg
     why = rules.margin_problem(q)
     smallest = float(np.min(joint_margin(ctx.model, q)))
@@ -201,25 +234,37 @@ def _sample_problem(rules: PathRules, q: Array, leaving: _Leaving, first: bool) 
     elif first or (leaving.margin is not None and smallest > leaving.margin):
         leaving.margin = smallest
     else:
-        return why
+        return why, 0.0
     P = joint_transforms(ctx.model, q)
     problem = check_geometry(ctx, P, None, False)
+    slack = 0.0
     if problem is None:
         leaving.P_in = None
+        slack = _slack(ctx, P)
     elif (first and problem[0] in (Limit.TABLE, Limit.KEEP_OUT) and in_clearance(ctx, P)) or (
         leaving.P_in is not None and leaves_clearance(ctx, leaving.P_in, P)
     ):
         leaving.P_in = P
     else:
-        return problem[1]
+        return problem[1], 0.0
     c = rules.cond(P)
     if c < cfg.cond_slow:
         leaving.cond = None
     elif first or (leaving.cond is not None and c < leaving.cond):
         leaving.cond = c
     else:
-        return f"near a singularity: cond(J) = {c:.0f} ≥ cond_slow = {cfg.cond_slow:.0f}"
-    return None
+        return f"near a singularity: cond(J) = {c:.0f} ≥ cond_slow = {cfg.cond_slow:.0f}", 0.0
+    return None, slack
+
+
+def _slack(ctx: SafetyContext, P: Array) -> float:
+    """How far [m] any body point may travel from the pose with partial products P before it
+    can come within the clearance of the table or the box, or the tool reach the workspace's
+    walls (each distance changes at most as fast as the points move)."""
+    tcp = (P[-1] @ ctx.model.M)[:3, 3]
+    cfg = ctx.cfg
+    walls = float(min(np.min(tcp - cfg.workspace_min), np.min(np.asarray(cfg.workspace_max) - tcp)))
+    return max(0.0, min(body_clearance(ctx, P), walls))
 
 
 def joint_path(
