@@ -150,7 +150,7 @@ def test_the_same_start_gives_the_same_path(
     q = _turned(model, 150.0)
     a = joint_path(model, scene, cfg, q, model.home_q, "home", rules=rules, time_cap=math.inf)
     b = joint_path(model, scene, cfg, q, model.home_q, "home", rules=rules, time_cap=math.inf)
-    assert len(a.waypoints) == len(b.waypoints) and a.checks == b.checks
+    assert len(a.waypoints) == len(b.waypoints)
     for x, y in zip(a.waypoints, b.waypoints, strict=True):
         np.testing.assert_array_equal(x, y)
 

@@ -17,9 +17,10 @@ every sample. The goal must keep every rule.
 A path is checked densely (:func:`path_problem`): between two samples no body point travels
 more than the clearance or, farther from the obstacles, than its slack to them (a bound from
 each joint's lever arm, :func:`lever_arms`), so no point comes nearer than half a clearance to
-what it must clear; cond(J) is sampled at least every degree of joint travel. A searched path keeps a second clearance from the table and the
-box (shortcuts run along the obstacles, and the arm tracks its reference within
-``plan_max_position_error``), and its result is checked densely again under the rules above.
+what it must clear; cond(J) is sampled at least every degree of joint travel. A searched path
+keeps a second clearance from the table and the box (shortcuts run along the obstacles, and
+the arm tracks its reference within ``plan_max_position_error``), and its result is checked
+densely again under the rules above.
 
 OMPL is an optional extra (``pip install 'myarm-hil[plan]'``): without it the straight path is
 used when it is valid and any other case is refused saying so.
@@ -81,12 +82,11 @@ INSTALL_HINT = "pip install 'myarm-hil[plan]'"
 
 @dataclass(frozen=True)
 class JointPath:
-    """A joint path [rad]: its corners, first ``q_a``, last ``q_b``; ``searched`` when it is not
-    the straight path (then ``checks`` is how many configurations the search checked)."""
+    """A joint path [rad] through ``waypoints``, first ``q_a``, last ``q_b``: the straight path's
+    two ends, or, when ``searched``, the searched path's points in pieces of one length."""
 
     waypoints: tuple[Array, ...]
     searched: bool = False
-    checks: int = 0
 
 
 def have_ompl() -> bool:
@@ -312,12 +312,12 @@ def joint_path(
             break
         waypoints = _even(np.array([*prefix, *found[1:]]))
         if path_problem(rules, waypoints) is None:
-            return JointPath(waypoints, searched=True, checks=checks)
+            return JointPath(waypoints, searched=True)
         step /= 2.0  # a sample between the search's checks broke a rule: check finer
     raise PlanError(
         name,
-        f"no joint path found around the table and the box ({where}; the search checked "
-        f"{checks} configurations)",
+        f"no joint path found that keeps the rules (the straight one: {where}; the search "
+        f"checked {checks} configurations)",
     )
 
 
