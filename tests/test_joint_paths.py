@@ -181,6 +181,18 @@ def test_a_start_in_collision_or_inside_the_margin_is_refused_naming_it(
     assert "1.50° from its limit" in str(info.value)
 
 
+def test_a_start_across_the_elbow_singularity_is_refused_naming_the_joint(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, rules: PathRules
+) -> None:
+    """Home has the elbow (J4) at −90°; with J4 > 0 every way home straightens the elbow, where
+    J is rank deficient: refused at once, naming the joint, not after a search."""
+    q = model.home_q.copy()
+    q[3] = math.radians(30.0)
+    assert path_problem(rules, (q, q)) is None  # a valid start
+    with pytest.raises(PlanError, match=r"J4 goes from 30.0° to -90.0° and at J4 = 0 the arm is singular"):
+        joint_path(model, scene, cfg, q, model.home_q, "home", rules=rules)
+
+
 def test_without_ompl_the_straight_path_serves_and_a_blocked_one_says_what_to_install(
     model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, monkeypatch: pytest.MonkeyPatch
 ) -> None:

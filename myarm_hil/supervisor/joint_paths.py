@@ -297,6 +297,9 @@ def joint_path(
     where = f"the joint path to {name} at {100.0 * at:.0f} %: {why}"
     if at == 0.0:
         raise PlanError(name, f"the start cannot be left: {where}")
+    wall = _singular_wall(rules, q_a, q_b)
+    if wall is not None:
+        raise PlanError(name, f"{where}; {wall}")
     if not have_ompl():
         raise PlanError(name, f"{where}; a path around needs OMPL: {INSTALL_HINT}")
     exit_q = _exit(rules, q_a, q_b, at)
@@ -335,6 +338,25 @@ def _even(corners: Array) -> tuple[Array, ...]:
     out = np.array([np.interp(s, at, corners[:, i]) for i in range(corners.shape[1])]).T
     out[0], out[-1] = corners[0], corners[-1]
     return tuple(out)
+
+
+def _singular_wall(rules: PathRules, q_a: Array, q_b: Array, probes: int = 8) -> str | None:
+    """Why no path between ``q_a`` and ``q_b`` can stay below cond_slow, when one joint changes
+    sign between them and the arm is singular wherever that joint is at zero (J is rank
+    deficient at each of the straight path's ``probes`` + 1 samples with that joint set to zero:
+    the elbow straight, for instance); None when no joint shows that."""
+    model = rules.ctx.model
+    for j in np.nonzero(q_a * q_b < 0.0)[0]:
+        samples = [q_a + (q_b - q_a) * (k / probes) for k in range(probes + 1)]
+        for q in samples:
+            q[j] = 0.0
+        if all(math.isinf(rules.cond(joint_transforms(model, q))) for q in samples):
+            return (
+                f"J{j + 1} goes from {math.degrees(q_a[j]):.1f}° to {math.degrees(q_b[j]):.1f}° and at "
+                f"J{j + 1} = 0 the arm is singular (cond(J) infinite in every configuration tried): "
+                f"no joint path between them stays below cond_slow = {rules.cfg.cond_slow:.0f}"
+            )
+    return None
 
 
 def _goal_problem(rules: PathRules, q: Array) -> str | None:
