@@ -197,6 +197,13 @@ def _plan(args: argparse.Namespace, model: ArmModel, scene: SceneConfig, cfg: Su
         )
     for note in plan.notes:
         print(f"- {note}")
+    # Rows start with "candidate", never with a waypoint's name (the table's rows do).
+    for k, c in enumerate(plan.candidates, start=1):
+        print(
+            f"candidate {k}: tool yaw {math.degrees(c.grasp_yaw):3.0f}° at the grasp, cube turn "
+            f"{math.degrees(c.place_yaw):3.0f}° at the place, margin {math.degrees(c.margin):4.1f}°: "
+            f"{c.verdict}"
+        )
     print(f"motion time {plan.duration:.1f} s at {cfg.rate_hz:g} Hz")
     return 0
 
@@ -222,6 +229,15 @@ def _plan_json(plan: Plan, model: ArmModel) -> dict[str, object]:
             for w in plan.waypoints
         ],
         "notes": list(plan.notes),
+        "candidates": [
+            {
+                "grasp_yaw_deg": math.degrees(c.grasp_yaw),
+                "place_yaw_deg": math.degrees(c.place_yaw),
+                "margin_rad": c.margin,
+                "verdict": c.verdict,
+            }
+            for c in plan.candidates
+        ],
     }
 
 

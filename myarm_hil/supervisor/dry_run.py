@@ -107,9 +107,15 @@ def refine(
     notes: list[str],
     say: Say,
     backend_factory: BackendFactory,
+    *,
+    mend_once: frozenset[str] = frozenset(),
 ) -> Plan:
     """Dry-run the plan ``build(segments)`` and mend its segments until it passes; the notes gain
-    what was mended. Raises PlanError when a segment cannot be mended or after too many rounds."""
+    what was mended. Raises PlanError when a segment cannot be mended or after too many rounds.
+
+    The segments in ``mend_once`` are cut finer once at most: when one fails again, the PlanError
+    is raised at once (another candidate may do without more mending, which only adds pieces and
+    time). Slowing a segment to the plan's speed bound is not mending and is always done."""
     nominal = {n: seg.duration for n, seg in segments.items()}
     refined: dict[str, int] = {}
     for round_ in range(_MAX_ROUNDS):
@@ -142,6 +148,8 @@ def refine(
         for name, why in verdicts.first_failures():
             if name not in segments:
                 raise PlanError(name, f"dry run: {why}")
+            if name in mend_once and name in refined:
+                raise PlanError(name, f"dry run: {why} (after {refined[name]} screw pieces)")
             pieces = _mend(
                 model, cfg, segments, name, why, 4.0 * scene.durations.get(name, nominal[name]), said
             )

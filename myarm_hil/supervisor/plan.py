@@ -22,6 +22,17 @@ class Waypoint:
     cond: float
 
 
+@dataclass(frozen=True)
+class CandidateReport:
+    """One candidate of the yaw search: grasp yaw and place yaw [rad], its worst waypoint joint
+    margin [rad] (its rank), and its verdict: "chosen", "not tried", or why it lost."""
+
+    grasp_yaw: float
+    place_yaw: float
+    margin: float
+    verdict: str
+
+
 @dataclass(frozen=True, eq=False)
 class Plan:
     """Validated task plan.
@@ -29,7 +40,8 @@ class Plan:
     phases: the trajectory of each motion state (approach, transport, insert, retreat, return;
     or a single ``move``); waypoints: the derived waypoints with their IK solutions; poses: the
     chosen yaws and depth and the cube's planned goal (None for a move, which leaves the cube
-    alone); notes: what the planner decided and why (for the summary).
+    alone); notes: what the planner decided and why (for the summary); candidates: the yaw
+    search's candidates, best margin first, with their verdicts (empty for a move).
     """
 
     phases: dict[State, Trajectory]
@@ -38,6 +50,7 @@ class Plan:
     q_start: Array
     rate_hz: float
     notes: tuple[str, ...] = ()
+    candidates: tuple[CandidateReport, ...] = ()
 
     def waypoint(self, name: str) -> Waypoint:
         for w in self.waypoints:

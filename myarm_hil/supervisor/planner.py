@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from myarm_hil import task
 from myarm_hil.config import SceneConfig, SupervisorConfig
-from myarm_hil.errors import PlanError
+from myarm_hil.errors import PlanError, UnreachableError
 from myarm_hil.kinematics.arm import (
     ArmModel,
     condition_number,
@@ -30,10 +31,10 @@ from myarm_hil.kinematics.arm import (
     space_jacobian,
 )
 from myarm_hil.kinematics.lie import Array
-from myarm_hil.supervisor.dry_run import BackendFactory, refine, sim_backend
+from myarm_hil.supervisor.dry_run import BackendFactory, Build, refine, sim_backend
 from myarm_hil.supervisor.fsm import State
-from myarm_hil.supervisor.plan import Plan, Waypoint
-from myarm_hil.supervisor.poses import choose_poses
+from myarm_hil.supervisor.plan import CandidateReport, Plan, Waypoint
+from myarm_hil.supervisor.poses import Candidate, PoseSearch
 from myarm_hil.supervisor.safety import Limit, SafetyContext, check_geometry, in_clearance, leaves_clearance
 from myarm_hil.supervisor.segments import (
     JOINT_PATH_PIECES,
@@ -42,7 +43,7 @@ from myarm_hil.supervisor.segments import (
     task_segments,
 )
 from myarm_hil.supervisor.trajectory import Segment, Trajectory
-from myarm_hil.task import WAYPOINTS, step, steps_of
+from myarm_hil.task import STEP_NAMES, WAYPOINTS, step, steps_of
 
 # Which motion state plays which segments, in order (segment = the waypoint it ends at).
 PHASES: dict[State, tuple[str, ...]] = {State(phase): steps_of(phase) for phase in task.PHASES}
@@ -65,18 +66,97 @@ def make_plan(
     backend_factory: BackendFactory = sim_backend,
 ) -> Plan:
     """Plan the task from ``q_start`` [rad] (default: home), dry-running it on the backend that
-    ``backend_factory`` builds; raises PlanError / UnreachableError naming the waypoint and why."""
+    ``backend_factory`` builds.
+
+    The yaw candidates are tried best margin first, each dry run mending a failing segment once;
+    only when every candidate has failed is the best one mended further. The plan's
+    ``candidates`` say which won and why the others lost. Raises PlanError / UnreachableError
+    naming the waypoint, segment or the start and the rule that failed.
+    """
     q_start = model.home_q.copy() if q_start is None else np.asarray(q_start, dtype=np.float64)
     say = progress or (lambda _m: None)
-    poses, qs, notes = choose_poses(model, scene, cfg)
     ctx = SafetyContext.build(model, scene, cfg)
+    _check_start(ctx, q_start)
+    search = PoseSearch(model, scene, cfg)
+    n_pairs = len(search.yaws[0]) * len(search.yaws[1])
+    say(f"solving the waypoints for {n_pairs} grasp/place yaw pair{'s' if n_pairs > 1 else ''}")
+    found = search.candidates()
+    say(
+        f"{len(found)} feasible, best margin first: "
+        + "; ".join(f"{c.label} {math.degrees(c.margin):.1f}°" for c in found)
+    )
+    verdicts = ["not tried"] * len(found)
+
+    def report(plan: Plan, won: int) -> Plan:
+        verdicts[won] = "chosen"
+        cands = tuple(
+            CandidateReport(c.grasp_yaw, c.place_yaw, c.margin, v)
+            for c, v in zip(found, verdicts, strict=True)
+        )
+        return dataclasses.replace(plan, candidates=cands)
+
+    first_built: tuple[int, dict[str, Segment], Build, list[str]] | None = None
+    last_error: PlanError | None = None
+    for i, c in enumerate(found):
+        say(f"candidate {i + 1}/{len(found)} ({c.label}, margin {math.degrees(c.margin):.1f}°)")
+        try:
+            segments, build, notes = _candidate_plan(model, scene, cfg, ctx, q_start, search, c, i, say)
+            if first_built is None:
+                first_built = (i, dict(segments), build, list(notes))
+            if not dry_run:
+                return report(build(segments), i)
+            # The way from the start to home is the same for every candidate: mended in full.
+            mend_once = frozenset(segments) - {STEP_NAMES[0]}
+            plan = refine(
+                model, scene, cfg, segments, build, notes, say, backend_factory, mend_once=mend_once
+            )
+            return report(plan, i)
+        except PlanError as exc:
+            verdicts[i] = str(exc)
+            last_error = exc
+            say(f"candidate {i + 1}/{len(found)} ({c.label}) lost: {exc}")
+    if first_built is None or not dry_run:
+        assert last_error is not None  # every candidate failed before its dry run
+        raise _refusal(last_error, found, verdicts)
+    i, segments, build, notes = first_built
+    say(f"every candidate failed its dry run: mending candidate {i + 1} ({found[i].label}) further")
+    try:
+        plan = refine(model, scene, cfg, segments, build, notes, say, backend_factory)
+    except PlanError as exc:
+        raise _refusal(exc, found, verdicts) from None
+    return report(plan, i)
+
+
+def _refusal(exc: PlanError, found: list[Candidate], verdicts: list[str]) -> PlanError:
+    """The last failure, with how each other candidate failed when there were several."""
+    if len(found) == 1:
+        return exc
+    others = "; ".join(f"{c.label}: {v}" for c, v in zip(found, verdicts, strict=True))
+    kind = UnreachableError if isinstance(exc, UnreachableError) else PlanError
+    return kind(exc.where, f"{exc.reason} (every yaw candidate failed: {others})")
+
+
+def _candidate_plan(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    ctx: SafetyContext,
+    q_start: Array,
+    search: PoseSearch,
+    c: Candidate,
+    rank: int,
+    say: Callable[[str], None],
+) -> tuple[dict[str, Segment], Build, list[str]]:
+    """Candidate ``c``'s waypoints (checked against the table and the box) and segments, and
+    how to build its plan from them. Raises PlanError / UnreachableError naming the waypoint."""
+    poses, qs, notes = search.resolve(c, rank)
     waypoints = []
     for name in WAYPOINTS:
         q = qs[name]
         held = poses.T_ee_cube if step(name).held else None
         problem = check_geometry(ctx, joint_transforms(model, q), held, step(name).in_channel)
         if problem is not None:
-            raise PlanError(name, problem[1])
+            raise PlanError(name, f"keep-out: {problem[1]}")
         waypoints.append(_waypoint(model, name, poses.tool[name], q))
     home = _waypoint(model, "home", fk(model, model.home_q), model.home_q.copy())
     say("waypoints solved: " + ", ".join(f"{w.name} {math.degrees(w.margin):.1f}°" for w in waypoints))
@@ -86,9 +166,27 @@ def make_plan(
         phases = {st: Trajectory(tuple(segs[n] for n in names if n in segs)) for st, names in PHASES.items()}
         return Plan(phases, (home, *waypoints), poses, q_start, cfg.rate_hz, tuple(notes))
 
-    if not dry_run:
-        return build(segments)
-    return refine(model, scene, cfg, segments, build, notes, say, backend_factory)
+    return segments, build, notes
+
+
+def _check_start(ctx: SafetyContext, q_start: Array) -> None:
+    """Refuse (PlanError at "start") a start pose that is itself the problem: closer to a joint
+    limit than the plan's margin, or touching the table or the box (inside the clearance only,
+    the way home may leave it)."""
+    model, cfg = ctx.model, ctx.cfg
+    margin = joint_margin(model, q_start)
+    if float(np.min(margin)) < cfg.plan_min_joint_margin:
+        j = int(np.argmin(margin))
+        raise PlanError(
+            "start",
+            f"the start pose is the problem: J{j + 1} = {math.degrees(q_start[j]):.1f}° is "
+            f"{math.degrees(margin[j]):.2f}° from its limit, the plan keeps "
+            f"{math.degrees(cfg.plan_min_joint_margin):.1f}° (move the joint away from its limit first)",
+        )
+    P = joint_transforms(model, q_start)
+    problem = check_geometry(ctx, P, None, False)
+    if problem is not None and not (problem[0] in (Limit.TABLE, Limit.KEEP_OUT) and in_clearance(ctx, P)):
+        raise PlanError("start", f"the start pose is the problem: keep-out: {problem[1]}")
 
 
 def _check_move_path(

@@ -1,12 +1,14 @@
 """The planner's waypoint choice: IK seeding, the tool-yaw scan and the insertion-depth search.
 
-1. The tool's rotation about its axis at the grasp and the cube's turn at the place are chosen
-   among the cube's 90° symmetries for the largest worst-joint margin over every waypoint.
+1. The tool's rotation about its axis at the grasp and the cube's turn at the place range over
+   the cube's 90° symmetries; the feasible pairs are ranked by their worst-joint margin over
+   every waypoint (:meth:`PoseSearch.candidates`), and the planner tries them in that order.
 2. ``insertion_depth = "auto"`` becomes the deepest depth whose place pose keeps
    ``insertion_margin`` of joint margin (the cube centred in the hole is out of reach of the
    default robot file within its joint limits).
 3. Every waypoint must have an IK solution inside the joint limits with the required margin;
-   otherwise the plan is refused naming the waypoint and why (:class:`UnreachableError`).
+   otherwise the plan is refused naming the waypoint and the rule it fails: reach, the joint
+   limits, or the margin rule with the best margin found and its joint (:class:`UnreachableError`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import UnreachableError
 from myarm_hil.kinematics.arm import ArmModel, joint_transforms
-from myarm_hil.kinematics.ik import IKResult, ik
+from myarm_hil.kinematics.ik import IKResult, IKStatus, ik
 from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.safety import SafetyContext, body_clearance
 from myarm_hil.supervisor.scene import TaskPoses, centred_depth, task_poses
@@ -33,6 +35,9 @@ _CLEARANCE_WEIGHT = 10.0
 _ENOUGH_MARGIN = math.radians(12.0)
 # Cost per radian of distance from the previous waypoint's configuration.
 _SEED_COST = 0.05
+# Random restarts of the search that tells "outside the limits" from "inside, short of the
+# margin" for a refusal's message (only on the way to a refusal).
+_WIDE_RESTARTS = 80
 
 
 def _solving_order() -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -59,11 +64,13 @@ GRASP_SIDE, PLACE_SIDE = _solving_order()
 
 @dataclass(frozen=True)
 class _Chain:
+    """A chain of waypoint solutions, or the waypoint that failed, its pose, seed and IK result."""
+
     ok: bool
     q: dict[str, Array]
     margin: float
     failed: str = ""
-    reason: str = ""
+    failure: tuple[Array, Array, IKResult] | None = None
 
 
 @dataclass
@@ -75,14 +82,19 @@ class _Planning:
     cache: dict[tuple[bytes, float, bool], IKResult] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
-class _Best:
-    """The scan's best choice: its worst waypoint margin [rad], the yaws [rad], the solutions."""
+@dataclass(frozen=True, eq=False)
+class Candidate:
+    """One feasible choice at the first insertion depth: the yaws [rad], the worst waypoint
+    margin [rad] that ranks it (the margin rule's measure), and its IK solutions."""
 
-    score: float
     grasp_yaw: float
     place_yaw: float
+    margin: float
     q: dict[str, Array]
+
+    @property
+    def label(self) -> str:
+        return f"grasp {math.degrees(self.grasp_yaw):.0f}°, place {math.degrees(self.place_yaw):.0f}°"
 
 
 def _solve(pc: _Planning, T: Array, seed: Array, margin: float, *, thorough: bool = False) -> IKResult:
@@ -147,16 +159,10 @@ def _chain(
     qs: dict[str, Array] = {}
     worst = math.inf
     for name in names:
-        seed = qs.get(seed_of(name))
-        r = _solve(
-            pc,
-            poses.tool[name],
-            solved[seed_of(name)] if seed is None else seed,
-            margins[name],
-            thorough=thorough,
-        )
+        seed = qs[seed_of(name)] if seed_of(name) in qs else solved[seed_of(name)]
+        r = _solve(pc, poses.tool[name], seed, margins[name], thorough=thorough)
         if not r.ok:
-            return _Chain(False, qs, -math.inf, name, r.reason)
+            return _Chain(False, qs, -math.inf, name, (poses.tool[name], seed, r))
         qs[name] = r.q
         worst = min(worst, r.margin)
     return _Chain(True, qs, worst)
@@ -174,64 +180,111 @@ def _scan(
     yaws: tuple[tuple[float, ...], tuple[float, ...]],
     *,
     thorough: bool,
-) -> tuple[_Best | None, str, str]:
-    """Every (grasp yaw, place yaw) pair at insertion depth ``depth`` [m]: the best, or None and
-    the waypoint that failed furthest along the solving order with why."""
+) -> tuple[list[Candidate], str, str]:
+    """Every (grasp yaw, place yaw) pair at insertion depth ``depth`` [m]: the feasible ones, best
+    margin first (ties in scan order), and the waypoint that failed furthest along the solving
+    order with why."""
     home = {"home": pc.safety.model.home_q}
-    best: _Best | None = None
-    failure: tuple[int, str, str] = (-1, "", "")
+    found: list[Candidate] = []
+    failure: tuple[int, _Chain, str] | None = None  # furthest along the order: chain, where
     for gy in yaws[0]:
         poses = task_poses(scene, gy, 0.0, depth)
         g = _chain(pc, poses, GRASP_SIDE, home, margins, thorough=thorough)
         if not g.ok:
-            where = f"tool at {_fmt_pose(poses.tool[g.failed])}: {g.reason}"
-            failure = max(failure, (GRASP_SIDE.index(g.failed), g.failed, where))
+            if failure is None or GRASP_SIDE.index(g.failed) > failure[0]:
+                failure = (GRASP_SIDE.index(g.failed), g, "")
             continue
         for py in yaws[1]:
             poses = task_poses(scene, gy, py, depth)
             p = _chain(pc, poses, PLACE_SIDE, g.q, margins, thorough=thorough)
             if not p.ok:
-                where = (
-                    f"tool at {_fmt_pose(poses.tool[p.failed])} (insertion depth "
-                    f"{depth * 1000:.1f} mm): {p.reason}"
-                )
-                failure = max(failure, (len(GRASP_SIDE) + PLACE_SIDE.index(p.failed), p.failed, where))
+                index = len(GRASP_SIDE) + PLACE_SIDE.index(p.failed)
+                if failure is None or index > failure[0]:
+                    failure = (index, p, f" (insertion depth {depth * 1000:.1f} mm)")
                 continue
-            score = min(g.margin, p.margin)
-            if best is None or score > best.score + 1e-9:
-                best = _Best(score, gy, py, {**g.q, **p.q})
-    return best, failure[1], failure[2]
+            found.append(Candidate(gy, py, min(g.margin, p.margin), {**g.q, **p.q}))
+    found.sort(key=lambda c: -round(c.margin, 9))
+    if failure is None or failure[1].failure is None:
+        return found, "", ""
+    T, seed, r = failure[1].failure
+    why = _rule_reason(pc.safety.model, T, seed, margins[failure[1].failed], r) if thorough else r.reason
+    return found, failure[1].failed, f"tool at {_fmt_pose(T)}{failure[2]}: {why}"
 
 
-def choose_poses(
-    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig
-) -> tuple[TaskPoses, dict[str, Array], list[str]]:
-    """Pick the yaws and the insertion depth; return the poses, their IK solutions and notes.
+def _rule_reason(model: ArmModel, T: Array, seed: Array, margin: float, r: IKResult) -> str:
+    """Why no solution with ``margin`` [rad] exists at T, naming the rule and its number: reach,
+    the joint limits, or the margin rule with the best margin found inside the limits and the
+    joint that sets it (a wider search without the margin tells the last two apart)."""
+    rule = f"the {math.degrees(margin):.1f}° joint margin rule"
+    if r.status is IKStatus.OUT_OF_REACH:
+        return f"reach: {r.reason}"
+    if r.status is IKStatus.MARGIN:
+        return f"{rule}: {r.reason}"
+    wide = ik(model, T, [seed, r.q], restarts=_WIDE_RESTARTS, min_margin=0.0)
+    if wide.ok:
+        return (
+            f"{rule}: solutions inside the joint limits exist, the best keeps "
+            f"{math.degrees(wide.margin):.2f}° ({_worst_joint(model, wide.q)})"
+        )
+    return f"joint limits: {r.reason}"
 
-    Raises UnreachableError naming the waypoint that has no solution with the required margin.
-    """
-    pc = _Planning(SafetyContext.build(model, scene, cfg))
-    margins = dict.fromkeys(WAYPOINTS, cfg.plan_min_joint_margin)
-    margins["place"] = scene.insertion_margin
-    depth0 = scene.insertion_depth if scene.insertion_depth is not None else scene.min_insertion_depth
-    grasp_yaws = YAWS if scene.grasp_yaw is None else (scene.grasp_yaw,)
-    place_yaws = YAWS if scene.place_yaw is None else (scene.place_yaw,)
-    best, _, _ = _scan(pc, scene, margins, depth0, (grasp_yaws, place_yaws), thorough=False)
-    if best is None:
-        best, name, reason = _scan(pc, scene, margins, depth0, (grasp_yaws, place_yaws), thorough=True)
-        if best is None:
-            tried = "every tool yaw" if len(grasp_yaws) * len(place_yaws) > 1 else "the configured yaws"
+
+def _worst_joint(model: ArmModel, q: Array) -> str:
+    m = np.minimum(q - model.q_min, model.q_max - q)
+    i = int(np.argmin(m))
+    return f"J{i + 1} at {math.degrees(q[i]):.1f}°, {math.degrees(m[i]):.2f}° from its limit"
+
+
+class PoseSearch:
+    """The waypoint choice for one planning call: the ranked candidates (:meth:`candidates`) and,
+    for the one tried, its poses at the insertion depth (:meth:`resolve`). IK results are cached
+    across both (the same pose recurs among candidates)."""
+
+    def __init__(self, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> None:
+        self.pc = _Planning(SafetyContext.build(model, scene, cfg))
+        self.scene = scene
+        self.margins = dict.fromkeys(WAYPOINTS, cfg.plan_min_joint_margin)
+        self.margins["place"] = scene.insertion_margin
+        self.depth0 = (
+            scene.insertion_depth if scene.insertion_depth is not None else scene.min_insertion_depth
+        )
+        self.yaws = (
+            YAWS if scene.grasp_yaw is None else (scene.grasp_yaw,),
+            YAWS if scene.place_yaw is None else (scene.place_yaw,),
+        )
+
+    def candidates(self) -> list[Candidate]:
+        """Every feasible yaw pair at the first depth, largest worst-waypoint margin first.
+
+        Raises UnreachableError naming the waypoint that failed furthest along the solving order
+        and the rule it failed (reach, the joint limits, or the margin rule with the best margin
+        found and its joint)."""
+        found, _, _ = _scan(self.pc, self.scene, self.margins, self.depth0, self.yaws, thorough=False)
+        if found:
+            return found
+        found, name, reason = _scan(self.pc, self.scene, self.margins, self.depth0, self.yaws, thorough=True)
+        if not found:
+            tried = "every tool yaw" if len(self.yaws[0]) * len(self.yaws[1]) > 1 else "the configured yaws"
             raise UnreachableError(name, f"{reason} (tried {tried})")
-    gy, py, qs = best.grasp_yaw, best.place_yaw, best.q
-    notes = [
-        f"tool yaw {math.degrees(gy):.0f}° at the grasp and cube turn {math.degrees(py):.0f}° at the place: "
-        f"the largest worst-waypoint joint margin of the cube's 90° symmetries "
-        f"({math.degrees(best.score):.1f}° at insertion depth {depth0 * 1000:.1f} mm)"
-    ]
-    depth = depth0
-    if scene.insertion_depth is None:
-        depth = _deepen(pc, scene, gy, py, qs, depth0, notes)
-    return task_poses(scene, gy, py, depth), qs, notes
+        return found
+
+    def resolve(self, c: Candidate, rank: int) -> tuple[TaskPoses, dict[str, Array], list[str]]:
+        """The poses, IK solutions and notes of candidate ``c`` (``rank`` 0 = the best margin), at
+        the automatic insertion depth when the scene asks for it. Raises UnreachableError."""
+        gy, py, qs = c.grasp_yaw, c.place_yaw, dict(c.q)
+        why = (
+            "the largest worst-waypoint joint margin of the cube's 90° symmetries"
+            if rank == 0
+            else f"the candidate ranked {rank + 1} by worst-waypoint joint margin (those before failed)"
+        )
+        notes = [
+            f"tool yaw {math.degrees(gy):.0f}° at the grasp and cube turn {math.degrees(py):.0f}° at the "
+            f"place: {why} ({math.degrees(c.margin):.1f}° at insertion depth {self.depth0 * 1000:.1f} mm)"
+        ]
+        depth = self.depth0
+        if self.scene.insertion_depth is None:
+            depth = _deepen(self.pc, self.scene, gy, py, qs, self.depth0, notes)
+        return task_poses(self.scene, gy, py, depth), qs, notes
 
 
 def _deepen(
@@ -249,12 +302,15 @@ def _deepen(
     qs["place"] = q_place
     # The rest of the place side again, from the deeper place (one branch for the insertion).
     poses = task_poses(scene, gy, py, depth)
+    margin = pc.safety.cfg.plan_min_joint_margin
     for name in PLACE_SIDE[1:]:
-        r = _solve(
-            pc, poses.tool[name], qs[seed_of(name)], pc.safety.cfg.plan_min_joint_margin, thorough=True
-        )
+        T, seed = poses.tool[name], qs[seed_of(name)]
+        r = _solve(pc, T, seed, margin, thorough=True)
         if not r.ok:
-            raise UnreachableError(name, f"tool at {_fmt_pose(poses.tool[name])}: {r.reason}")
+            why = _rule_reason(pc.safety.model, T, seed, margin, r)
+            raise UnreachableError(
+                name, f"tool at {_fmt_pose(T)} (insertion depth {depth * 1000:.1f} mm): {why}"
+            )
         qs[name] = r.q
     centred = centred_depth(scene)
     if depth < centred - 1e-6:
@@ -287,12 +343,11 @@ def _deepest(
     margin: float,
 ) -> tuple[float, Array]:
     """Bisection on the insertion depth: the deepest place pose with ``margin`` of joint margin."""
-    r_lo = _solve(pc, task_poses(scene, gy, py, lo).tool["place"], seed, margin)
+    T_lo = task_poses(scene, gy, py, lo).tool["place"]
+    r_lo = _solve(pc, T_lo, seed, margin)
     if not r_lo.ok:
-        raise UnreachableError(
-            "place",
-            f"at the minimum insertion depth {lo * 1000:.1f} mm: {r_lo.reason}",
-        )
+        why = _rule_reason(pc.safety.model, T_lo, seed, margin, r_lo)
+        raise UnreachableError("place", f"at the minimum insertion depth {lo * 1000:.1f} mm: {why}")
     hi = centred_depth(scene)
     r_hi = _solve(pc, task_poses(scene, gy, py, hi).tool["place"], r_lo.q, margin)
     if r_hi.ok:
