@@ -186,21 +186,22 @@ def _scan(
     order with why."""
     home = {"home": pc.safety.model.home_q}
     found: list[Candidate] = []
-    failure: tuple[int, _Chain, str] | None = None  # furthest along the order: chain, where
+    failure: tuple[tuple[int, bool, float], _Chain, str] | None = None  # the furthest, the closest
     for gy in yaws[0]:
         poses = task_poses(scene, gy, 0.0, depth)
         g = _chain(pc, poses, GRASP_SIDE, home, margins, thorough=thorough)
         if not g.ok:
-            if failure is None or GRASP_SIDE.index(g.failed) > failure[0]:
-                failure = (GRASP_SIDE.index(g.failed), g, "")
+            rank = _failure_rank(GRASP_SIDE.index(g.failed), g)
+            if failure is None or rank > failure[0]:
+                failure = (rank, g, "")
             continue
         for py in yaws[1]:
             poses = task_poses(scene, gy, py, depth)
             p = _chain(pc, poses, PLACE_SIDE, g.q, margins, thorough=thorough)
             if not p.ok:
-                index = len(GRASP_SIDE) + PLACE_SIDE.index(p.failed)
-                if failure is None or index > failure[0]:
-                    failure = (index, p, f" (insertion depth {depth * 1000:.1f} mm)")
+                rank = _failure_rank(len(GRASP_SIDE) + PLACE_SIDE.index(p.failed), p)
+                if failure is None or rank > failure[0]:
+                    failure = (rank, p, f" (insertion depth {depth * 1000:.1f} mm)")
                 continue
             found.append(Candidate(gy, py, min(g.margin, p.margin), {**g.q, **p.q}))
     found.sort(key=lambda c: -round(c.margin, 9))
@@ -211,20 +212,34 @@ def _scan(
     return found, failure[1].failed, f"tool at {_fmt_pose(T)}{failure[2]}: {why}"
 
 
+def _failure_rank(index: int, chain: _Chain) -> tuple[int, bool, float]:
+    """Failures compare by how far along the solving order they got, then by how close their IK
+    came: converged short of the margin before not converged, then by the margin."""
+    assert chain.failure is not None
+    r = chain.failure[2]
+    return index, r.status is IKStatus.MARGIN, r.margin if math.isfinite(r.margin) else -math.inf
+
+
 def _rule_reason(model: ArmModel, T: Array, seed: Array, margin: float, r: IKResult) -> str:
     """Why no solution with ``margin`` [rad] exists at T, naming the rule and its number: reach,
     the joint limits, or the margin rule with the best margin found inside the limits and the
-    joint that sets it (a wider search without the margin tells the last two apart)."""
-    rule = f"the {math.degrees(margin):.1f}° joint margin rule"
+    joint that sets it. A wider search for the largest margin alone (the planner's own also
+    weighs the clearance and the distance from the seed) tells the last two apart."""
     if r.status is IKStatus.OUT_OF_REACH:
         return f"reach: {r.reason}"
-    if r.status is IKStatus.MARGIN:
-        return f"{rule}: {r.reason}"
-    wide = ik(model, T, [seed, r.q], restarts=_WIDE_RESTARTS, min_margin=0.0)
-    if wide.ok:
+    rule = f"the {math.degrees(margin):.1f}° joint margin rule"
+    wide = ik(model, T, [seed, r.q], restarts=_WIDE_RESTARTS, min_margin=margin)
+    if wide.ok:  # the margin is there: the clearance from the table and the box is what failed
         return (
-            f"{rule}: solutions inside the joint limits exist, the best keeps "
-            f"{math.degrees(wide.margin):.2f}° ({_worst_joint(model, wide.q)})"
+            f"{rule} with the clearance: the largest margin, {math.degrees(wide.margin):.2f}° "
+            f"({_worst_joint(model, wide.q)}), leaves the arm too close to the table or the box"
+        )
+    found = [x for x in (wide, r) if x.status is IKStatus.MARGIN]
+    if found:
+        best = max(found, key=lambda x: x.margin)
+        return (
+            f"{rule}: solutions inside the joint limits keep at most {math.degrees(best.margin):.2f}° "
+            f"({_worst_joint(model, best.q)})"
         )
     return f"joint limits: {r.reason}"
 
