@@ -12,6 +12,7 @@ The backend comes from a factory (:data:`BackendFactory`); the default is the in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +36,10 @@ Build = Callable[[dict[str, Segment]], Plan]
 Say = Callable[[str], None]
 
 _MAX_ROUNDS = 10
+# The rate the mending rounds play at when the plan's own is higher [Hz] (the shipped supervisor
+# file's): tracking and the safety layer's verdicts hardly change with a higher rate, while a
+# dry run's cost grows with it; the plan that passes is confirmed once at its own rate.
+SEARCH_RATE_HZ = 20.0
 # Segments inside the hole's channel: their tool path must stay the straight line.
 _IN_CHANNEL = frozenset(s.name for s in STEPS if s.in_channel)
 
@@ -115,15 +120,28 @@ def refine(
 
     The segments in ``mend_once`` are cut finer once at most: when one fails again, the PlanError
     is raised at once (another candidate may do without more mending, which only adds pieces and
-    time). Slowing a segment to the plan's speed bound is not mending and is always done."""
+    time). Slowing a segment to the plan's speed bound is not mending and is always done.
+
+    Above :data:`SEARCH_RATE_HZ` the rounds play at that rate, and the plan that passes them is
+    confirmed by a dry run at its own rate, mended further there (``mend_once`` no longer
+    applies) if it must be: in the common case the cost of planning then grows with the rate as
+    one dry run does, not as every round does."""
     nominal = {n: seg.duration for n, seg in segments.items()}
     refined: dict[str, int] = {}
+    run_cfg = cfg if cfg.rate_hz <= SEARCH_RATE_HZ else dataclasses.replace(cfg, rate_hz=SEARCH_RATE_HZ)
     for round_ in range(_MAX_ROUNDS):
-        result = dry_run(model, scene, cfg, build(segments), backend_factory)
-        verdicts = judge(result, cfg)
+        result = dry_run(model, scene, run_cfg, build(segments), backend_factory)
+        verdicts = judge(result, run_cfg)
         # Speed is judged on segments that track: a failing one asks for speed to catch up.
         slow = {n: min(f, 2.0) for n, f in verdicts.slow.items() if n in segments and n not in verdicts.bad}
         if not verdicts.bad and not slow and result.result == "done":
+            if run_cfg is not cfg:
+                say(
+                    f"dry run passed at {run_cfg.rate_hz:g} Hz (round {round_ + 1}): "
+                    f"confirming at {cfg.rate_hz:g} Hz"
+                )
+                run_cfg = cfg
+                continue
             say(
                 f"dry run passed (round {round_ + 1}): peak {result.peak_position_error * 1000:.3f} mm, "
                 f"{result.peak_rotation_error * 1000:.2f} mrad, min margin "
@@ -148,7 +166,9 @@ def refine(
         for name, why in verdicts.first_failures():
             if name not in segments:
                 raise PlanError(name, f"dry run: {why}")
-            if name in mend_once and name in refined:
+            # At the confirming rate a failure is the rate's (a velocity step where screw pieces
+            # meet is a larger acceleration the shorter the period): no candidate avoids it.
+            if name in mend_once and name in refined and run_cfg.rate_hz <= SEARCH_RATE_HZ:
                 raise PlanError(name, f"dry run: {why} (after {refined[name]} screw pieces)")
             pieces = _mend(
                 model, cfg, segments, name, why, 4.0 * scene.durations.get(name, nominal[name]), said
