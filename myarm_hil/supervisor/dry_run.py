@@ -2,7 +2,9 @@
 each segment judged against the planning bounds, and the failing segments mended until it passes.
 
 A segment that fails is replaced by a path through FK samples of the joint-space path between
-its end IK solutions (still screw pieces in SE(3)), with more samples each round; in the hole's
+its end IK solutions (still screw pieces in SE(3)), with more samples each round; a straight
+tool path that IK cannot continue from its start to its end is replaced so before the first
+dry run (it would fail it); in the hole's
 channel the line is kept and its joints are continued by IK instead. A segment that asks too
 much speed or acceleration is slowed down.
 
@@ -17,11 +19,14 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from myarm_hil.backend import Backend, Clock, SimClock, open_backend
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import Array
+from myarm_hil.kinematics.ik import ik
+from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import RunResult
@@ -40,6 +45,10 @@ _MAX_ROUNDS = 10
 # file's): tracking and the safety layer's verdicts hardly change with a higher rate, while a
 # dry run's cost grows with it; the plan that passes is confirmed once at its own rate.
 SEARCH_RATE_HZ = 20.0
+# Samples of a straight tool path checked for a continuous joint path before the first dry
+# run, and the largest joint step between two of them that is still continuous [rad].
+_LINE_SAMPLES = 20
+_LINE_JUMP = 0.5
 # Segments inside the hole's channel: their tool path must stay the straight line.
 _IN_CHANNEL = frozenset(s.name for s in STEPS if s.in_channel)
 
@@ -128,6 +137,12 @@ def refine(
     one dry run does, not as every round does."""
     nominal = {n: seg.duration for n, seg in segments.items()}
     refined: dict[str, int] = {}
+    # A straight tool path the joints cannot follow fails its dry run: mend it before the first.
+    for name, seg in list(segments.items()):
+        why = _broken_line(model, seg) if seg.pieces == 1 and name not in _IN_CHANNEL else ""
+        if why:
+            longest = 4.0 * scene.durations.get(name, nominal[name])
+            refined[name] = _mend(model, cfg, segments, name, why, longest, _before(say))
     run_cfg = cfg if cfg.rate_hz <= SEARCH_RATE_HZ else dataclasses.replace(cfg, rate_hz=SEARCH_RATE_HZ)
     for round_ in range(_MAX_ROUNDS):
         result = dry_run(model, scene, run_cfg, build(segments), backend_factory)
@@ -180,6 +195,27 @@ def refine(
 
 def _in_round(say: Say, n: int) -> Say:
     return lambda message: say(f"dry run round {n}: {message}")
+
+
+def _before(say: Say) -> Say:
+    return lambda message: say(f"before the dry run: {message}")
+
+
+def _broken_line(model: ArmModel, seg: Segment) -> str:
+    """'' when IK continued along the segment's screw path (at :data:`_LINE_SAMPLES` points,
+    each from the one before) reaches its end without a jump; else where it breaks off (a joint
+    pressed against its limit or a branch change, which the controller cannot track either)."""
+    T_a, T_b = seg.poses[0], seg.poses[-1]
+    X = log6(inv_T(T_a) @ T_b)
+    q = seg.q_path[0]
+    for k in range(1, _LINE_SAMPLES + 1):
+        r = ik(model, T_a @ exp6(X * (k / _LINE_SAMPLES)), (q,), restarts=0, optimize_margin=False)
+        if not r.ok or float(np.max(np.abs(r.q - q))) > _LINE_JUMP:
+            return (
+                f"the joints cannot follow the straight tool path past {100 * (k - 1) / _LINE_SAMPLES:.0f} %"
+            )
+        q = r.q
+    return ""
 
 
 def _mend(

@@ -1,14 +1,19 @@
-"""The planner: scene → waypoints → IK → trajectories → dry run, refined until it passes.
+"""The planner: scene → candidates → waypoints → trajectories → dry run, the next candidate
+when one fails, mended further only when every candidate has.
 
-1. The waypoints' poses and IK solutions: the tool yaws, the insertion depth, the margins
-   (:mod:`~myarm_hil.supervisor.poses`).
-2. Every waypoint must also clear the table and the box; otherwise the plan is refused naming
+0. The start pose must itself be inside the planning joint margin and not touching the table or
+   the box; otherwise the plan is refused naming the start and the joint or the object.
+1. The candidates: every feasible (grasp yaw, place yaw) pair with its waypoints' IK solutions,
+   best worst-waypoint margin first (:mod:`~myarm_hil.supervisor.poses`); each tried is taken to
+   its insertion depth.
+2. Every waypoint must also clear the table and the box; otherwise the candidate loses naming
    the waypoint and why.
 3. Segments are screw segments between waypoints, stretched to the plan's joint speed bound
    (:mod:`~myarm_hil.supervisor.segments`).
 4. A dry run of the whole task with the real controller and safety layer must stay inside every
-   limit and within the tracking bound; failing segments are mended until it does
-   (:mod:`~myarm_hil.supervisor.dry_run`).
+   limit and within the tracking bound (:mod:`~myarm_hil.supervisor.dry_run`). A failing
+   segment is mended once; failing again, the candidate loses and the next is tried. When all
+   have lost, the first that reached a dry run is mended until it passes or cannot be mended.
 """
 
 from __future__ import annotations
