@@ -4,9 +4,8 @@ each segment judged against the planning bounds, and the failing segments mended
 A segment that fails is replaced by a path through FK samples of the joint-space path between
 its end IK solutions (still screw pieces in SE(3)), with more samples each round; a straight
 tool path that IK cannot continue from its start to its end is replaced so before the first
-dry run (it would fail it); in the hole's
-channel the line is kept and its joints are continued by IK instead. A segment that asks too
-much speed or acceleration is slowed down.
+dry run (it would fail it). In the hole's channel the line is kept and its joints are continued
+by IK instead. A segment that asks too much speed or acceleration is slowed down.
 
 The backend comes from a factory (:data:`BackendFactory`); the default is the in-process
 ``sim://`` backend opened through :func:`myarm_hil.backend.open_backend`.
