@@ -90,46 +90,59 @@ def make_plan(
         f"{len(found)} feasible, best margin first: "
         + "; ".join(f"{c.label} {math.degrees(c.margin):.1f}°" for c in found)
     )
+    plan, won, verdicts = _try_candidates(
+        model, scene, cfg, ctx, q_start, search, found, say, backend_factory if dry_run else None
+    )
+    verdicts[won] = "chosen"
+    cands = tuple(
+        CandidateReport(c.grasp_yaw, c.place_yaw, c.margin, v) for c, v in zip(found, verdicts, strict=True)
+    )
+    return dataclasses.replace(plan, candidates=cands)
+
+
+def _try_candidates(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    ctx: SafetyContext,
+    q_start: Array,
+    search: PoseSearch,
+    found: list[Candidate],
+    say: Callable[[str], None],
+    backend_factory: BackendFactory | None,
+) -> tuple[Plan, int, list[str]]:
+    """The first candidate in ``found`` whose plan passes its dry run (none: no dry run) with
+    each segment mended once; when all fail, the first that reached a dry run mended in full.
+    Returns the plan, the winner's index and every candidate's verdict ("not tried" after the
+    winner); raises PlanError / UnreachableError with how each candidate failed."""
     verdicts = ["not tried"] * len(found)
-
-    def report(plan: Plan, won: int) -> Plan:
-        verdicts[won] = "chosen"
-        cands = tuple(
-            CandidateReport(c.grasp_yaw, c.place_yaw, c.margin, v)
-            for c, v in zip(found, verdicts, strict=True)
-        )
-        return dataclasses.replace(plan, candidates=cands)
-
-    first_built: tuple[int, dict[str, Segment], Build, list[str]] | None = None
+    first: tuple[int, dict[str, Segment], Build, list[str]] | None = None
     last_error: PlanError | None = None
     for i, c in enumerate(found):
         say(f"candidate {i + 1}/{len(found)} ({c.label}, margin {math.degrees(c.margin):.1f}°)")
         try:
             segments, build, notes = _candidate_plan(model, scene, cfg, ctx, q_start, search, c, i, say)
-            if first_built is None:
-                first_built = (i, dict(segments), build, list(notes))
-            if not dry_run:
-                return report(build(segments), i)
+            if first is None:
+                first = (i, dict(segments), build, notes)  # build reads these notes
+            if backend_factory is None:
+                return build(segments), i, verdicts
             # The way from the start to home is the same for every candidate: mended in full.
-            mend_once = frozenset(segments) - {STEP_NAMES[0]}
-            plan = refine(
-                model, scene, cfg, segments, build, notes, say, backend_factory, mend_once=mend_once
-            )
-            return report(plan, i)
+            once = frozenset(segments) - {STEP_NAMES[0]}
+            plan = refine(model, scene, cfg, segments, build, notes, say, backend_factory, mend_once=once)
+            return plan, i, verdicts
         except PlanError as exc:
             verdicts[i] = str(exc)
             last_error = exc
             say(f"candidate {i + 1}/{len(found)} ({c.label}) lost: {exc}")
-    if first_built is None or not dry_run:
+    if first is None or backend_factory is None:
         assert last_error is not None  # every candidate failed before its dry run
         raise _refusal(last_error, found, verdicts)
-    i, segments, build, notes = first_built
+    i, segments, build, notes = first
     say(f"every candidate failed its dry run: mending candidate {i + 1} ({found[i].label}) further")
     try:
-        plan = refine(model, scene, cfg, segments, build, notes, say, backend_factory)
+        return refine(model, scene, cfg, segments, build, notes, say, backend_factory), i, verdicts
     except PlanError as exc:
         raise _refusal(exc, found, verdicts) from None
-    return report(plan, i)
 
 
 def _refusal(exc: PlanError, found: list[Candidate], verdicts: list[str]) -> PlanError:
