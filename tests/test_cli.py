@@ -244,6 +244,24 @@ def test_plan_json_parses(slow: dict[str, Done]) -> None:
 
 
 @pytest.mark.timeout(120)
+def test_plan_reports_the_yaw_candidates_and_the_winner(slow: dict[str, Done]) -> None:
+    p = slow["plan_json"].last_json()
+    cands = p["candidates"]
+    assert [c["verdict"] for c in cands].count("chosen") == 1
+    chosen = next(c for c in cands if c["verdict"] == "chosen")
+    assert (chosen["grasp_yaw_deg"], chosen["place_yaw_deg"]) == pytest.approx(
+        (p["grasp_yaw_deg"], p["place_yaw_deg"])
+    )
+    assert all(c["margin_rad"] >= math.radians(2.0) - 1e-9 for c in cands)
+    text = slow["plan_text"]
+    lines = [line for line in text.stdout.splitlines() if line.startswith("candidate ")]
+    assert len(lines) == len(cands) and sum(line.endswith(": chosen") for line in lines) == 1
+    # Progress on stderr: before the IK and on every candidate tried.
+    assert "solving the waypoints for 16 grasp/place yaw pairs" in text.stderr
+    assert "candidate 1/" in text.stderr
+
+
+@pytest.mark.timeout(120)
 def test_plan_json_and_run_agree_on_the_goal(slow: dict[str, Done], run_json: dict[str, Any]) -> None:
     p = slow["plan_json"].last_json()
     assert run_json["cube_goal_position_m"] == pytest.approx(p["cube_goal_position_m"], abs=1e-12)
