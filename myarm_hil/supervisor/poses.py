@@ -223,16 +223,16 @@ def _failure_rank(index: int, chain: _Chain) -> tuple[int, bool, float]:
 def _rule_reason(model: ArmModel, T: Array, seed: Array, margin: float, r: IKResult) -> str:
     """Why no solution with ``margin`` [rad] exists at T, naming the rule and its number: reach,
     the joint limits, or the margin rule with the best margin found inside the limits and the
-    joint that sets it. A wider search for the largest margin alone (the planner's own also
-    weighs the clearance and the distance from the seed) tells the last two apart."""
+    joint that sets it. A wider search (more restarts, for the largest margin alone) tells the
+    last two apart."""
     if r.status is IKStatus.OUT_OF_REACH:
         return f"reach: {r.reason}"
     rule = f"the {math.degrees(margin):.1f}° joint margin rule"
     wide = ik(model, T, [seed, r.q], restarts=_WIDE_RESTARTS, min_margin=margin)
-    if wide.ok:  # the margin is there: the clearance from the table and the box is what failed
+    if wide.ok:  # more restarts than the planner's own search found one: say so, not "none"
         return (
-            f"{rule} with the clearance: the largest margin, {math.degrees(wide.margin):.2f}° "
-            f"({_worst_joint(model, wide.q)}), leaves the arm too close to the table or the box"
+            f"the planner's seeded search found no solution with {math.degrees(margin):.1f}° of joint "
+            f"margin, a wider one keeps {math.degrees(wide.margin):.2f}° ({_worst_joint(model, wide.q)})"
         )
     found = [x for x in (wide, r) if x.status is IKStatus.MARGIN]
     if found:
