@@ -2,9 +2,10 @@
 each segment judged against the planning bounds, and the failing segments mended until it passes.
 
 A segment that fails is replaced by a path through FK samples of the joint-space path between
-its end IK solutions (still screw pieces in SE(3)), with more samples each round; in the hole's
-channel the line is kept and its joints are continued by IK instead. A segment that asks too
-much speed or acceleration is slowed down.
+its end IK solutions (still screw pieces in SE(3)), with more samples each round; a straight
+tool path that IK cannot continue from its start to its end is replaced so before the first
+dry run (it would fail it). In the hole's channel the line is kept and its joints are continued
+by IK instead. A segment that asks too much speed or acceleration is slowed down.
 
 The backend comes from a factory (:data:`BackendFactory`); the default is the in-process
 ``sim://`` backend opened through :func:`myarm_hil.backend.open_backend`.
@@ -12,15 +13,19 @@ The backend comes from a factory (:data:`BackendFactory`); the default is the in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+
+import numpy as np
 
 from myarm_hil.backend import Backend, Clock, SimClock, open_backend
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import Array
+from myarm_hil.kinematics.ik import ik
+from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import RunResult
@@ -35,6 +40,14 @@ Build = Callable[[dict[str, Segment]], Plan]
 Say = Callable[[str], None]
 
 _MAX_ROUNDS = 10
+# The rate the mending rounds play at when the plan's own is higher [Hz] (the shipped supervisor
+# file's): tracking and the safety layer's verdicts hardly change with a higher rate, while a
+# dry run's cost grows with it; the plan that passes is confirmed once at its own rate.
+SEARCH_RATE_HZ = 20.0
+# Samples of a straight tool path checked for a continuous joint path before the first dry
+# run, and the largest joint step between two of them that is still continuous [rad].
+_LINE_SAMPLES = 20
+_LINE_JUMP = 0.5
 # Segments inside the hole's channel: their tool path must stay the straight line.
 _IN_CHANNEL = frozenset(s.name for s in STEPS if s.in_channel)
 
@@ -107,17 +120,42 @@ def refine(
     notes: list[str],
     say: Say,
     backend_factory: BackendFactory,
+    *,
+    mend_once: frozenset[str] = frozenset(),
 ) -> Plan:
     """Dry-run the plan ``build(segments)`` and mend its segments until it passes; the notes gain
-    what was mended. Raises PlanError when a segment cannot be mended or after too many rounds."""
+    what was mended. Raises PlanError when a segment cannot be mended or after too many rounds.
+
+    The segments in ``mend_once`` are cut finer once at most: when one fails again, the PlanError
+    is raised at once (another candidate may do without more mending, which only adds pieces and
+    time). Slowing a segment to the plan's speed bound is not mending and is always done.
+
+    Above :data:`SEARCH_RATE_HZ` the rounds play at that rate, and the plan that passes them is
+    confirmed by a dry run at its own rate, mended further there (``mend_once`` no longer
+    applies) if it must be: in the common case the cost of planning then grows with the rate as
+    one dry run does, not as every round does."""
     nominal = {n: seg.duration for n, seg in segments.items()}
     refined: dict[str, int] = {}
+    # A straight tool path the joints cannot follow fails its dry run: mend it before the first.
+    for name, seg in list(segments.items()):
+        why = _broken_line(model, seg) if seg.pieces == 1 and name not in _IN_CHANNEL else ""
+        if why:
+            longest = 4.0 * scene.durations.get(name, nominal[name])
+            refined[name] = _mend(model, cfg, segments, name, why, longest, _before(say))
+    run_cfg = cfg if cfg.rate_hz <= SEARCH_RATE_HZ else dataclasses.replace(cfg, rate_hz=SEARCH_RATE_HZ)
     for round_ in range(_MAX_ROUNDS):
-        result = dry_run(model, scene, cfg, build(segments), backend_factory)
-        verdicts = judge(result, cfg)
+        result = dry_run(model, scene, run_cfg, build(segments), backend_factory)
+        verdicts = judge(result, run_cfg)
         # Speed is judged on segments that track: a failing one asks for speed to catch up.
         slow = {n: min(f, 2.0) for n, f in verdicts.slow.items() if n in segments and n not in verdicts.bad}
         if not verdicts.bad and not slow and result.result == "done":
+            if run_cfg is not cfg:
+                say(
+                    f"dry run passed at {run_cfg.rate_hz:g} Hz (round {round_ + 1}): "
+                    f"confirming at {cfg.rate_hz:g} Hz"
+                )
+                run_cfg = cfg
+                continue
             say(
                 f"dry run passed (round {round_ + 1}): peak {result.peak_position_error * 1000:.3f} mm, "
                 f"{result.peak_rotation_error * 1000:.2f} mrad, min margin "
@@ -142,6 +180,10 @@ def refine(
         for name, why in verdicts.first_failures():
             if name not in segments:
                 raise PlanError(name, f"dry run: {why}")
+            # At the confirming rate a failure is the rate's (a velocity step where screw pieces
+            # meet is a larger acceleration the shorter the period): no candidate avoids it.
+            if name in mend_once and name in refined and run_cfg.rate_hz <= SEARCH_RATE_HZ:
+                raise PlanError(name, f"dry run: {why} (after {refined[name]} screw pieces)")
             pieces = _mend(
                 model, cfg, segments, name, why, 4.0 * scene.durations.get(name, nominal[name]), said
             )
@@ -152,6 +194,27 @@ def refine(
 
 def _in_round(say: Say, n: int) -> Say:
     return lambda message: say(f"dry run round {n}: {message}")
+
+
+def _before(say: Say) -> Say:
+    return lambda message: say(f"before the dry run: {message}")
+
+
+def _broken_line(model: ArmModel, seg: Segment) -> str:
+    """'' when IK continued along the segment's screw path (at :data:`_LINE_SAMPLES` points,
+    each from the one before) reaches its end without a jump; else where it breaks off (a joint
+    pressed against its limit or a branch change, which the controller cannot track either)."""
+    T_a, T_b = seg.poses[0], seg.poses[-1]
+    X = log6(inv_T(T_a) @ T_b)
+    q = seg.q_path[0]
+    for k in range(1, _LINE_SAMPLES + 1):
+        r = ik(model, T_a @ exp6(X * (k / _LINE_SAMPLES)), (q,), restarts=0, optimize_margin=False)
+        if not r.ok or float(np.max(np.abs(r.q - q))) > _LINE_JUMP:
+            return (
+                f"the joints cannot follow the straight tool path past {100 * (k - 1) / _LINE_SAMPLES:.0f} %"
+            )
+        q = r.q
+    return ""
 
 
 def _mend(
