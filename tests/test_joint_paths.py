@@ -170,9 +170,14 @@ def test_a_start_in_collision_or_inside_the_margin_is_refused_naming_it(
 ) -> None:
     r = ik(model, make_T(np.diag([1.0, -1.0, -1.0]), np.array([0.15, 0.0, 0.004])), [model.home_q])
     assert r.ok
+    # The planner refuses such a start before any path (naming the start and the rule); the joint
+    # path, asked on its own, refuses it too.
+    in_table = r"start pose is the problem: keep-out: tool -?0.00\d m above the table"
+    with pytest.raises(PlanError, match=in_table):
+        make_plan(model, scene, cfg, r.q)
     touching = r"the start cannot be left: .* at 0 %: tool -?0.00\d m above the table"
     with pytest.raises(PlanError, match=touching):
-        make_plan(model, scene, cfg, r.q)
+        joint_path(model, scene, cfg, r.q, model.home_q, "home")
     q = model.home_q.copy()
     q[3] = model.q_min[3] + math.radians(1.5)
     with pytest.raises(PlanError) as info:
