@@ -10,8 +10,9 @@ verdict. A benchmark, not a test: nothing fails on a number.
 
     python -m bench [--quick] [--json] [--skip driver,rerun,...] [--instructions]
 
-``--instructions`` adds the instructions per tick, counted by valgrind (``bench/instructions.py``;
-about two minutes): unlike the tick's time, it does not move with the host's load.
+``--instructions`` adds instructions counted by valgrind (``bench/instructions.py``): per tick,
+of one warm plan and of one IK call (several minutes): unlike times, they do not move with the
+host's load.
 
 The reference libraries are optional (``pip install -e '.[bench]'``): a missing one is a
 skipped column, never an error.
@@ -104,6 +105,9 @@ def verdicts(r: dict[str, Any]) -> list[tuple[str, float | None, str, bool | Non
     if lp:
         add("tick p99 [µs]", lp["p99_us"], "≤ 200", lp["p99_us"] <= 200)
         add("headless real-time factor", lp["rtf_headless"], "≥ 200", lp["rtf_headless"] >= 200)
+    pi = r.get("plan_instructions")
+    if pi and not isinstance(pi["plan"], dict):  # issue 17
+        add("plan instructions [G]", pi["plan"] / 1e9, "≤ 1.0", pi["plan"] <= 1e9)
     d = r.get("driver")
     if d and "share_of_wire_limit" in d:
         share = d["share_of_wire_limit"]
@@ -185,6 +189,12 @@ def report(r: dict[str, Any]) -> str:
                 f"  instructions per tick (callgrind, {ins['ticks']} ticks): {per_tick / 1e3:,.0f} k"
                 f"{rate}; a 200 µs tick needs {per_tick / 200:,.0f} per µs"
             )
+    pi = r.get("plan_instructions")
+    if pi:
+        for key, what in (("plan", "plan (make_plan, warm)"), ("ik_per_call", "one ik call (its defaults)")):
+            v = pi[key]
+            text = v["skipped"] if isinstance(v, dict) else f"{v / 1e6:,.1f} M"
+            lines.append(f"  instructions of {what}: {text}")
     z = r.get("zenoh")
     if z:
         lines.append(
@@ -222,7 +232,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object (after the table)")
     ap.add_argument("--skip", default="", help=f"comma-separated sections to skip: {', '.join(SECTIONS)}")
     ap.add_argument(
-        "--instructions", action="store_true", help="also count instructions per tick with valgrind (~2 min)"
+        "--instructions",
+        action="store_true",
+        help="also count instructions with valgrind: per tick, plan, IK call (minutes)",
     )
     args = ap.parse_args(argv)
     skip = {s for s in args.skip.split(",") if s}
@@ -247,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
             r["loop"] = loop.tick_row(model, scene, cfg, plan, runs=3 if quick else 10)
         if args.instructions:
             r["instructions"] = instructions.instructions_row(plan)
+            r["plan_instructions"] = instructions.plan_instructions_row()
         if "zenoh" not in skip:
             r["zenoh"] = loop.zenoh_rtf(model, scene, cfg, plan, runs=1 if quick else 3)
         if "rerun" not in skip:

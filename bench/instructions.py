@@ -1,13 +1,19 @@
-"""Instructions per supervisor tick, counted by valgrind's callgrind: ``python -m bench --instructions``.
+"""Instructions counted by valgrind's callgrind: ``python -m bench --instructions``.
 
 A tick's time on a shared virtual machine moves with the host (the same code measured 229 µs
 median in one hour and 480–500 µs in another on this project's machine); the instructions it
-executes do not. The count is (Ir of 3 runs − Ir of 1 run) / 2 / ticks: process start-up,
-imports and the plan cancel out, and what is left is the ticks (with their sim:// backend and
-recorder). The plan is made in this process and handed to the child as a pickle, so the child
-under valgrind (about 50× slower) only runs the task.
+executes do not. Each count is (Ir of N runs − Ir of fewer runs) / the runs between: process
+start-up, imports and first-call caches cancel out.
 
-Run as a module, it is that child: ``python -m bench.instructions PLAN.pkl RUNS``.
+- per tick: (Ir of 3 task runs − Ir of 1) / 2 / ticks, the ticks with their sim:// backend and
+  recorder. The plan is made in this process and handed to the child as a pickle, so the child
+  under valgrind (about 50× slower) only runs the task.
+- the plan: Ir of 2 ``make_plan`` of the default task − Ir of 1 (a warm plan, dry runs included).
+- the IK: Ir of 2 passes over :data:`IK_TARGETS` fixed reachable poses − Ir of 1, per call of
+  ``ik(model, T, [home])`` with its defaults (restarts, margin widening).
+
+Run as a module, it is the child: ``python -m bench.instructions task PLAN.pkl RUNS``,
+``... plan RUNS`` or ``... ik RUNS``.
 """
 
 from __future__ import annotations
@@ -21,56 +27,97 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from myarm_hil.backend import SimClock
 from myarm_hil.config import load_robot, load_scene, load_supervisor
+from myarm_hil.kinematics import fk, ik
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.planner import make_plan
 
 _TOTALS = re.compile(r"^(?:summary|totals):\s+(\d+)", re.MULTILINE)
 
+IK_TARGETS = 40  # random reachable poses (FK of random q within the limits, rng seed 5)
 
-def instructions_row(plan: Plan) -> dict[str, Any]:
-    """The count for ``plan``, made from the default files (the child loads those)."""
+
+def _count(args: list[str], runs: tuple[int, int]) -> tuple[dict[int, int], str] | str:
+    """({runs: Ir}, the child's last stdout line of the larger run) for the child ``args``
+    under callgrind, or a sentence saying why not."""
     valgrind = shutil.which("valgrind")
     if valgrind is None:
-        return {"skipped": "valgrind is not installed (apt install valgrind)"}
+        return "valgrind is not installed (apt install valgrind)"
     counts: dict[int, int] = {}
-    ticks = 0
+    last = ""
     with tempfile.TemporaryDirectory() as tmp:
-        plan_file = Path(tmp) / "plan.pkl"
-        plan_file.write_bytes(pickle.dumps(plan))
-        for runs in (1, 3):
-            out = Path(tmp) / f"callgrind.{runs}"
+        for n in runs:
+            out = Path(tmp) / f"callgrind.{n}"
+            cmd = [valgrind, "--tool=callgrind", f"--callgrind-out-file={out}", sys.executable]
             done = subprocess.run(
-                [
-                    valgrind,
-                    "--tool=callgrind",
-                    f"--callgrind-out-file={out}",
-                    sys.executable,
-                    "-m",
-                    "bench.instructions",
-                    str(plan_file),
-                    str(runs),
-                ],
+                [*cmd, "-m", "bench.instructions", *args, str(n)],
                 capture_output=True,
                 text=True,
-                timeout=1800,
+                timeout=3600,
                 check=False,
             )
             if done.returncode != 0:
-                return {"skipped": f"valgrind run failed: {done.stderr.strip().splitlines()[-1:]}"}
-            ticks = int(done.stdout.split()[-1])
+                return f"valgrind run failed: {done.stderr.strip().splitlines()[-1:]}"
             found = _TOTALS.search(out.read_text(encoding="utf-8", errors="replace"))
             if found is None:
-                return {"skipped": "no instruction total in callgrind's output"}
-            counts[runs] = int(found.group(1))
-    return {"ticks": ticks, "per_tick": (counts[3] - counts[1]) / 2 / ticks}
+                return "no instruction total in callgrind's output"
+            counts[n] = int(found.group(1))
+            last = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
+    return counts, last
 
 
-def _child(plan_file: str, runs: int) -> int:
+def instructions_row(plan: Plan) -> dict[str, Any]:
+    """Instructions per tick of ``plan`` (made from the default files: the child loads those)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        plan_file = Path(tmp) / "plan.pkl"
+        plan_file.write_bytes(pickle.dumps(plan))
+        got = _count(["task", str(plan_file)], (1, 3))
+    if isinstance(got, str):
+        return {"skipped": got}
+    counts, ticks = got
+    return {"ticks": int(ticks), "per_tick": (counts[3] - counts[1]) / 2 / int(ticks)}
+
+
+def plan_instructions_row() -> dict[str, Any]:
+    """Instructions of one warm ``make_plan`` of the default task, and of one ``ik`` call."""
+    plan = _count(["plan"], (1, 2))
+    ik_calls = _count(["ik"], (1, 2))
+    out: dict[str, Any] = {}
+    for name, got in (("plan", plan), ("ik_per_call", ik_calls)):
+        if isinstance(got, str):
+            out[name] = {"skipped": got}
+        else:
+            counts, _ = got
+            out[name] = (counts[2] - counts[1]) / (IK_TARGETS if name == "ik_per_call" else 1)
+    return out
+
+
+def ik_targets() -> list[np.ndarray]:
+    """The IK count's fixed poses."""
+    model = load_robot()
+    rng = np.random.default_rng(5)
+    return [fk(model, rng.uniform(model.q_min, model.q_max)) for _ in range(IK_TARGETS)]
+
+
+def _child(what: str, args: list[str]) -> int:
     model, scene, cfg = load_robot(), load_scene(), load_supervisor()
-    plan = pickle.loads(Path(plan_file).read_bytes())  # our own file, just written
+    runs = int(args[-1])
+    if what == "plan":
+        for _ in range(runs):
+            make_plan(model, scene, cfg)
+        return 0
+    if what == "ik":
+        targets = ik_targets()
+        for _ in range(runs):
+            for T in targets:
+                ik(model, T, [model.home_q])
+        return 0
+    plan = pickle.loads(Path(args[0]).read_bytes())  # our own file, just written
     ticks = 0
     for _ in range(runs):
         clock = SimClock()
@@ -84,4 +131,4 @@ def _child(plan_file: str, runs: int) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_child(sys.argv[1], int(sys.argv[2])))
+    sys.exit(_child(sys.argv[1], sys.argv[2:]))
