@@ -12,7 +12,7 @@ start-up, imports and first-call caches cancel out.
 - the IK: Ir of 2 passes over :data:`IK_TARGETS` fixed reachable poses − Ir of 1, per call of
   ``ik(model, T, [home])`` with its defaults (restarts, margin widening).
 
-Run as a module, it is the child: ``python -m bench.instructions task PLAN.pkl RUNS``,
+Run as a module, it is the child: ``python -m bench.instructions PLAN.pkl RUNS`` (the task),
 ``... plan RUNS`` or ``... ik RUNS``.
 """
 
@@ -76,7 +76,7 @@ def instructions_row(plan: Plan) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         plan_file = Path(tmp) / "plan.pkl"
         plan_file.write_bytes(pickle.dumps(plan))
-        got = _count(["task", str(plan_file)], (1, 3))
+        got = _count([str(plan_file)], (1, 3))
     if isinstance(got, str):
         return {"skipped": got}
     counts, ticks = got
@@ -104,9 +104,9 @@ def ik_targets() -> list[np.ndarray]:
     return [fk(model, rng.uniform(model.q_min, model.q_max)) for _ in range(IK_TARGETS)]
 
 
-def _child(what: str, args: list[str]) -> int:
+def _child(what: str, runs: int) -> int:
+    """Plan, solve the IK poses or run the pickled plan at the path ``what``, ``runs`` times."""
     model, scene, cfg = load_robot(), load_scene(), load_supervisor()
-    runs = int(args[-1])
     if what == "plan":
         for _ in range(runs):
             make_plan(model, scene, cfg)
@@ -117,7 +117,7 @@ def _child(what: str, args: list[str]) -> int:
             for T in targets:
                 ik(model, T, [model.home_q])
         return 0
-    plan = pickle.loads(Path(args[0]).read_bytes())  # our own file, just written
+    plan = pickle.loads(Path(what).read_bytes())  # our own file, just written
     ticks = 0
     for _ in range(runs):
         clock = SimClock()
@@ -131,4 +131,4 @@ def _child(what: str, args: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(_child(sys.argv[1], sys.argv[2:]))
+    sys.exit(_child(sys.argv[1], int(sys.argv[2])))

@@ -90,6 +90,19 @@ def test_the_instruction_counts_child_runs_the_pickled_plan(tmp_path: Path) -> N
     assert int(proc.stdout) == here.ticks  # the task to its end, as in this process
 
 
+@pytest.mark.parametrize("what", ["plan", "ik"])
+def test_the_plan_and_ik_instruction_children_run_bare(what: str) -> None:
+    """The plan and IK counts' children (valgrind runs them under ``--instructions``), bare."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench.instructions", what, "1"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
 @pytest.mark.timeout(120)
 def test_the_driver_benchmark_runs_and_its_late_reply_findings_hold() -> None:
     """``bench/bench_driver.py`` as a user runs it. Its times are not checked; what the late
