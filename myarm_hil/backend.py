@@ -284,6 +284,8 @@ class BackendBase:
         ):
             least = "> 0 s (the target leads by it)" if self.leads_by_period else "≥ 0 s"
             raise BackendError(f"{self.url}: period must be finite and {least}, got {command.period}")
+        if q is command.q and dq is command.dq:
+            return command  # already float arrays (the loop's every tick): nothing to copy
         return replace(command, q=q, dq=dq)
 
     # -- what a backend supplies

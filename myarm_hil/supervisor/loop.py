@@ -337,8 +337,9 @@ class Supervisor:
         state = self.backend.read()
         if state.faults:
             raise BackendError("backend reports: " + ", ".join(state.faults))
-        if self.clock.now() - state.t > _STALE_PERIODS * self.cfg.dt:
-            raise BackendError(f"stale joint state: {self.clock.now() - state.t:.3f} s old")
+        age = self.clock.now() - state.t
+        if age > _STALE_PERIODS * self.cfg.dt:
+            raise BackendError(f"stale joint state: {age:.3f} s old")
         self._check_reading(state)
         return state
 
