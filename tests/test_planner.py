@@ -15,14 +15,14 @@ from myarm_hil.errors import PlanError, UnreachableError
 from myarm_hil.kinematics import ArmModel, fk, joint_margin
 from myarm_hil.kinematics.lie import pose_error
 from myarm_hil.sim_backend.kinematic import KinematicSim
-from myarm_hil.supervisor.dry_run import sim_backend
+from myarm_hil.supervisor.dry_run import refine, sim_backend
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
 from myarm_hil.supervisor.poses import GRASP_SIDE, PLACE_SIDE
 from myarm_hil.supervisor.scene import centred_depth, task_poses
-from myarm_hil.supervisor.trajectory import peak_rate
+from myarm_hil.supervisor.trajectory import JointSegment, PathSegment, Trajectory, peak_rate
 from myarm_hil.task import WAYPOINTS
 
 pytestmark = pytest.mark.timeout(240)
@@ -251,3 +251,45 @@ def test_the_dry_run_plays_on_the_backend_the_factory_builds() -> None:
     plan = make_plan(MODEL, SCENE, CFG, q0, backend_factory=factory)
     assert starts and all(np.array_equal(q, q0) for q in starts)
     np.testing.assert_array_equal(plan.q_start, q0)
+
+
+@pytest.mark.timeout(180)
+def test_a_smooth_plan_at_a_high_rate_is_taken_from_its_20_hz_dry_run_and_holds_there() -> None:
+    # Every reference of the default plan is continuous in velocity (screw segments, joint-space
+    # paths): the 20 Hz dry run's verdict carries to 500 Hz, and the run there bears it out.
+    fast = dataclasses.replace(CFG, rate_hz=500.0)
+    said: list[str] = []
+    plan = make_plan(MODEL, SCENE, fast, progress=said.append)
+    passed = [m for m in said if m.startswith("dry run passed")]
+    assert len(passed) == 1 and passed[0].startswith("dry run passed at 20 Hz (round 1)")
+    assert not any("confirming" in m for m in said)
+    assert any("its verdict holds at 500 Hz" in n for n in plan.notes)
+    assert plan.rate_hz == 500.0
+    res = run(plan, cfg=fast)
+    assert res.result == "done", res.fault
+    assert res.safety_interventions == {}
+    assert res.peak_position_error <= CFG.plan_max_position_error
+    assert res.min_joint_margin >= CFG.plan_min_joint_margin - 1e-6
+
+
+@pytest.mark.parametrize("spline", [True, False])
+def test_a_plan_with_a_step_in_its_reference_velocity_is_confirmed_at_its_own_rate(spline: bool) -> None:
+    # A joint-space move around home with corners: as a spline its velocity is continuous and the
+    # 20 Hz rounds decide; as the polyline it steps at every corner, and is dry-run at 100 Hz too.
+    corners = np.radians(
+        [[0, 0, 0, 0, 0, 0, 0], [10, 5, 0, 5, 0, 5, 0], [0, 10, 5, 0, 5, 0, 5], [-5, 5, 0, 5, 0, 0, 0]]
+    )
+    qs = tuple(MODEL.home_q + c for c in corners)
+    fast = dataclasses.replace(CFG, rate_hz=100.0)
+    segments: dict[str, PathSegment] = {"move": JointSegment("move", qs, 6.0, MODEL, spline=spline)}
+    notes: list[str] = []
+
+    def build(segs: dict[str, PathSegment]) -> Plan:
+        return Plan({State.MOVE: Trajectory((segs["move"],))}, (), None, qs[0], fast.rate_hz, tuple(notes))
+
+    said: list[str] = []
+    plan = refine(MODEL, SCENE, fast, segments, build, notes, said.append, sim_backend)
+    confirmed = any(m.endswith("confirming at 100 Hz") for m in said)
+    assert confirmed is not spline
+    assert said[-1].startswith("dry run passed at 20 Hz" if spline else "dry run passed (round")
+    assert any("its verdict holds at 100 Hz" in n for n in plan.notes) is spline

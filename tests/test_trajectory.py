@@ -19,6 +19,7 @@ from myarm_hil.kinematics.lie import exp6, inv_T, log6, make_T, rot_x, rot_y, ro
 from myarm_hil.supervisor.trajectory import (
     SCALINGS,
     Hold,
+    JointSegment,
     Segment,
     Trajectory,
     peak_rate,
@@ -341,6 +342,88 @@ def test_multi_pose_segment_ends(model: ArmModel) -> None:
     np.testing.assert_allclose(seg.sample(seg.duration).T_d, seg.poses[-1], atol=1e-12)
     np.testing.assert_allclose(seg.sample(seg.duration).q_nom, seg.q_path[-1], atol=1e-12)
     np.testing.assert_array_equal(seg.sample(seg.duration).V_d, np.zeros(6))
+
+
+# --------------------------------------------------------------------------- joint-space segment
+
+
+def _corner_path(model: ArmModel) -> tuple[np.ndarray, ...]:
+    """Five joint positions with a corner at each inner one (turns of 30–90° in joint space)."""
+    steps = np.array(
+        [
+            [0.3, 0.2, 0.0, 0.1, 0.0, 0.2, 0.3],
+            [0.0, 0.3, 0.2, -0.1, 0.3, 0.0, 0.2],
+            [-0.3, 0.1, 0.2, 0.2, 0.1, -0.2, 0.1],
+            [0.1, -0.2, 0.3, 0.0, -0.2, 0.1, 0.3],
+        ]
+    )
+    return tuple(model.home_q + np.concatenate((np.zeros((1, 7)), np.cumsum(steps, axis=0))))
+
+
+def test_straight_joint_segment_is_fk_of_the_joint_line(model: ArmModel) -> None:
+    qa = model.home_q.copy()
+    qb = model.home_q + np.array([0.6, 0.3, -0.4, 0.5, 0.7, 0.4, -0.9])
+    seg = JointSegment("line", (qa, qb), 3.0, model)
+    assert seg.pieces == 1 and seg.smooth
+    for t in (0.0, 0.4, 1.1, 1.5, 2.7, 3.0):
+        ref = seg.sample(t)
+        np.testing.assert_allclose(ref.q_nom, qa + (qb - qa) * ref.s, atol=1e-12)
+        np.testing.assert_allclose(ref.dq_nom, (qb - qa) * ref.sd, atol=1e-12)
+        np.testing.assert_allclose(ref.T_d, fk(model, ref.q_nom), atol=1e-12)
+    for t in (0.3, 1.5, 2.2):
+        V_num = _differenced_twist(lambda x: seg.sample(x).T_d, t)
+        np.testing.assert_allclose(seg.sample(t).V_d, V_num, atol=1e-6)
+        np.testing.assert_allclose(seg.twist(t), seg.sample(t).V_d, atol=1e-12)
+    np.testing.assert_allclose(seg.end, fk(model, qb), atol=1e-12)
+    np.testing.assert_array_equal(seg.end_q, qb)
+    np.testing.assert_array_equal(seg.sample(3.0).V_d, np.zeros(6))
+
+
+def test_spline_joint_segment_passes_every_point_with_a_continuous_velocity(model: ArmModel) -> None:
+    qs = _corner_path(model)
+    seg = JointSegment("spline", qs, 4.0, model)
+    poly = JointSegment("poly", qs, 4.0, model, spline=False)
+    assert seg.smooth and not poly.smooth
+    m = seg.pieces
+    for k, q in enumerate(qs):
+        np.testing.assert_allclose(seg.at(k / m)[0], q, atol=1e-12)
+        np.testing.assert_allclose(seg.sample(_s_inverse("quintic", k / m, 4.0)).T_d, fk(model, q), atol=1e-8)
+    for k in range(1, m):
+        e = 1e-9
+        before, after = seg.at(k / m - e)[1], seg.at(k / m + e)[1]
+        np.testing.assert_allclose(before, after, atol=1e-6)  # C¹ at the point
+        jump = np.abs(poly.at(k / m - e)[1] - poly.at(k / m + e)[1]).max()
+        assert jump > 0.5  # the polyline turns there: its joint velocity steps
+    # The reference's twist is the differenced pose, across the points too.
+    for s_at in (0.1, 0.25, 0.5, 0.62, 0.75):
+        t = _s_inverse("quintic", s_at, 4.0)
+        V_num = _differenced_twist(lambda x: seg.sample(x).T_d, t)
+        np.testing.assert_allclose(seg.sample(t).V_d, V_num, atol=1e-5)
+
+
+def test_joint_segment_path_speed_bounds_the_reference_speed(model: ArmModel) -> None:
+    seg = JointSegment("spline", _corner_path(model), 4.0, model)
+    bound = seg.path_speed() * peak_rate("quintic") / 4.0
+    fastest = np.max([np.abs(seg.sample(t).dq_nom) for t in np.linspace(0.0, 4.0, 801)], axis=0)
+    assert (fastest <= bound * (1.0 + 1e-3)).all()
+    # On the straight path the bound is the peak itself (at mid-time).
+    line = JointSegment("line", (model.home_q, model.home_q + 0.4), 2.0, model)
+    peak = np.abs(line.sample(1.0).dq_nom)
+    np.testing.assert_allclose(peak, line.path_speed() * peak_rate("quintic") / 2.0, rtol=1e-12)
+
+
+def test_joint_segment_with_duration_keeps_its_curve(model: ArmModel) -> None:
+    seg = JointSegment("poly", _corner_path(model), 4.0, model, "cubic", spline=False)
+    slow = seg.with_duration(8.0)
+    assert (slow.duration, slow.scaling, slow.spline) == (8.0, "cubic", False)
+    np.testing.assert_allclose(slow.sample(4.0).T_d, seg.sample(2.0).T_d, atol=1e-12)
+
+
+def test_joint_segment_refuses_a_bad_path(model: ArmModel) -> None:
+    with pytest.raises(PlanError, match="≥ 2 joint positions"):
+        JointSegment("one", (model.home_q,), 1.0, model)
+    with pytest.raises(PlanError, match="duration must be positive"):
+        JointSegment("zero", (model.home_q, model.home_q + 0.1), 0.0, model)
 
 
 # --------------------------------------------------------------------------- invalid segments

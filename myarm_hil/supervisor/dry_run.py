@@ -1,11 +1,18 @@
 """The planner's dry run: the whole plan on a backend with the real controller and safety layer,
 each segment judged against the planning bounds, and the failing segments mended until it passes.
 
-A segment that fails is replaced by a path through FK samples of the joint-space path between
-its end IK solutions (still screw pieces in SE(3)), with more samples each round; a straight
-tool path that IK cannot continue from its start to its end is replaced so before the first
-dry run (it would fail it). In the hole's channel the line is kept and its joints are continued
-by IK instead. A segment that asks too much speed or acceleration is slowed down.
+A screw segment that fails is replaced by the joint-space path between its end IK solutions
+(whose tool reference is that path's FK); a straight tool path that IK cannot continue from its
+start to its end is replaced so before the first dry run (it would fail it). In the hole's
+channel the line is kept and its joints are continued by IK instead, in more pieces each round.
+A joint-space path that fails, and a segment that asks too much speed, is slowed down.
+
+The rounds play at :data:`SEARCH_RATE_HZ` when the plan's rate is higher. When every segment's
+reference velocity is continuous (:attr:`~myarm_hil.supervisor.trajectory.JointSegment.smooth`)
+the verdict carries over to the higher rate: there the command changes by the reference's
+acceleration times a shorter period and tracks closer. Otherwise (a step in the reference
+velocity, which the acceleration limit clips the harder the shorter the period) the plan that
+passed is confirmed by a dry run at its own rate.
 
 The backend comes from a factory (:data:`BackendFactory`); the default is the in-process
 ``sim://`` backend opened through :func:`myarm_hil.backend.open_backend`.
@@ -29,20 +36,19 @@ from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.records import RunResult
-from myarm_hil.supervisor.segments import JOINT_PATH_PIECES, cartesian_segment, finer_joint_path, rechain
-from myarm_hil.supervisor.trajectory import Segment
+from myarm_hil.supervisor.segments import LINE_PIECES, as_joint_path, cartesian_segment, rechain
+from myarm_hil.supervisor.trajectory import JointSegment, PathSegment, Segment
 from myarm_hil.task import STEPS
 
 # The backend a dry run plays on: built (not connected) for the model, following the clock, with
 # the arm at the given joint position [rad].
 BackendFactory = Callable[[ArmModel, Clock, Array], Backend]
-Build = Callable[[dict[str, Segment]], Plan]
+Build = Callable[[dict[str, PathSegment]], Plan]
 Say = Callable[[str], None]
 
 _MAX_ROUNDS = 10
 # The rate the mending rounds play at when the plan's own is higher [Hz] (the shipped supervisor
-# file's): tracking and the safety layer's verdicts hardly change with a higher rate, while a
-# dry run's cost grows with it; the plan that passes is confirmed once at its own rate.
+# file's): a dry run's cost grows with the rate, the verdict of a smooth plan does not.
 SEARCH_RATE_HZ = 20.0
 # Samples of a straight tool path checked for a continuous joint path before the first dry
 # run, and the largest joint step between two of them that is still continuous [rad].
@@ -115,7 +121,7 @@ def refine(
     model: ArmModel,
     scene: SceneConfig,
     cfg: SupervisorConfig,
-    segments: dict[str, Segment],
+    segments: dict[str, PathSegment],
     build: Build,
     notes: list[str],
     say: Say,
@@ -126,19 +132,19 @@ def refine(
     """Dry-run the plan ``build(segments)`` and mend its segments until it passes; the notes gain
     what was mended. Raises PlanError when a segment cannot be mended or after too many rounds.
 
-    The segments in ``mend_once`` are cut finer once at most: when one fails again, the PlanError
+    The segments in ``mend_once`` are mended once at most: when one fails again, the PlanError
     is raised at once (another candidate may do without more mending, which only adds pieces and
     time). Slowing a segment to the plan's speed bound is not mending and is always done.
 
-    Above :data:`SEARCH_RATE_HZ` the rounds play at that rate, and the plan that passes them is
-    confirmed by a dry run at its own rate, mended further there (``mend_once`` no longer
-    applies) if it must be: in the common case the cost of planning then grows with the rate as
-    one dry run does, not as every round does."""
+    Above :data:`SEARCH_RATE_HZ` the rounds play at that rate. A plan that passes them with every
+    reference smooth is taken; one with a step in a reference velocity is confirmed by a dry run
+    at its own rate, mended further there (``mend_once`` no longer applies) if it must be."""
     nominal = {n: seg.duration for n, seg in segments.items()}
-    refined: dict[str, int] = {}
+    refined: dict[str, str] = {}  # what was mended, for the notes
     # A straight tool path the joints cannot follow fails its dry run: mend it before the first.
     for name, seg in list(segments.items()):
-        why = _broken_line(model, seg) if seg.pieces == 1 and name not in _IN_CHANNEL else ""
+        line = isinstance(seg, Segment) and seg.pieces == 1 and name not in _IN_CHANNEL
+        why = _broken_line(model, seg) if isinstance(seg, Segment) and line else ""
         if why:
             longest = 4.0 * scene.durations.get(name, nominal[name])
             refined[name] = _mend(model, cfg, segments, name, why, longest, _before(say))
@@ -149,22 +155,22 @@ def refine(
         # Speed is judged on segments that track: a failing one asks for speed to catch up.
         slow = {n: min(f, 2.0) for n, f in verdicts.slow.items() if n in segments and n not in verdicts.bad}
         if not verdicts.bad and not slow and result.result == "done":
-            if run_cfg is not cfg:
-                say(
-                    f"dry run passed at {run_cfg.rate_hz:g} Hz (round {round_ + 1}): "
-                    f"confirming at {cfg.rate_hz:g} Hz"
-                )
+            at = "" if run_cfg is cfg else f" at {run_cfg.rate_hz:g} Hz"
+            if run_cfg is not cfg and not all(seg.smooth for seg in segments.values()):
+                say(f"dry run passed{at} (round {round_ + 1}): confirming at {cfg.rate_hz:g} Hz")
                 run_cfg = cfg
                 continue
             say(
-                f"dry run passed (round {round_ + 1}): peak {result.peak_position_error * 1000:.3f} mm, "
+                f"dry run passed{at} (round {round_ + 1}): peak {result.peak_position_error * 1000:.3f} mm, "
                 f"{result.peak_rotation_error * 1000:.2f} mrad, min margin "
                 f"{math.degrees(result.min_joint_margin):.1f}°"
             )
-            notes.extend(
-                f"{name}: {pieces} screw pieces through FK samples of the joint-space path"
-                for name, pieces in refined.items()
-            )
+            if at:
+                notes.append(
+                    f"dry run{at}: every reference velocity is continuous, so its verdict holds at "
+                    f"{cfg.rate_hz:g} Hz (the command changes less per period and tracks closer)"
+                )
+            notes.extend(f"{name}: {what}" for name, what in refined.items())
             for n, seg in segments.items():
                 want = scene.durations.get(n, nominal[n])
                 if seg.duration > want + 1e-9:
@@ -180,15 +186,14 @@ def refine(
         for name, why in verdicts.first_failures():
             if name not in segments:
                 raise PlanError(name, f"dry run: {why}")
-            # At the confirming rate a failure is the rate's (a velocity step where screw pieces
-            # meet is a larger acceleration the shorter the period): no candidate avoids it.
+            # At the confirming rate a failure is the rate's (a velocity step where pieces meet
+            # is a larger acceleration the shorter the period): no candidate avoids it.
             if name in mend_once and name in refined and run_cfg.rate_hz <= SEARCH_RATE_HZ:
-                raise PlanError(name, f"dry run: {why} (after {refined[name]} screw pieces)")
-            pieces = _mend(
-                model, cfg, segments, name, why, 4.0 * scene.durations.get(name, nominal[name]), said
-            )
-            if pieces:
-                refined[name] = pieces
+                raise PlanError(name, f"dry run: {why} (after mending it: {refined[name]})")
+            longest = 4.0 * scene.durations.get(name, nominal[name])
+            what = _mend(model, cfg, segments, name, why, longest, said)
+            if what:
+                refined[name] = what
     raise PlanError("dry run", f"still outside the bounds after {_MAX_ROUNDS} rounds")
 
 
@@ -220,36 +225,37 @@ def _broken_line(model: ArmModel, seg: Segment) -> str:
 def _mend(
     model: ArmModel,
     cfg: SupervisorConfig,
-    segments: dict[str, Segment],
+    segments: dict[str, PathSegment],
     name: str,
     why: str,
     longest: float,
     say: Say,
-) -> int:
-    """Mend the segment ``name`` that failed for ``why``: cut it finer, or once it has as many
-    pieces as allowed, slow it down (to ``longest`` [s] at most), saying which. Returns its new
-    number of pieces (0: only slowed); raises PlanError when it can be neither."""
+) -> str:
+    """Mend the segment ``name`` that failed for ``why``: a screw path becomes the joint-space path
+    between its ends; in the hole's channel the line is cut into more pieces continued by IK;
+    a joint-space path, or a line with as many pieces as allowed, is slowed down (to ``longest``
+    [s] at most). Says which; returns what was mended for the notes ('' when only slowed).
+    Raises PlanError when the segment can be neither mended nor slowed."""
     seg = segments[name]
-    if seg.pieces >= cfg.plan_max_via_points:
+    in_channel = name in _IN_CHANNEL and isinstance(seg, Segment)
+    if isinstance(seg, JointSegment) or (in_channel and seg.pieces >= cfg.plan_max_via_points):
         if seg.duration < longest:
             segments[name] = seg.with_duration(seg.duration * 1.5)
             say(f"{name}: {why}; slower ({segments[name].duration:.1f} s)")
-            return 0
-        raise PlanError(
-            name,
-            f"dry run: {why} even with {seg.pieces} intermediate waypoints and {seg.duration:.1f} s",
-        )
-    pieces = JOINT_PATH_PIECES if seg.pieces == 1 else 2 * seg.pieces
-    if name in _IN_CHANNEL:
+            return ""
+        detail = f"{seg.pieces} intermediate waypoints and " if in_channel else ""
+        raise PlanError(name, f"dry run: {why} even with {detail}{seg.duration:.1f} s")
+    if in_channel:
         # In the hole's channel the tool path must stay a line: mend the joints, not the
         # path (a joint-space path would swing the tool into the box walls).
+        pieces = LINE_PIECES if seg.pieces == 1 else 2 * seg.pieces
         say(f"{name}: {why}; {pieces} IK-continued pieces of the line")
         ends = Segment(
             name, (seg.poses[0], seg.poses[-1]), (seg.q_path[0], seg.q_path[-1]), seg.duration, seg.scaling
         )
         segments[name] = cartesian_segment(model, ends, pieces, cfg.plan_min_joint_margin)
         rechain(model, segments, name)
-    else:
-        say(f"{name}: {why}; {pieces} screw pieces")
-        segments[name] = finer_joint_path(model, seg, pieces)
-    return pieces
+        return f"{pieces} pieces of the straight tool path, their joints continued by IK"
+    segments[name] = as_joint_path(model, cfg, seg)
+    say(f"{name}: {why}; the joint-space path between its ends")
+    return "the joint-space path between its waypoints' solutions (the straight tool path is not followed)"

@@ -45,7 +45,7 @@ from myarm_hil.supervisor.segments import (
     move_segment,
     task_segments,
 )
-from myarm_hil.supervisor.trajectory import Segment, Trajectory
+from myarm_hil.supervisor.trajectory import PathSegment, Trajectory
 from myarm_hil.task import STEP_NAMES, WAYPOINTS, step, steps_of
 
 # Which motion state plays which segments, in order (segment = the waypoint it ends at).
@@ -114,7 +114,7 @@ def _try_candidates(
     Returns the plan, the winner's index and every candidate's verdict ("not tried" after the
     winner); raises PlanError / UnreachableError with how each candidate failed."""
     verdicts = ["not tried"] * len(found)
-    first: tuple[int, dict[str, Segment], Build, list[str]] | None = None
+    first: tuple[int, dict[str, PathSegment], Build, list[str]] | None = None
     last_error: PlanError | None = None
     for i, c in enumerate(found):
         say(f"candidate {i + 1}/{len(found)} ({c.label}, margin {math.degrees(c.margin):.1f}°)")
@@ -162,7 +162,7 @@ def _candidate_plan(
     c: Candidate,
     rank: int,
     say: Callable[[str], None],
-) -> tuple[dict[str, Segment], Build, list[str]]:
+) -> tuple[dict[str, PathSegment], Build, list[str]]:
     """Candidate ``c``'s waypoints (checked against the table and the box) and segments, and
     how to build its plan from them. Raises PlanError / UnreachableError naming the waypoint."""
     poses, qs, notes = search.resolve(c, rank)
@@ -178,7 +178,7 @@ def _candidate_plan(
     say("waypoints solved: " + ", ".join(f"{w.name} {math.degrees(w.margin):.1f}°" for w in waypoints))
     segments = task_segments(model, scene, cfg, q_start, poses, qs)
 
-    def build(segs: dict[str, Segment]) -> Plan:
+    def build(segs: dict[str, PathSegment]) -> Plan:
         phases = {st: Trajectory(tuple(segs[n] for n in names if n in segs)) for st, names in PHASES.items()}
         return Plan(phases, (home, *waypoints), poses, q_start, cfg.rate_hz, tuple(notes))
 
@@ -218,7 +218,7 @@ def make_move_plan(
     backend_factory: BackendFactory = sim_backend,
 ) -> Plan:
     """Plan one motion outside the task, from ``q_start`` to ``q_goal`` [rad] along a joint-space
-    path (traced as screw pieces, like the task's home and return segments): to home, around the
+    path (its tool reference the path's FK, like the task's home and return segments): to home, around the
     table and the box when the straight path is blocked; to any other goal, the straight path
     (:func:`~myarm_hil.supervisor.segments.move_segment`).
 
@@ -230,11 +230,11 @@ def make_move_plan(
     q_start = np.asarray(q_start, dtype=np.float64)
     q_goal = np.asarray(q_goal, dtype=np.float64)
     nominal = scene.durations.get(name, scene.durations["home"])
-    segments = {name: move_segment(model, scene, cfg, name, q_start, q_goal, nominal)}
+    segments: dict[str, PathSegment] = {name: move_segment(model, scene, cfg, name, q_start, q_goal, nominal)}
     goal = _waypoint(model, name, fk(model, q_goal), q_goal.copy())
     notes: list[str] = []
 
-    def build(segs: dict[str, Segment]) -> Plan:
+    def build(segs: dict[str, PathSegment]) -> Plan:
         return Plan(
             {State.MOVE: Trajectory((segs[name],))}, (goal,), None, q_start, cfg.rate_hz, tuple(notes)
         )

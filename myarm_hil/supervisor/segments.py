@@ -1,6 +1,6 @@
 """The plan's segments: screw segments between waypoints, joint-space paths (straight, or
-searched around the table and the box: :mod:`~myarm_hil.supervisor.joint_paths`) traced as
-screw pieces, straight lines continued by IK, and their nominal durations.
+searched around the table and the box: :mod:`~myarm_hil.supervisor.joint_paths`) whose tool
+reference is their FK, straight lines continued by IK, and their nominal durations.
 
 A segment is named after the waypoint it ends at and starts where the one before ends. Durations
 are stretched so that the nominal joint path never asks more than ``velocity_share`` of a joint's
@@ -19,32 +19,33 @@ from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin, joint_transforms
 from myarm_hil.kinematics.ik import ik
 from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
-from myarm_hil.supervisor.joint_paths import PathRules, joint_path
+from myarm_hil.supervisor.joint_paths import PathRules, joint_path, path_problem
 from myarm_hil.supervisor.safety import Limit, SafetyContext, check_geometry, in_clearance, leaves_clearance
 from myarm_hil.supervisor.scene import TaskPoses
-from myarm_hil.supervisor.trajectory import Segment, peak_rate
+from myarm_hil.supervisor.trajectory import JointSegment, PathSegment, Segment, peak_rate
 from myarm_hil.task import STEP_NAMES, WAYPOINTS, step
 
-# Screw pieces of a joint-space path before the dry run asks for more.
-JOINT_PATH_PIECES = 8
+# Pieces of a straight tool path continued by IK, in the hole's channel, before the dry run asks
+# for more.
+LINE_PIECES = 8
+# Samples per piece of a spline checked against the path rules (the polyline through them is
+# checked densely: the spline bulges from it by far less than a clearance between two).
+_SPLINE_CHECK = 4
 
 
 def joint_path_segment(
-    model: ArmModel, name: str, q_a: Array, q_b: Array, pieces: int, duration: float, scaling: str
-) -> Segment:
-    """The straight joint-space path q_a → q_b [rad] as ``pieces`` screw pieces through FK samples."""
-    qs = tuple(q_a + (q_b - q_a) * (k / pieces) for k in range(pieces + 1))
-    return Segment(name, tuple(fk(model, q) for q in qs), qs, duration, scaling)
+    model: ArmModel, name: str, q_a: Array, q_b: Array, duration: float, scaling: str
+) -> JointSegment:
+    """The straight joint-space path q_a → q_b [rad], its tool reference the path's FK."""
+    return JointSegment(name, (q_a, q_b), duration, model, scaling)
 
 
-def finer_joint_path(model: ArmModel, seg: Segment, pieces: int) -> Segment:
-    """``seg``'s joint path (its ``q_path``, corners kept) in ``pieces`` screw pieces through FK
-    samples: each of its pieces cut into pieces // seg.pieces equal parts (at least one)."""
-    parts = max(1, pieces // seg.pieces)
-    qs = [seg.q_path[0]]
-    for q_a, q_b in itertools.pairwise(seg.q_path):
-        qs.extend(q_a + (q_b - q_a) * (k / parts) for k in range(1, parts + 1))
-    return Segment(seg.name, tuple(fk(model, q) for q in qs), tuple(qs), seg.duration, seg.scaling)
+def as_joint_path(model: ArmModel, cfg: SupervisorConfig, seg: Segment) -> JointSegment:
+    """The straight joint-space path between ``seg``'s end solutions, for a screw path the joints
+    cannot follow: as long as ``seg``, or longer where the plan's joint speed bound needs it."""
+    q_a, q_b = seg.q_path[0], seg.q_path[-1]
+    dur = nominal_duration(model, cfg, q_a, q_b, seg.duration)
+    return joint_path_segment(model, seg.name, q_a, q_b, dur, seg.scaling)
 
 
 def joint_space_segment(
@@ -56,21 +57,22 @@ def joint_space_segment(
     q_b: Array,
     nominal: float,
     rules: PathRules | None = None,
-) -> Segment:
+) -> JointSegment:
     """The joint path q_a → q_b [rad] that stays out of the table and the box
-    (:func:`~myarm_hil.supervisor.joint_paths.joint_path`: the straight one when it may, in
-    JOINT_PATH_PIECES screw pieces, else a searched one, one piece per point of it), lasting
-    ``nominal`` [s] or longer where the plan's joint speed bound needs it. Raises PlanError as
-    ``joint_path`` does."""
+    (:func:`~myarm_hil.supervisor.joint_paths.joint_path`: the straight one when it may, else a
+    searched one, played as a C¹ spline through its points when the spline keeps the rules too,
+    else as their polyline), lasting ``nominal`` [s] or longer where the plan's joint speed bound
+    needs it. Raises PlanError as ``joint_path`` does."""
+    rules = rules or PathRules.build(model, scene, cfg)
     path = joint_path(model, scene, cfg, q_a, q_b, name, rules=rules)
     if not path.searched:
         dur = nominal_duration(model, cfg, q_a, q_b, nominal)
-        return joint_path_segment(model, name, q_a, q_b, JOINT_PATH_PIECES, dur, cfg.time_scaling)
-    qs = path.waypoints
-    # Every piece gets an equal share of the scaling: the longest piece sets the peak speed.
-    longest = np.max(np.abs(np.diff(np.array(qs), axis=0)), axis=0) * (len(qs) - 1)
-    dur = nominal_duration(model, cfg, np.zeros_like(q_a), longest, nominal)
-    return Segment(name, tuple(fk(model, q) for q in qs), qs, dur, cfg.time_scaling)
+        return joint_path_segment(model, name, q_a, q_b, dur, cfg.time_scaling)
+    seg = JointSegment(name, path.waypoints, nominal, model, cfg.time_scaling)
+    if path_problem(rules, tuple(seg.samples(_SPLINE_CHECK))) is not None:
+        seg = JointSegment(name, path.waypoints, nominal, model, cfg.time_scaling, spline=False)
+    need = peak_rate(cfg.time_scaling) * float(np.max(seg.path_speed() / cfg.joint_speed_bound(model.dq_max)))
+    return seg.with_duration(max(nominal, math.ceil(need * 10.0) / 10.0))
 
 
 def cartesian_segment(model: ArmModel, seg: Segment, pieces: int, min_margin: float) -> Segment:
@@ -90,7 +92,7 @@ def cartesian_segment(model: ArmModel, seg: Segment, pieces: int, min_margin: fl
                 seg.name, f"no IK along the straight path at {100 * k / pieces:.0f} % ({r.status.value})"
             )
         qs.append(r.q)
-    return Segment(seg.name, tuple(poses), tuple(qs), seg.duration, seg.scaling)
+    return Segment(seg.name, tuple(poses), tuple(qs), seg.duration, seg.scaling, line=True)
 
 
 def nominal_duration(model: ArmModel, cfg: SupervisorConfig, q_a: Array, q_b: Array, nominal: float) -> float:
@@ -109,7 +111,7 @@ def task_segments(
     q_start: Array,
     poses: TaskPoses,
     qs: dict[str, Array],
-) -> dict[str, Segment]:
+) -> dict[str, PathSegment]:
     """Every step's segment, from ``q_start`` through the waypoints' solutions ``qs`` and back
     home: joint-space steps as joint paths (none to home when the arm starts there), the others
     as one screw segment each."""
@@ -120,7 +122,7 @@ def task_segments(
     for name in STEP_NAMES:
         if name not in WAYPOINTS:  # the joint-space steps end at home
             q_of[name], T_of[name] = model.home_q, T_home
-    segments: dict[str, Segment] = {}
+    segments: dict[str, PathSegment] = {}
     rules = PathRules.build(model, scene, cfg)
     for a, name in itertools.pairwise(order):
         scaling = cfg.time_scaling
@@ -148,7 +150,7 @@ def move_segment(
     q_start: Array,
     q_goal: Array,
     nominal: float,
-) -> Segment:
+) -> JointSegment:
     """One joint-space motion outside the task, ``q_start`` → ``q_goal`` [rad], lasting ``nominal``
     [s] or longer: the way home as :func:`joint_space_segment` (around the table and the box
     when the straight path is blocked, as a stop may leave the arm anywhere); a move to any other
@@ -169,7 +171,7 @@ def move_segment(
         return joint_space_segment(model, scene, cfg, name, q_start, q_goal, nominal)
     _check_straight_move(model, scene, cfg, q_start, q_goal, name)
     dur = nominal_duration(model, cfg, q_start, q_goal, nominal)
-    return joint_path_segment(model, name, q_start, q_goal, JOINT_PATH_PIECES, dur, cfg.time_scaling)
+    return joint_path_segment(model, name, q_start, q_goal, dur, cfg.time_scaling)
 
 
 def _check_straight_move(
@@ -205,7 +207,7 @@ def _check_start(rules: PathRules, q_start: Array) -> None:
         raise PlanError("start", f"the start pose is inside the joint margin: {why}")
 
 
-def rechain(model: ArmModel, segments: dict[str, Segment], name: str) -> None:
+def rechain(model: ArmModel, segments: dict[str, PathSegment], name: str) -> None:
     """The segment after ``name`` starts where ``name`` now ends (its joints may have moved)."""
     order = [n for n in STEP_NAMES if n in segments]
     i = order.index(name)
@@ -213,15 +215,9 @@ def rechain(model: ArmModel, segments: dict[str, Segment], name: str) -> None:
         return
     nxt = segments[order[i + 1]]
     q_end = segments[name].q_path[-1]
-    if nxt.pieces > 1 or step(order[i + 1]).joint_space:
+    if isinstance(nxt, JointSegment) or nxt.pieces > 1 or step(order[i + 1]).joint_space:
         segments[order[i + 1]] = joint_path_segment(
-            model,
-            nxt.name,
-            q_end,
-            nxt.q_path[-1],
-            max(nxt.pieces, JOINT_PATH_PIECES),
-            nxt.duration,
-            nxt.scaling,
+            model, nxt.name, q_end, nxt.q_path[-1], nxt.duration, nxt.scaling
         )
     else:
         segments[order[i + 1]] = Segment(

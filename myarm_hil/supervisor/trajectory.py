@@ -1,4 +1,4 @@
-"""SE(3) reference trajectories: time scalings, screw segments, via-point paths, holds.
+"""Reference trajectories: time scalings, screw segments, via-point paths, joint-space paths, holds.
 
 A segment maps its local time t ∈ [0, duration] to a :class:`Reference`: the desired tool pose
 T_d, its spatial twist V_d (closed form, not differenced), and a nominal joint configuration
@@ -6,16 +6,25 @@ for the controller's null-space term. Screw interpolation: T(s) = T_a · exp(log
 whose spatial twist is V_d = Ad(T(s)) · log(T_a⁻¹ T_b) · ṡ = Ad(T_a) · log(T_a⁻¹ T_b) · ṡ (a screw
 is invariant under its own motion: Ad(exp(X u)) X = X), so each piece's twist direction is
 computed once.
+
+A joint-space segment (:class:`JointSegment`) is the other kind: a path q(s) in joint space
+(straight, or a C¹ spline through a searched path's points) whose tool reference is its FK,
+T_d = FK(q(s)), with the twist V_d = J_s(q(s)) q'(s) ṡ. Its reference velocity is continuous
+everywhere, unlike screw pieces through FK samples, whose twist turns at every inner pose: a
+step in the commanded velocity that the safety layer's acceleration limit clips the more the
+higher the control rate.
 """
 
 from __future__ import annotations
 
 import bisect
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from myarm_hil.errors import PlanError
+from myarm_hil.kinematics.arm import ArmModel, fk, fk_jacobian, space_jacobian
 from myarm_hil.kinematics.lie import Array, adjoint, exp6, inv_T, log6
 
 SCALINGS = ("cubic", "quintic")
@@ -57,6 +66,25 @@ def peak_rate(kind: str) -> float:
     return rates[kind]
 
 
+def spline_tangents(P: Array) -> Array:
+    """Uniform Catmull–Rom tangents (per unit of piece) of the points P (k, n): the chord at the
+    ends, the mean of the two chords at every inner point."""
+    chords = np.diff(P, axis=0)
+    M = np.empty_like(P)
+    M[0], M[-1] = chords[0], chords[-1]
+    M[1:-1] = 0.5 * (chords[:-1] + chords[1:])
+    return M
+
+
+def _hermite(P: Array, M: Array, j: int, u: float) -> tuple[Array, Array]:
+    """(value, derivative per unit of piece) of the cubic Hermite piece j at u ∈ [0, 1]."""
+    p0, p1, m0, m1 = P[j], P[j + 1], M[j], M[j + 1]
+    u2, u3 = u * u, u * u * u
+    q = (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * m0 + (3 * u2 - 2 * u3) * p1 + (u3 - u2) * m1
+    dq = (6 * u2 - 6 * u) * p0 + (3 * u2 - 4 * u + 1) * m0 + (6 * u - 6 * u2) * p1 + (3 * u2 - 2 * u) * m1
+    return q, dq
+
+
 @dataclass(frozen=True, eq=False)
 class Reference:
     """What the controller tracks at one instant.
@@ -79,10 +107,12 @@ class Reference:
 class Segment:
     """A screw path through one or more poses, traversed with one time scaling.
 
-    With two poses this is one screw motion. With more (FK samples of a joint-space
-    path, see the planner) each consecutive pair is a screw piece, and the single scaling runs
-    through all pieces without stopping at the inner ones. ``q_path`` holds the nominal joint
-    configuration at each pose; between poses it is interpolated linearly.
+    With two poses this is one screw motion. With more, each consecutive pair is a screw piece,
+    and the single scaling runs through all pieces without stopping at the inner ones. ``q_path``
+    holds the nominal joint configuration at each pose; between poses it is interpolated linearly,
+    or, with ``line`` (the poses are equal cuts of one screw path whose joints were continued by
+    IK, see the planner), as a C¹ spline: the tool's twist is then one screw's and the nominal
+    joint velocity has no step where the pieces meet.
     """
 
     name: str
@@ -90,8 +120,10 @@ class Segment:
     q_path: tuple[Array, ...]
     duration: float
     scaling: str = "quintic"
+    line: bool = False
     _screws: tuple[Array, ...] = field(default=(), repr=False)
     _twists: tuple[Array, ...] = field(default=(), repr=False)  # Ad(T_a) X per piece
+    _tangents: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
 
     def __post_init__(self) -> None:
         if len(self.poses) < 2 or len(self.poses) != len(self.q_path):
@@ -106,6 +138,8 @@ class Segment:
         object.__setattr__(self, "_screws", screws)
         twists = tuple(adjoint(a) @ X for a, X in zip(self.poses[:-1], screws, strict=True))
         object.__setattr__(self, "_twists", twists)
+        if self.line:
+            object.__setattr__(self, "_tangents", spline_tangents(np.array(self.q_path, dtype=np.float64)))
 
     @property
     def pieces(self) -> int:
@@ -137,6 +171,9 @@ class Segment:
         m = self.pieces
         T_d = self.poses[j] @ exp6(self._screws[j] * u)
         V_d = self._twists[j] * (sd * m)
+        if self.line and m > 1:
+            q_nom, dq_du = _hermite(np.asarray(self.q_path), self._tangents, j, u)
+            return Reference(T_d, V_d, q_nom, dq_du * (sd * m), self.name, s, sd, sdd)
         step = self.q_path[j + 1] - self.q_path[j]
         q_nom = self.q_path[j] + step * u
         dq_nom = step * (sd * m)
@@ -148,7 +185,118 @@ class Segment:
         return self._twists[j] * (sd * self.pieces)
 
     def with_duration(self, duration: float) -> Segment:
-        return Segment(self.name, self.poses, self.q_path, duration, self.scaling)
+        return Segment(self.name, self.poses, self.q_path, duration, self.scaling, self.line)
+
+    @property
+    def smooth(self) -> bool:
+        """True when the reference velocity has no step inside the segment: one screw piece, or
+        the pieces of one line with their nominal joints on a spline."""
+        return self.pieces == 1 or self.line
+
+
+@dataclass(frozen=True, eq=False)
+class JointSegment:
+    """A joint-space path through ``q_path`` [rad], traversed with one time scaling; the tool's
+    reference is FK of the path.
+
+    Two points: the straight joint path. More (a searched path's points, in pieces of about one
+    length): with ``spline`` a uniform Catmull–Rom curve through them (C¹: the joint velocity is
+    continuous at every point), else the polyline itself. Each piece takes an equal share of s.
+    """
+
+    name: str
+    q_path: tuple[Array, ...]
+    duration: float
+    model: ArmModel
+    scaling: str = "quintic"
+    spline: bool = True
+    _points: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+    _tangents: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+
+    def __post_init__(self) -> None:
+        if len(self.q_path) < 2:
+            raise PlanError(self.name, "a joint-space segment needs ≥ 2 joint positions")
+        if not self.duration > 0.0:
+            raise PlanError(self.name, f"duration must be positive, got {self.duration}")
+        if self.scaling not in SCALINGS:
+            raise PlanError(
+                self.name, f"unknown time scaling {self.scaling!r}; allowed: {', '.join(SCALINGS)}"
+            )
+        P = np.array(self.q_path, dtype=np.float64)
+        object.__setattr__(self, "_points", P)
+        object.__setattr__(self, "_tangents", spline_tangents(P))
+
+    @property
+    def pieces(self) -> int:
+        return len(self.q_path) - 1
+
+    @property
+    def smooth(self) -> bool:
+        """True when the joint velocity is continuous along the whole segment."""
+        return self.spline or self.pieces == 1
+
+    @functools.cached_property
+    def poses(self) -> tuple[Array, ...]:
+        """The tool pose at each point of ``q_path``."""
+        return tuple(fk(self.model, q) for q in self.q_path)
+
+    @property
+    def start(self) -> Array:
+        return self.poses[0]
+
+    @property
+    def end(self) -> Array:
+        return self.poses[-1]
+
+    @property
+    def end_q(self) -> Array:
+        return self.q_path[-1]
+
+    def at(self, s: float) -> tuple[Array, Array]:
+        """(q(s), q'(s)) [rad, rad per unit of s] at path parameter s ∈ [0, 1]."""
+        m = self.pieces
+        x = min(max(s, 0.0), 1.0) * m
+        j = min(int(x), m - 1)
+        u = x - j
+        p0, p1 = self._points[j], self._points[j + 1]
+        if not self.spline or m == 1:
+            return p0 + (p1 - p0) * u, (p1 - p0) * m
+        q, dq = _hermite(self._points, self._tangents, j, u)
+        return q, dq * m
+
+    def samples(self, per_piece: int = 8) -> Array:
+        """Points of the path (k, n) [rad], ``per_piece`` per piece, both ends included."""
+        k = self.pieces * per_piece
+        return np.array([self.at(i / k)[0] for i in range(k + 1)])
+
+    def path_speed(self, per_piece: int = 8) -> Array:
+        """Per joint, the largest |q'(s)| [rad per unit of s] over ``per_piece`` samples a piece
+        (exact for the straight path and the polyline)."""
+        k = self.pieces * per_piece
+        out: Array = np.max(np.abs([self.at(i / k)[1] for i in range(k + 1)]), axis=0)
+        return out
+
+    def sample(self, t: float) -> Reference:
+        """The reference at local time t [s] (clamped to the segment)."""
+        s, sd, sdd = time_scaling(self.scaling, t, self.duration)
+        q, dq_ds = self.at(s)
+        T_d, J = fk_jacobian(self.model, q)
+        dq = dq_ds * sd
+        return Reference(T_d, J @ dq, q, dq, self.name, s, sd, sdd)
+
+    def twist(self, t: float) -> Array:
+        """V_d alone at local time t (the controller's midpoint feed-forward)."""
+        s, sd, _ = time_scaling(self.scaling, t, self.duration)
+        q, dq_ds = self.at(s)
+        out: Array = space_jacobian(self.model, q) @ (dq_ds * sd)
+        return out
+
+    def with_duration(self, duration: float) -> JointSegment:
+        return JointSegment(self.name, self.q_path, duration, self.model, self.scaling, self.spline)
+
+
+# A segment of the plan: a screw path or a joint-space path.
+PathSegment = Segment | JointSegment
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,7 +331,7 @@ class Hold:
 class Trajectory:
     """Segments played one after the other; ``sample(t)`` for t from 0 to ``duration``."""
 
-    segments: tuple[Segment | Hold, ...]
+    segments: tuple[Segment | JointSegment | Hold, ...]
     _starts: tuple[float, ...] = field(default=(), repr=False)
 
     def __post_init__(self) -> None:
