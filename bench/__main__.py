@@ -108,6 +108,10 @@ def verdicts(r: dict[str, Any]) -> list[tuple[str, float | None, str, bool | Non
     pi = r.get("plan_instructions")
     if pi and not isinstance(pi["plan"], dict):  # issue 17
         add("plan instructions [G]", pi["plan"] / 1e9, "≤ 1.0", pi["plan"] <= 1e9)
+        fast = pi.get("plan_fast")
+        if fast is not None and not isinstance(fast, dict):
+            x = fast / pi["plan"]
+            add(f"plan at {instructions.FAST_RATE_HZ:g} Hz / plan", x, "≤ 5×", x <= 5.0)
     d = r.get("driver")
     if d and "share_of_wire_limit" in d:
         share = d["share_of_wire_limit"]
@@ -191,7 +195,11 @@ def report(r: dict[str, Any]) -> str:
             )
     pi = r.get("plan_instructions")
     if pi:
-        for key, what in (("plan", "plan (make_plan, warm)"), ("ik_per_call", "one ik call (its defaults)")):
+        for key, what in (
+            ("plan", "plan (make_plan, warm)"),
+            ("plan_fast", f"plan at {instructions.FAST_RATE_HZ:g} Hz"),
+            ("ik_per_call", "one ik call (its defaults)"),
+        ):
             v = pi[key]
             text = v["skipped"] if isinstance(v, dict) else f"{v / 1e6:,.1f} M"
             lines.append(f"  instructions of {what}: {text}")

@@ -8,16 +8,18 @@ start-up, imports and first-call caches cancel out.
 - per tick: (Ir of 3 task runs − Ir of 1) / 2 / ticks, the ticks with their sim:// backend and
   recorder. The plan is made in this process and handed to the child as a pickle, so the child
   under valgrind (about 50× slower) only runs the task.
-- the plan: Ir of 2 ``make_plan`` of the default task − Ir of 1 (a warm plan, dry runs included).
+- the plan: Ir of 2 ``make_plan`` of the default task − Ir of 1 (a warm plan, dry runs included),
+  at the supervisor file's rate and at :data:`FAST_RATE_HZ`.
 - the IK: Ir of 2 passes over :data:`IK_TARGETS` fixed reachable poses − Ir of 1, per call of
   ``ik(model, T, [home])`` with its defaults (restarts, margin widening).
 
 Run as a module, it is the child: ``python -m bench.instructions PLAN.pkl RUNS`` (the task),
-``... plan RUNS`` or ``... ik RUNS``.
+``... plan RUNS``, ``... plan500 RUNS`` or ``... ik RUNS``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 import re
 import shutil
@@ -40,6 +42,7 @@ from myarm_hil.supervisor.planner import make_plan
 _TOTALS = re.compile(r"^(?:summary|totals):\s+(\d+)", re.MULTILINE)
 
 IK_TARGETS = 40  # random reachable poses (FK of random q within the limits, rng seed 5)
+FAST_RATE_HZ = 500.0  # the plan counted again at this control rate (issue 17: ≤ 5× the plan's)
 
 
 def _count(args: list[str], runs: tuple[int, int]) -> tuple[dict[int, int], str] | str:
@@ -84,11 +87,13 @@ def instructions_row(plan: Plan) -> dict[str, Any]:
 
 
 def plan_instructions_row() -> dict[str, Any]:
-    """Instructions of one warm ``make_plan`` of the default task, and of one ``ik`` call."""
+    """Instructions of one warm ``make_plan`` of the default task (at the file's rate and at
+    :data:`FAST_RATE_HZ`), and of one ``ik`` call."""
     plan = _count(["plan"], (1, 2))
+    fast = _count(["plan500"], (1, 2))
     ik_calls = _count(["ik"], (1, 2))
     out: dict[str, Any] = {}
-    for name, got in (("plan", plan), ("ik_per_call", ik_calls)):
+    for name, got in (("plan", plan), ("plan_fast", fast), ("ik_per_call", ik_calls)):
         if isinstance(got, str):
             out[name] = {"skipped": got}
         else:
@@ -107,7 +112,9 @@ def ik_targets() -> list[np.ndarray]:
 def _child(what: str, runs: int) -> int:
     """Plan, solve the IK poses or run the pickled plan at the path ``what``, ``runs`` times."""
     model, scene, cfg = load_robot(), load_scene(), load_supervisor()
-    if what == "plan":
+    if what in ("plan", "plan500"):
+        if what == "plan500":
+            cfg = dataclasses.replace(cfg, rate_hz=FAST_RATE_HZ)
         for _ in range(runs):
             make_plan(model, scene, cfg)
         return 0
