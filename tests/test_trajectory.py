@@ -371,8 +371,9 @@ def test_straight_joint_segment_is_fk_of_the_joint_line(model: ArmModel) -> None
         np.testing.assert_allclose(ref.dq_nom, (qb - qa) * ref.sd, atol=1e-12)
         np.testing.assert_allclose(ref.T_d, fk(model, ref.q_nom), atol=1e-12)
     for t in (0.3, 1.5, 2.2):
+        # V_d comes from a table of the twist per unit of s: within 1e-4 of the differenced pose.
         V_num = _differenced_twist(lambda x: seg.sample(x).T_d, t)
-        np.testing.assert_allclose(seg.sample(t).V_d, V_num, atol=1e-6)
+        assert np.linalg.norm(seg.sample(t).V_d - V_num) <= 1e-4 * np.linalg.norm(V_num)
         np.testing.assert_allclose(seg.twist(t), seg.sample(t).V_d, atol=1e-12)
     np.testing.assert_allclose(seg.end, fk(model, qb), atol=1e-12)
     np.testing.assert_array_equal(seg.end_q, qb)
@@ -394,11 +395,12 @@ def test_spline_joint_segment_passes_every_point_with_a_continuous_velocity(mode
         np.testing.assert_allclose(before, after, atol=1e-6)  # C¹ at the point
         jump = np.abs(poly.at(k / m - e)[1] - poly.at(k / m + e)[1]).max()
         assert jump > 0.5  # the polyline turns there: its joint velocity steps
-    # The reference's twist is the differenced pose, across the points too.
+    # The reference's twist is the differenced pose, across the points too (to the table's
+    # interpolation: this path's corners are far sharper than a searched path's).
     for s_at in (0.1, 0.25, 0.5, 0.62, 0.75):
         t = _s_inverse("quintic", s_at, 4.0)
         V_num = _differenced_twist(lambda x: seg.sample(x).T_d, t)
-        np.testing.assert_allclose(seg.sample(t).V_d, V_num, atol=1e-5)
+        assert np.linalg.norm(seg.sample(t).V_d - V_num) <= 2e-3 * np.linalg.norm(V_num)
 
 
 def test_joint_segment_path_speed_bounds_the_reference_speed(model: ArmModel) -> None:

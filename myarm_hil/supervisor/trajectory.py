@@ -24,10 +24,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from myarm_hil.errors import PlanError
-from myarm_hil.kinematics.arm import ArmModel, fk, fk_jacobian, space_jacobian
+from myarm_hil.kinematics.arm import ArmModel, fk, space_jacobian
 from myarm_hil.kinematics.lie import Array, adjoint, exp6, inv_T, log6
 
 SCALINGS = ("cubic", "quintic")
+# Points of a joint-space segment's twist table (at least 16 a piece).
+_TWIST_SAMPLES = 128
 
 
 def time_scaling(kind: str, t: float, T: float) -> tuple[float, float, float]:
@@ -276,23 +278,43 @@ class JointSegment:
         out: Array = np.max(np.abs([self.at(i / k)[1] for i in range(k + 1)]), axis=0)
         return out
 
+    @functools.cached_property
+    def _twist_table(self) -> Array:
+        """W(s) = J_s(q(s)) q'(s), the tool's twist per unit of s, at :data:`_TWIST_SAMPLES`
+        points (at least 16 a piece) and the end: a tick reads V_d = W(s) ṡ from it, linearly
+        interpolated (relative error ~1e-5 on a straight path), instead of evaluating two
+        Jacobians; the feedback takes up the rest."""
+        k = self.pieces * max(16, -(-_TWIST_SAMPLES // self.pieces))
+        W = np.empty((k + 1, 6))
+        for i in range(k + 1):
+            q, dq_ds = self.at(i / k)
+            W[i] = space_jacobian(self.model, q) @ dq_ds
+        return W
+
+    def _twist_per_s(self, s: float) -> Array:
+        W = self._twist_table
+        x = min(max(s, 0.0), 1.0) * (len(W) - 1)
+        i = min(int(x), len(W) - 2)
+        u = x - i
+        out: Array = W[i] + (W[i + 1] - W[i]) * u
+        return out
+
     def sample(self, t: float) -> Reference:
         """The reference at local time t [s] (clamped to the segment)."""
         s, sd, sdd = time_scaling(self.scaling, t, self.duration)
         q, dq_ds = self.at(s)
-        T_d, J = fk_jacobian(self.model, q)
-        dq = dq_ds * sd
-        return Reference(T_d, J @ dq, q, dq, self.name, s, sd, sdd)
+        return Reference(fk(self.model, q), self._twist_per_s(s) * sd, q, dq_ds * sd, self.name, s, sd, sdd)
 
     def twist(self, t: float) -> Array:
         """V_d alone at local time t (the controller's midpoint feed-forward)."""
         s, sd, _ = time_scaling(self.scaling, t, self.duration)
-        q, dq_ds = self.at(s)
-        out: Array = space_jacobian(self.model, q) @ (dq_ds * sd)
-        return out
+        return self._twist_per_s(s) * sd
 
     def with_duration(self, duration: float) -> JointSegment:
-        return JointSegment(self.name, self.q_path, duration, self.model, self.scaling, self.spline)
+        out = JointSegment(self.name, self.q_path, duration, self.model, self.scaling, self.spline)
+        if "_twist_table" in self.__dict__:  # the path is the same: so is its table
+            out.__dict__["_twist_table"] = self._twist_table
+        return out
 
 
 # A segment of the plan: a screw path or a joint-space path.
