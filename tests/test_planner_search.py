@@ -38,6 +38,11 @@ SCENES: dict[str, list[tuple[str, str]]] = {
     # A square hole: the default plan's best yaw pair does not track through depart.
     "hole-tilted-0deg": [(HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 0, 0]")],
     "hole-tilted-90deg": [(HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 90, 0]")],
+    # Channels rolled out of the box's planes: up 5° (the depart waypoint's straight tool path
+    # is not followed: it becomes a joint-space path), down 15°, and tilted 30° only.
+    "hole-rolled-5deg-up": [(HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [5, 45, 0]")],
+    "hole-rolled-15deg-down": [(HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [-15, 45, 0]")],
+    "channel-tilted-30deg": [(HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 30, 0]")],
     "cube-moved-and-turned": [(CUBE, "position = [0.19, -0.03, 0.025]\nrpy_deg = [0, 0, -35]")],
     "box-moved-and-turned": [
         (BOX, "position = [0.12, 0.125, 0.10]\nsize = [0.20, 0.05, 0.20]\nrpy_deg = [0, 0, 8]"),
@@ -99,6 +104,18 @@ def test_varied_scenes_plan_and_run_to_done(tmp_path: Path, name: str) -> None:
         assert won > 0  # the best margin's pair fails its dry run; the search goes on
         assert any("ranked" in n for n in plan.notes)
     run_to_done(plan, scene)
+
+
+def test_a_channel_rolled_30deg_up_is_refused_at_depart_naming_the_part_and_the_table(tmp_path: Path) -> None:
+    # Backed off 40 mm down the channel, the depart pose puts the wrist under the table top.
+    scene = edited(tmp_path, [(HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [30, 45, 0]")])
+    with pytest.raises(PlanError) as info:
+        make_plan(MODEL, scene, CFG)
+    assert info.value.where == "depart"
+    assert re.search(
+        r"keep-out: link [\w-]+ -0\.\d{3} m above the table \(clearance 0\.003 m\)", info.value.reason
+    )
+    assert "every yaw candidate failed" in info.value.reason
 
 
 def test_the_default_scene_wins_with_its_first_candidate() -> None:
