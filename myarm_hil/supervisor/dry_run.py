@@ -147,7 +147,7 @@ def refine(
         why = _broken_line(model, seg) if isinstance(seg, Segment) and line else ""
         if why:
             longest = 4.0 * scene.durations.get(name, nominal[name])
-            refined[name] = _mend(model, cfg, segments, name, why, longest, _before(say))
+            refined[name] = _mend(model, scene, cfg, segments, name, why, longest, _before(say))
     run_cfg = cfg if cfg.rate_hz <= SEARCH_RATE_HZ else dataclasses.replace(cfg, rate_hz=SEARCH_RATE_HZ)
     for round_ in range(_MAX_ROUNDS):
         result = dry_run(model, scene, run_cfg, build(segments), backend_factory)
@@ -191,7 +191,7 @@ def refine(
             if name in mend_once and name in refined and run_cfg.rate_hz <= SEARCH_RATE_HZ:
                 raise PlanError(name, f"dry run: {why} (after mending it: {refined[name]})")
             longest = 4.0 * scene.durations.get(name, nominal[name])
-            what = _mend(model, cfg, segments, name, why, longest, said)
+            what = _mend(model, scene, cfg, segments, name, why, longest, said)
             if what:
                 refined[name] = what
     raise PlanError("dry run", f"still outside the bounds after {_MAX_ROUNDS} rounds")
@@ -224,6 +224,7 @@ def _broken_line(model: ArmModel, seg: Segment) -> str:
 
 def _mend(
     model: ArmModel,
+    scene: SceneConfig,
     cfg: SupervisorConfig,
     segments: dict[str, PathSegment],
     name: str,
@@ -254,7 +255,7 @@ def _mend(
             name, (seg.poses[0], seg.poses[-1]), (seg.q_path[0], seg.q_path[-1]), seg.duration, seg.scaling
         )
         segments[name] = cartesian_segment(model, ends, pieces, cfg.plan_min_joint_margin)
-        rechain(model, segments, name)
+        rechain(model, scene, cfg, segments, name)
         return f"{pieces} pieces of the straight tool path, their joints continued by IK"
     segments[name] = as_joint_path(model, cfg, seg)
     say(f"{name}: {why}; the joint-space path between its ends")

@@ -207,19 +207,25 @@ def _check_start(rules: PathRules, q_start: Array) -> None:
         raise PlanError("start", f"the start pose is inside the joint margin: {why}")
 
 
-def rechain(model: ArmModel, segments: dict[str, PathSegment], name: str) -> None:
-    """The segment after ``name`` starts where ``name`` now ends (its joints may have moved)."""
+def rechain(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, segments: dict[str, PathSegment], name: str
+) -> None:
+    """The segment after ``name`` starts where ``name`` now ends (its joints may have moved): a
+    joint-space path is planned again from there (around the table and the box if it must be),
+    a line continued by IK is continued again, a screw segment keeps its tool path. Raises
+    PlanError as those do."""
     order = [n for n in STEP_NAMES if n in segments]
     i = order.index(name)
     if i + 1 >= len(order):
         return
     nxt = segments[order[i + 1]]
     q_end = segments[name].q_path[-1]
-    if isinstance(nxt, JointSegment) or nxt.pieces > 1 or step(order[i + 1]).joint_space:
-        segments[order[i + 1]] = joint_path_segment(
-            model, nxt.name, q_end, nxt.q_path[-1], nxt.duration, nxt.scaling
+    if isinstance(nxt, JointSegment) or step(nxt.name).joint_space:
+        segments[nxt.name] = joint_space_segment(
+            model, scene, cfg, nxt.name, q_end, nxt.q_path[-1], nxt.duration
         )
+    elif nxt.line:
+        ends = Segment(nxt.name, (nxt.start, nxt.end), (q_end, nxt.q_path[-1]), nxt.duration, nxt.scaling)
+        segments[nxt.name] = cartesian_segment(model, ends, nxt.pieces, cfg.plan_min_joint_margin)
     else:
-        segments[order[i + 1]] = Segment(
-            nxt.name, nxt.poses, (q_end, nxt.q_path[-1]), nxt.duration, nxt.scaling
-        )
+        segments[nxt.name] = Segment(nxt.name, nxt.poses, (q_end, nxt.q_path[-1]), nxt.duration, nxt.scaling)
