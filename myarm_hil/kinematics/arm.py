@@ -1,6 +1,7 @@
 """The arm: Product-of-Exponentials model, forward kinematics, space Jacobian, link points.
 
-Inverse kinematics is in :mod:`.ik`.
+Inverse kinematics is in :mod:`.ik`. :func:`chains` and :func:`jacobian_from_chains` give the
+partial products and Jacobians of many configurations at once (the batched IK).
 
 All functions are pure: they take an :class:`ArmModel` (immutable) and joint positions ``q``
 [rad] and return new arrays. Poses are 4×4 homogeneous transforms in the space (base) frame {s}.
@@ -17,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from myarm_hil.errors import KinematicsError
-from myarm_hil.kinematics.lie import Array, adjoint, all_finite, exp6, hat3
+from myarm_hil.kinematics.lie import Array, adjoint, all_finite, cross_rows, exp6, hat3
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,8 +168,32 @@ def _chains(model: ArmModel, Q: Array) -> Array:
     P = np.repeat(tab.base[:, None], m, axis=1)
     X = P[1:]  # the factors e^[S_1]q_1 … e^[S_n]q_n, M
     X[:n, :, :3, :] = _exponentials(tab, Q.T)
-    _prefix_products(X)
+    if m > 2:
+        _prefix_products_rows(X)
+    else:  # the control loop's one or two configurations: BLAS's few products are cheaper
+        _prefix_products(X)
     return P
+
+
+def chains(model: ArmModel, Q: Array) -> Array:
+    """(n + 2, m, 4, 4), joint-major: for each of the m configurations Q (m, n), P_0 = I, the
+    partial products P_1 … P_n and T_s_ee last (:func:`joint_transforms` and :func:`fk` of every
+    row in one pass). ``chains(model, Q)[:-1, i]`` is ``joint_transforms(model, Q[i])``."""
+    Q = np.asarray(Q, dtype=np.float64)
+    if Q.ndim != 2 or Q.shape[1] != model.n:
+        raise KinematicsError(f"Q must have shape (m, {model.n}), got {Q.shape}")
+    if not np.isfinite(Q).all():
+        raise KinematicsError("Q is not finite")
+    return _chains(model, Q)
+
+
+def _prefix_products_rows(X: Array) -> None:
+    """:func:`_prefix_products` for the factors X (k, m, 4, 4) of many configurations, one
+    after the other: k − 1 batched products of m matrices rather than the doubling's
+    (k − 1) + (k − 2) + (k − 4) … (about 1000 instructions per 4×4 product through BLAS: with
+    many rows the products, not the calls, are the cost)."""
+    for i in range(1, len(X)):
+        X[i] = X[i - 1] @ X[i]
 
 
 def _prefix_products(X: Array) -> None:
@@ -225,6 +250,26 @@ def jacobian_from_transforms(model: ArmModel, P: Array | Sequence[Array]) -> Arr
     # v_i = R v + p × (R ω); einsum with ε is the cheapest cross product for a few rows.
     Jt[:, 3:] += np.einsum("ijk,nj,nk->ni", _LEVI_CIVITA, P[:n, :3, 3], Jt[:, :3])
     return Jt.T
+
+
+def jacobian_from_chains(model: ArmModel, C: Array) -> Array:
+    """J_s (m, 6, n) of m configurations from their joint-major partial products C (at least
+    n, m, 4, 4), as :func:`chains` gives them: :func:`jacobian_from_transforms` for every
+    configuration at once (the batched IK takes one per Newton step)."""
+    n = model.n
+    tab = _tables(model)
+    if tab is None:
+        return np.array([space_jacobian_plain(model, C[:, i]) for i in range(C.shape[1])])
+    m = C.shape[1]
+    # [R ω, R v] of joint i for all m configurations in one product: the rows of the m poses
+    # stacked (m·4, 3) times [ω_i v_i] (3, 2), one BLAS call per joint rather than per pose.
+    cols = tab.axes_t.transpose(0, 2, 1)  # (n, 3, 2)
+    W = (C[:n, :, :, :3].reshape(n, 4 * m, 3) @ cols).reshape(n, m, 4, 2)[:, :, :3]
+    w, p = W[..., 0], C[:n, :, :3, 3]
+    J = np.empty((m, 6, n))
+    J[:, :3] = w.transpose(1, 2, 0)
+    J[:, 3:] = (W[..., 1] + cross_rows(p, w)).transpose(1, 2, 0)  # v = R v + p × (R ω)
+    return J
 
 
 def space_jacobian_plain(model: ArmModel, P: Array | Sequence[Array]) -> Array:

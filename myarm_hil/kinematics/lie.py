@@ -7,7 +7,8 @@ logarithms, near θ = π (axis from the symmetric part).
 The exponentials and logarithms run every tick on 3-vectors and 3×3 matrices, where numpy's
 per-call overhead is most of the cost: they work on Python floats (``tolist``) with the closed
 forms [φ]² = φφᵀ − θ² I and [φ]v = φ × v, and build one array at the end. tests/test_lie.py
-checks them against modern_robotics and against the matrix forms.
+checks them against modern_robotics and against the matrix forms. :func:`log6_batch` is the
+logarithm of many transforms in one set of numpy calls (the batched IK's error term).
 """
 
 from __future__ import annotations
@@ -136,6 +137,60 @@ def log6(T: Array) -> Array:
     cx, cy, cz = y * c - z * b, z * a - x * c, x * b - y * a
     ccx, ccy, ccz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
     return np.array([x, y, z, a - 0.5 * cx + d * ccx, b - 0.5 * cy + d * ccy, c - 0.5 * cz + d * ccz])
+
+
+def log6_batch(T: Array) -> Array:
+    """:func:`log6` of every transform in T (m, 4, 4) at once: V (m, 6)."""
+    T = np.asarray(T, dtype=np.float64)
+    return log6_parts(T[:, :3, :3], T[:, :3, 3])
+
+
+def log6_parts(R: Array, p: Array) -> Array:
+    """:func:`log6` of the m transforms [R p; 0 1] given as R (m, 3, 3) and p (m, 3): V (m, 6).
+
+    The batched IK's error term: one set of numpy calls for all m poses (a call costs a few µs
+    whatever its size). The closed forms of :func:`log3` and :func:`log6`; the rare rotation near
+    π, whose axis comes from the symmetric part, goes through :func:`log3`.
+    """
+    m = len(p)
+    # One product gives sinθ ω (the antisymmetric part) and 2 cosθ + 1 (the trace).
+    sc = R.reshape(m, 9) @ _LOG_PICK
+    s = sc[:, :3]
+    sn = np.sqrt(np.einsum("mi,mi->m", s, s))
+    theta = np.arctan2(sn, 0.5 * (sc[:, 3] - 1.0))  # atan2 needs no clip of the cosine
+    # θ / sinθ, with sinθ from the antisymmetric part (θ = 0: s = 0 and any factor will do).
+    phi = s * (theta / np.maximum(sn, 1e-300))[:, None]
+    if theta.max(initial=0.0) >= math.pi - _NEAR_PI:
+        for i in np.flatnonzero(theta >= math.pi - _NEAR_PI).tolist():
+            phi[i] = log3(R[i])
+    # d = (1 − (θ/2) cot(θ/2)) / θ²; below 1e-4 rad its value there (the series' 1/12 to 1e-9):
+    # d multiplies a term of order θ² |p|, so the difference is below 1e-16 m.
+    t = np.maximum(theta, 1e-4)
+    half = 0.5 * t
+    d = (1.0 - half / np.tan(half)) / (t * t)
+    # v = (I − ½[φ] + d [φ]²) p, with [φ]p = φ × p
+    cp = cross_rows(phi, p)
+    v = p - 0.5 * cp + d[:, None] * cross_rows(phi, cp)
+    out: Array = np.concatenate((phi, v), axis=1)
+    return out
+
+
+_LOG_PICK = np.zeros((9, 4))  # R (row-major, 9) → [sinθ ω, trace]
+_LOG_PICK[[7, 2, 3], [0, 1, 2]] = 0.5
+_LOG_PICK[[5, 6, 1], [0, 1, 2]] = -0.5
+_LOG_PICK[[0, 4, 8], 3] = 1.0
+
+
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+
+
+def cross_rows(a: Array, b: Array) -> Array:
+    """a × b over the last axis of (..., 3) arrays: one einsum with ε (np.cross, or the three
+    components one by one, make ten or more numpy calls)."""
+    out: Array = np.einsum("ijk,...j,...k->...i", _LEVI_CIVITA, a, b)
+    return out
 
 
 def adjoint(T: Array) -> Array:
