@@ -13,9 +13,10 @@ import pytest
 
 from myarm_hil.config import DATA_DIR, load_robot, load_scene, load_supervisor
 from myarm_hil.errors import KinematicsError
-from myarm_hil.kinematics import ArmModel, fk, space_jacobian
+from myarm_hil.kinematics import ArmModel, fk, ik, joint_margin, space_jacobian
 from myarm_hil.kinematics.arm import chains, jacobian_from_chains, joint_transforms
-from myarm_hil.kinematics.lie import cross_rows, exp6, log6, log6_batch
+from myarm_hil.kinematics.ik import ik_batch, widen_margin_batch
+from myarm_hil.kinematics.lie import cross_rows, exp6, log6, log6_batch, pose_error
 
 ik_module = importlib.import_module("myarm_hil.kinematics.ik")
 
@@ -75,3 +76,83 @@ def test_chains_rejects_bad_input() -> None:
         chains(REPORT, np.zeros((3, REPORT.n + 1)))
     with pytest.raises(KinematicsError):
         chains(REPORT, np.full((2, REPORT.n), np.nan))
+
+
+# ------------------------------------------------------------------------------------- ik
+
+
+def targets_and_seeds(model: ArmModel, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reachable targets (FK of random q) and seeds near them, far from them and at home."""
+    Q = random_q(model, m, seed=3)
+    T = np.array([fk(model, q) for q in Q])
+    noise = np.random.default_rng(4).normal(scale=0.6, size=Q.shape)
+    seeds = np.clip(Q + noise, model.q_min, model.q_max)
+    seeds[::5] = model.home_q
+    return T, seeds
+
+
+def test_ik_batch_is_the_single_row_newton_run_row_by_row(model: ArmModel) -> None:
+    T, seeds = targets_and_seeds(model, 30)
+    res = ik_batch(model, T, seeds, max_iterations=50)
+    assert 0 < res.converged.sum() < len(T)  # some rows stall or run out: compacted away
+    for i in range(len(T)):
+        q, it, ok = ik_module._newton(model, T[i], seeds[i], 1e-7, 1e-7, 50)
+        assert ok == res.converged[i] and it == res.iterations[i], i
+        np.testing.assert_allclose(res.q[i], q, atol=1e-8)
+        ep, er = pose_error(T[i], fk(model, res.q[i]))
+        assert res.position_error[i] == pytest.approx(ep, abs=1e-12)
+        assert res.rotation_error[i] == pytest.approx(er, abs=1e-7)
+        np.testing.assert_allclose(res.chains[-1, i], fk(model, res.q[i]), atol=1e-14)
+
+
+def test_ik_batch_agrees_with_ik_without_restarts(model: ArmModel) -> None:
+    T, seeds = targets_and_seeds(model, 10)
+    res = ik_batch(model, T, seeds)
+    for i in range(len(T)):
+        r = ik(model, T[i], [seeds[i]], restarts=0, optimize_margin=False)
+        if r.attempts == 1:  # converged from the seed (else ik went on to FIRST_GUESS)
+            assert res.converged[i]
+            np.testing.assert_allclose(res.q[i], r.q, atol=1e-8)
+        else:
+            assert not res.converged[i]
+
+
+@pytest.mark.parametrize(
+    ("T", "seeds"),
+    [
+        (np.zeros((2, 4, 4)), np.zeros((2, 7))),  # not rigid
+        (np.array([np.eye(4)] * 2), np.zeros((3, 7))),  # one seed per target
+        (np.array([np.eye(4)] * 2), np.full((2, 7), np.nan)),
+        (np.eye(4), np.zeros((1, 7))),  # not a stack
+    ],
+)
+def test_ik_batch_rejects_bad_input(T: np.ndarray, seeds: np.ndarray) -> None:
+    with pytest.raises(KinematicsError):
+        ik_batch(REPORT, T, seeds)
+
+
+def test_widening_in_batch_keeps_the_pose_and_does_at_least_as_well_as_one_at_a_time() -> None:
+    model = REPORT
+    T, seeds = targets_and_seeds(model, 24)
+    res = ik_batch(model, T, seeds)
+    ok = np.flatnonzero(res.converged)
+
+    def margin(q: np.ndarray) -> float:
+        return float(np.min(joint_margin(model, q)))
+
+    def margins(Q: np.ndarray, C: np.ndarray) -> np.ndarray:
+        return np.minimum(Q - model.q_min, model.q_max - Q).min(axis=1)
+
+    w = widen_margin_batch(model, T[ok], res.q[ok], margins)
+    moved = 0
+    for j, i in enumerate(ok):
+        single = ik_module._widen_margin(model, T[i], res.q[i], 1e-7, 1e-7, margin)
+
+        def value(q: np.ndarray, i: int = i) -> float:
+            return margin(q) - ik_module._SELF_MOTION_COST * float(np.linalg.norm(q - res.q[i]))
+
+        assert value(w.q[j]) >= value(single) - 1e-9, i
+        assert max(pose_error(T[i], fk(model, w.q[j]))) < 1e-6
+        np.testing.assert_allclose(w.chains[-1, j], fk(model, w.q[j]), atol=1e-14)
+        moved += value(w.q[j]) > value(res.q[i]) + 1e-6
+    assert moved > len(ok) // 3  # most walks find a wider margin

@@ -1,6 +1,10 @@
 """Inverse kinematics: damped Newton–Raphson on the pose error, from the caller's seeds and then
 random restarts, keeping only solutions inside the joint limits with the required margin.
 
+:func:`ik_batch` runs the same Newton steps on many (target, seed) rows at once and
+:func:`widen_margin_batch` the self-motion walk on many solutions: a numpy call costs a few µs
+whatever its size, so the planner's pose search solves a whole waypoint level per batch.
+
 Pure functions over an :class:`~myarm_hil.kinematics.arm.ArmModel`; poses are 4×4 transforms in
 the space frame {s}, joint positions in radians.
 """
@@ -13,18 +17,21 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from myarm_hil.errors import KinematicsError
 from myarm_hil.kinematics.arm import (
     ArmModel,
+    _chains,
     checked_q,
     dls_solve,
     fk,
     fk_jacobian,
+    jacobian_from_chains,
     joint_margin,
     space_jacobian,
 )
-from myarm_hil.kinematics.lie import Array, all_finite, inv_T, log6, pose_error
+from myarm_hil.kinematics.lie import Array, all_finite, inv_T, log6, log6_parts, pose_error
 
 
 class IKStatus(enum.Enum):
@@ -293,3 +300,235 @@ def _widen_margin(
             else:
                 h *= 0.5
     return best_q
+
+
+# ----------------------------------------------------------------------------- batched solves
+#
+# A numpy call costs a few µs whatever its size, so one Newton step of one seed is almost all
+# overhead; these run the same steps on many rows (targets, seeds) at once, and drop each row
+# when it ends so that the cost follows the rows still running.
+
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
+# Joint-major partial products of m configurations, as arm.chains gives them: (n + 2, m, 4, 4).
+BatchScore = Callable[[Array, Array], Array]
+
+
+@dataclass(frozen=True, eq=False)
+class IKBatch:
+    """Outcome of :func:`ik_batch`, one entry per row: the configuration reached ``q`` (m, n),
+    whether it converged, the Newton steps taken, its position [m] and rotation [rad] errors,
+    and its joint-major partial products ``chains`` (n + 2, m, 4, 4), as
+    :func:`~myarm_hil.kinematics.arm.chains` gives them (for scoring without another FK pass)."""
+
+    q: Array
+    converged: BoolArray
+    iterations: IntArray
+    position_error: Array
+    rotation_error: Array
+    chains: Array
+
+
+def ik_batch(
+    model: ArmModel,
+    T_targets: Array,
+    seeds: Array,
+    *,
+    tol_position: float = 1e-7,
+    tol_rotation: float = 1e-7,
+    max_iterations: int = 120,
+) -> IKBatch:
+    """One damped Newton run per row, all rows at once: row i from ``seeds[i]`` (m, n) toward
+    ``T_targets[i]`` (m, 4, 4). The step rule of :func:`ik`'s attempts (V = log(T_target T⁻¹),
+    the TCP position error checked directly, DLS with λ = 1e-4, the step capped at 0.5 rad,
+    clipped to the joint limits, a row stalls after ``_STALL_STEPS`` steps without 0.1 %
+    improvement), without restarts, margin rule or widening: each row's result is that of the
+    single-row run from the same seed."""
+    T = np.asarray(T_targets, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.isfinite(T).all():
+        raise KinematicsError(f"T_targets must be finite (m, 4, 4) transforms, got shape {T.shape}")
+    R = T[:, :3, :3]
+    if len(T) and (
+        float(abs(R.transpose(0, 2, 1) @ R - np.eye(3)).max()) > 1e-6
+        or float(np.linalg.det(R).min()) < 0.0
+        or (T[:, 3] != [0.0, 0.0, 0.0, 1.0]).any()
+    ):
+        raise KinematicsError("T_targets holds a transform that is not rigid (see ik)")
+    Q = np.asarray(seeds, dtype=np.float64)
+    if Q.shape != (len(T), model.n) or not np.isfinite(Q).all():
+        raise KinematicsError(f"seeds must be finite, shape ({len(T)}, {model.n}), got {Q.shape}")
+    return _newton_batch(model, T, Q, tol_position, tol_rotation, max_iterations)
+
+
+def _newton_batch(
+    model: ArmModel,
+    T_targets: Array,
+    seeds: Array,
+    tol_p: float,
+    tol_r: float,
+    max_iterations: int,
+) -> IKBatch:
+    """:func:`ik_batch` without its input checks."""
+    lo, hi = model.q_min, model.q_max
+    m, n = seeds.shape
+    q_out = np.minimum(np.maximum(seeds, lo), hi)
+    C_out = np.empty((n + 2, m, 4, 4))
+    converged = np.zeros(m, dtype=bool)
+    iterations = np.full(m, max_iterations, dtype=np.int64)
+    e_pos = np.full(m, math.inf)
+    e_rot = np.full(m, math.inf)
+    rows = np.arange(m)  # the rows still running, and their state below
+    q = q_out
+    R_t, p_t = T_targets[:, :3, :3], T_targets[:, :3, 3]
+    best = np.full(m, math.inf)
+    stalled = np.zeros(m, dtype=np.int64)
+    C = np.empty((n + 2, 0, 4, 4))
+    for it in range(max_iterations):
+        C = _chains(model, q)
+        V, ep, er = _pose_errors(C[-1], R_t, p_t)
+        done = (er < tol_r) & (ep < tol_p)
+        e = ep + er
+        improved = e < 0.999 * best
+        best = np.where(improved, e, best)
+        stalled = np.where(improved, 0, stalled + 1)
+        end = done | (stalled >= _STALL_STEPS)
+        if end.any():
+            f = rows[end]
+            q_out[f], C_out[:, f], converged[f] = q[end], C[:, end], done[end]
+            iterations[f] = np.where(done[end], it, it + 1)
+            e_pos[f], e_rot[f] = ep[end], er[end]
+            keep = ~end
+            rows, q, C, V = rows[keep], q[keep], C[:, keep], V[keep]
+            R_t, p_t, best, stalled = R_t[keep], p_t[keep], best[keep], stalled[keep]
+            if not rows.size:
+                break
+        J = jacobian_from_chains(model, C)
+        dq = _dls_rows(J, V, 1e-8)  # λ only regularises: Newton needs the full step
+        step = abs(dq).max(axis=1)
+        dq *= (0.5 / np.maximum(step, 0.5))[:, None]  # capped at 0.5 rad
+        q = np.minimum(np.maximum(q + dq, lo), hi)
+    if rows.size:  # out of iterations: the last step's q, as the single-row run returns it
+        C = _chains(model, q)
+        _, ep, er = _pose_errors(C[-1], R_t, p_t)
+        q_out[rows], C_out[:, rows], e_pos[rows], e_rot[rows] = q, C, ep, er
+    return IKBatch(q_out, converged, iterations, e_pos, e_rot, C_out)
+
+
+def _pose_errors(T: Array, R_t: Array, p_t: Array) -> tuple[Array, Array, Array]:
+    """For poses T (m, 4, 4) and targets (R_t, p_t): the space twist V = log(T_t T⁻¹) (m, 6),
+    the TCP position error [m] and the rotation error |ω| [rad]."""
+    R, p = T[:, :3, :3], T[:, :3, 3]
+    R_e = R_t @ R.transpose(0, 2, 1)
+    d = p_t - p
+    # T_t T⁻¹ = [R_e, p_t − R_e p]
+    V = log6_parts(R_e, p_t - np.einsum("mij,mj->mi", R_e, p))
+    return V, np.sqrt(np.einsum("mi,mi->m", d, d)), np.sqrt(np.einsum("mi,mi->m", V[:, :3], V[:, :3]))
+
+
+def _dls_rows(J: Array, V: Array, lam2: float) -> Array:
+    """Jᵀ (J Jᵀ + λ² I)⁻¹ V for stacked J (m, 6, n) and V (m, 6): :func:`dls_solve` per row."""
+    Jt = J.transpose(0, 2, 1)
+    A = J @ np.ascontiguousarray(Jt)
+    A += lam2 * _EYE6
+    x = np.linalg.solve(A, V[:, :, None])
+    out: Array = (Jt @ x)[:, :, 0]
+    return out
+
+
+_EYE6 = np.eye(6)
+
+
+def widen_margin_batch(
+    model: ArmModel,
+    T_targets: Array,
+    Q: Array,
+    score: BatchScore,
+    *,
+    tol_position: float = 1e-7,
+    tol_rotation: float = 1e-7,
+) -> IKBatch:
+    """:func:`_widen_margin` for every row at once: each converged solution Q[i] (m, n) of
+    T_targets[i] moved along its self-motion to the best ``score`` less ``_SELF_MOTION_COST``
+    per radian moved. ``score(Q, C)`` scores configurations Q (k, n) given their joint-major
+    chains C (n + 2, k, 4, 4) (the Newton runs have them). Returns the moved solutions with
+    their errors and chains (``iterations``: the walk's steps).
+
+    For a 7-joint arm on a 6-D task the self-motion is one curve; both ways of it are walked at
+    once (two rows per solution), re-projecting onto the pose with a few Newton steps, doubling
+    the step while the value improves and halving it when not; a walk that moved starts once
+    more from its best with a fresh step (the sequential walk's second pass). The better of the
+    two ways wins; an arm with no redundancy, or a row at a singularity, keeps its Q.
+    """
+    m, n = Q.shape
+    C0 = _chains(model, Q)
+    _, ep0, er0 = _pose_errors(C0[-1], T_targets[:, :3, :3], T_targets[:, :3, 3])
+    steps = np.zeros(2 * m, dtype=np.int64)
+    if n <= 6 or m == 0:
+        return IKBatch(Q.copy(), np.ones(m, dtype=bool), steps[:m], ep0, er0, C0)
+    d0 = _null_directions(jacobian_from_chains(model, C0))
+    origin = np.concatenate((np.arange(m), np.arange(m)))
+    q0 = Q[origin]
+    T_w = T_targets[origin]
+    direction = np.concatenate((d0, -d0))
+    best = score(Q, C0)[origin]
+    best_q, qc = q0.copy(), q0.copy()
+    best_C, best_ep, best_er = C0[:, origin], ep0[origin], er0[origin]
+    h = np.full(2 * m, 0.1)
+    restarted = np.zeros(2 * m, dtype=bool)
+    moved = np.zeros(2 * m, dtype=bool)
+    alive: BoolArray = np.asarray(np.isfinite(direction).all(axis=1))
+    while alive.any():
+        a = np.flatnonzero(alive)
+        steps[a] += 1
+        q_try = np.minimum(np.maximum(qc[a] + direction[a] * h[a, None], model.q_min), model.q_max)
+        res = _newton_batch(model, T_w[a], q_try, tol_position, tol_rotation, 20)
+        v = np.full(a.size, -math.inf)
+        ok = res.converged
+        if ok.any():
+            dist = np.sqrt(((res.q[ok] - q0[a[ok]]) ** 2).sum(axis=1))
+            v[ok] = score(res.q[ok], res.chains[:, ok]) - _SELF_MOTION_COST * dist
+        better = v > best[a] + 1e-9
+        if better.any():
+            b = a[better]
+            qc[b] = best_q[b] = res.q[better]
+            best[b] = v[better]
+            best_C[:, b] = res.chains[:, better]
+            best_ep[b], best_er[b] = res.position_error[better], res.rotation_error[better]
+            moved[b] = True
+            # The curve's direction at the new point: the last one projected onto J's null space.
+            direction[b] = _project_null(jacobian_from_chains(model, res.chains[:, better]), direction[b])
+        h[a] = np.where(better, np.minimum(2.0 * h[a], 0.2), 0.5 * h[a])
+        ended = a[h[a] <= 0.01]
+        again = ended[moved[ended] & ~restarted[ended]]
+        h[again], restarted[again] = 0.1, True
+        alive[np.setdiff1d(ended, again, assume_unique=True)] = False
+    pick = np.where(best[m:] > best[:m], np.arange(m, 2 * m), np.arange(m))
+    converged = np.ones(m, dtype=bool)
+    return IKBatch(
+        best_q[pick], converged, steps[:m] + steps[m:], best_ep[pick], best_er[pick], best_C[:, pick]
+    )
+
+
+def _null_directions(J: Array) -> Array:
+    """A unit vector (m, n) spanning the null space of each J (m, 6, n) (n = 7: one curve), its
+    largest component positive; NaN rows where J is singular (σ_min ≲ 1e-6: more than one)."""
+    # N = I − Jᵀ (J Jᵀ)⁻¹ J projects onto the null space; for a 1-D one N = u uᵀ, so its column
+    # of largest diagonal entry is u scaled (no SVD: ~30 µs per 6×7 matrix).
+    Jt = J.transpose(0, 2, 1)
+    A = J @ np.ascontiguousarray(Jt)
+    A += 1e-12 * _EYE6
+    N = np.eye(J.shape[2]) - Jt @ np.linalg.solve(A, J)
+    diag = np.einsum("mii->mi", N)
+    k = diag.argmax(axis=1)
+    u = N[np.arange(len(N)), :, k]
+    u /= np.sqrt(diag[np.arange(len(N)), k])[:, None]
+    u[diag.sum(axis=1) > 1.5] = math.nan
+    return u
+
+
+def _project_null(J: Array, d: Array) -> Array:
+    """d (m, n) projected onto the null space of each J (m, 6, n), normalised: the walking
+    direction carried along the self-motion curve."""
+    u = d - _dls_rows(J, np.einsum("mij,mj->mi", J, d), 1e-12)
+    out: Array = u / np.sqrt((u * u).sum(axis=1))[:, None]
+    return out
