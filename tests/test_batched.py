@@ -17,6 +17,7 @@ from myarm_hil.kinematics import ArmModel, fk, ik, joint_margin, space_jacobian
 from myarm_hil.kinematics.arm import chains, jacobian_from_chains, joint_transforms
 from myarm_hil.kinematics.ik import ik_batch, widen_margin_batch
 from myarm_hil.kinematics.lie import cross_rows, exp6, log6, log6_batch, pose_error
+from myarm_hil.supervisor.safety import SafetyContext, body_clearance, body_clearance_batch
 
 ik_module = importlib.import_module("myarm_hil.kinematics.ik")
 
@@ -156,3 +157,16 @@ def test_widening_in_batch_keeps_the_pose_and_does_at_least_as_well_as_one_at_a_
         np.testing.assert_allclose(w.chains[-1, j], fk(model, w.q[j]), atol=1e-14)
         moved += value(w.q[j]) > value(res.q[i]) + 1e-6
     assert moved > len(ok) // 3  # most walks find a wider margin
+
+
+# --------------------------------------------------------------------------------- safety
+
+
+def test_body_clearance_batch_equals_body_clearance() -> None:
+    ctx = SafetyContext.build(REPORT, SCENE, CFG)
+    Q = random_q(REPORT, 40, seed=5)
+    P = chains(REPORT, Q)[:-1].transpose(1, 0, 2, 3)
+    got = body_clearance_batch(ctx, P)
+    want = [body_clearance(ctx, joint_transforms(REPORT, q)) for q in Q]
+    np.testing.assert_allclose(got, want, atol=1e-14)
+    assert (got < 0).any() and (got > 0).any()  # both sides of the clearance were sampled

@@ -416,6 +416,21 @@ def body_clearance(ctx: SafetyContext, P: Array) -> float:
     return float(min(np.min(table), np.min(box))) - ctx.cfg.clearance
 
 
+def body_clearance_batch(ctx: SafetyContext, P: Array) -> Array:
+    """:func:`body_clearance` (m,) of m poses with partial products P (m, n + 1, 4, 4) at once:
+    the batched pose search scores every candidate of a waypoint level in one pass."""
+    layout, scene = ctx.body_layout, ctx.scene
+    anchors = (np.asarray(P)[:, layout.joints, :3] @ layout.local)[..., 0]  # (m, a, 3)
+    pts = layout.blend @ anchors  # (m, k, 3)
+    table = pts[..., 2] - scene.table_z
+    local = (pts - scene.T_s_box[:3, 3]) @ scene.T_s_box[:3, :3]
+    outside = np.maximum(abs(local) - 0.5 * scene.box_size, 0.0)
+    box = np.sqrt(np.einsum("mki,mki->mk", outside, outside))
+    # Both gaps less the same radius: min(table, box) − r per point.
+    gap: Array = (np.minimum(table, box) - layout.radii).min(axis=1)
+    return gap - ctx.cfg.clearance
+
+
 def singular_speed_scale(cond: float, cfg: SupervisorConfig) -> float:
     """Speed scale for a given condition number when approaching a singularity (0 … 1)."""
     if cond <= cfg.cond_slow:
