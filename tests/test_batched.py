@@ -7,17 +7,21 @@ from __future__ import annotations
 
 import importlib
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from myarm_hil.config import DATA_DIR, load_robot, load_scene, load_supervisor
+from myarm_hil.config.scene import SceneConfig
 from myarm_hil.errors import KinematicsError
 from myarm_hil.kinematics import ArmModel, fk, ik, joint_margin, space_jacobian
 from myarm_hil.kinematics.arm import chains, jacobian_from_chains, joint_transforms
 from myarm_hil.kinematics.ik import ik_batch, widen_margin_batch
 from myarm_hil.kinematics.lie import cross_rows, exp6, log6, log6_batch, pose_error
+from myarm_hil.supervisor.poses import PoseSearch, _tenths
 from myarm_hil.supervisor.safety import SafetyContext, body_clearance, body_clearance_batch
+from myarm_hil.supervisor.scene import insertion_axis, task_poses
 
 ik_module = importlib.import_module("myarm_hil.kinematics.ik")
 
@@ -170,3 +174,68 @@ def test_body_clearance_batch_equals_body_clearance() -> None:
     want = [body_clearance(ctx, joint_transforms(REPORT, q)) for q in Q]
     np.testing.assert_allclose(got, want, atol=1e-14)
     assert (got < 0).any() and (got > 0).any()  # both sides of the clearance were sampled
+
+
+# ----------------------------------------------------------------------------- pose search
+
+
+def edited(tmp_path: Path, old: str, new: str) -> SceneConfig:
+    text = (DATA_DIR / "scene.toml").read_text()
+    assert text.count(old) == 1
+    p = tmp_path / "scene.toml"
+    p.write_text(text.replace(old, new))
+    return load_scene(p)
+
+
+HOLE = "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 45, 0]"
+
+# The candidates (grasp yaw, place yaw [deg], worst-waypoint margin [deg]) and automatic depth
+# [mm] that the sequential search (one seed of one target at a time) found for these scenes.
+SEQUENTIAL = {
+    "default": (
+        [(0, 180, 4.948), (90, 90, 4.948), (270, 270, 4.948), (180, 0, 4.948)],
+        23.1,
+    ),
+    "hole-tilted-0deg": (
+        [
+            *[(0, 180, 4.299), (90, 90, 4.299), (270, 270, 4.299), (180, 0, 4.299)],
+            *[(90, 180, 3.296), (0, 270, 3.296), (180, 90, 3.296), (270, 0, 3.296)],
+        ],
+        19.9,
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(SEQUENTIAL))
+def test_the_batched_search_finds_what_the_sequential_one_found(tmp_path: Path, name: str) -> None:
+    scene = SCENE if name == "default" else edited(tmp_path, HOLE, HOLE.replace("45", "0"))
+    search = PoseSearch(REPORT, scene, CFG)
+    found = search.candidates()
+    want, depth = SEQUENTIAL[name]
+    got = [(round(math.degrees(c.grasp_yaw)), round(math.degrees(c.place_yaw))) for c in found]
+    assert got == [(g, p) for g, p, _ in want]
+    np.testing.assert_allclose([math.degrees(c.margin) for c in found], [m for _, _, m in want], atol=2e-3)
+    poses, qs, notes = search.resolve(found[0], 0)
+    assert poses.depth * 1000 == pytest.approx(depth, abs=1e-9)
+    for w, q in qs.items():
+        ep, er = pose_error(poses.tool[w], fk(REPORT, q))
+        assert ep < 1e-6 and er < 1e-6, w
+        need = scene.insertion_margin if w == "place" else CFG.plan_min_joint_margin
+        assert float(np.min(joint_margin(REPORT, q))) >= need - 1e-9, w
+    # The place keeps the insertion margin at the depth chosen and not 0.1 mm deeper.
+    assert float(np.min(joint_margin(REPORT, qs["place"]))) < scene.insertion_margin + math.radians(0.1)
+    assert "deeper leaves less than" in " ".join(notes)
+
+
+def test_the_depth_grid_lies_on_whole_tenths_of_a_millimetre() -> None:
+    assert _tenths(0.0200, 0.0250, 8) == [0.0205, 0.0211, 0.0216, 0.0222, 0.0227, 0.0233, 0.0238, 0.0244]
+    assert _tenths(0.0227, 0.0233, 8) == [0.0228, 0.0229, 0.023, 0.0231, 0.0232]
+    assert _tenths(0.0231, 0.0232, 8) == []
+
+
+def test_place_poses_shifted_along_the_axis_are_the_task_poses() -> None:
+    T0 = task_poses(SCENE, 0.0, math.pi, 0.01).tool["place"]
+    for d in (0.0123, 0.0231, 0.05):
+        T = T0.copy()
+        T[:3, 3] += insertion_axis(SCENE) * (d - 0.01)
+        np.testing.assert_allclose(T, task_poses(SCENE, 0.0, math.pi, d).tool["place"], atol=1e-15)

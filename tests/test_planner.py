@@ -12,7 +12,7 @@ import pytest
 from myarm_hil.backend import Backend, Clock, SimClock
 from myarm_hil.config import DATA_DIR, load_robot, load_scene, load_supervisor
 from myarm_hil.errors import PlanError, UnreachableError
-from myarm_hil.kinematics import ArmModel, fk, joint_margin
+from myarm_hil.kinematics import ArmModel, fk, ik, joint_margin
 from myarm_hil.kinematics.lie import pose_error
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.dry_run import sim_backend
@@ -20,8 +20,8 @@ from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
-from myarm_hil.supervisor.poses import GRASP_SIDE, PLACE_SIDE
-from myarm_hil.supervisor.scene import centred_depth, task_poses
+from myarm_hil.supervisor.poses import GRASP_SIDE, PLACE_SIDE, Candidate, PoseSearch
+from myarm_hil.supervisor.scene import TaskPoses, centred_depth, task_poses
 from myarm_hil.supervisor.trajectory import peak_rate
 from myarm_hil.task import WAYPOINTS
 
@@ -208,17 +208,28 @@ def test_return_home_ends_on_the_home_configuration(plan: Plan) -> None:
 
 
 @pytest.mark.timeout(120)
-def test_a_mended_segment_in_the_hole_stays_on_its_line() -> None:
-    # The soak's seventh cube (5 mm off and turned 0.26°): the retreat waypoint's own IK
-    # solution lies on another branch (J5 swings 226°), the straight retreat does not track, and
-    # mending it through the joint-space path swung the tool into the box. Mended along its
-    # line with IK continuation, it stays in the channel and the task completes.
-    from test_soak import displaced
+def test_a_mended_segment_in_the_hole_stays_on_its_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The retreat waypoint's IK solution on the other wrist branch (J5, J7 turned by 180°, J6
+    # mirrored: the same pose; the sequential pose search gave such a one for the soak's seventh
+    # cube): the straight retreat does not track, and mending it through the joint-space path
+    # swung the tool into the box. Mended along its line with IK continuation, it stays in the
+    # channel and the task completes.
+    real = PoseSearch.resolve
 
-    rng = np.random.default_rng(2026)
-    for _ in range(7):
-        scene = displaced(SCENE, rng)
-    p = make_plan(MODEL, scene, CFG)
+    def flipped(
+        self: PoseSearch, c: Candidate, rank: int
+    ) -> tuple[TaskPoses, dict[str, np.ndarray], list[str]]:
+        poses, qs, notes = real(self, c, rank)
+        q = qs["retreat"]
+        seed = (q + np.array([0.0, 0.0, 0.0, 0.0, math.pi, -2.0 * q[5], math.pi]) + math.pi) % (2 * math.pi)
+        r = ik(
+            MODEL, poses.tool["retreat"], [seed - math.pi], restarts=0, min_margin=CFG.plan_min_joint_margin
+        )
+        assert r.ok and abs(r.q[4] - q[4]) > math.radians(150)  # the other branch
+        return poses, {**qs, "retreat": r.q}, notes
+
+    monkeypatch.setattr(PoseSearch, "resolve", flipped)
+    p = make_plan(MODEL, SCENE, CFG)
     retreat = p.phases[State.RETREAT].segments[0]
     assert retreat.pieces > 1  # it was mended
     a, b = retreat.poses[0][:3, 3], retreat.poses[-1][:3, 3]
@@ -229,7 +240,7 @@ def test_a_mended_segment_in_the_hole_stays_on_its_line() -> None:
     # The next segment starts where the mended one ends.
     ret = p.phases[State.RETURN].segments[0]
     np.testing.assert_allclose(ret.q_path[0], retreat.q_path[-1])
-    result = run(p, scene=scene)
+    result = run(p)
     assert result.result == "done", result.fault
     assert result.peak_position_error < 1e-3
 

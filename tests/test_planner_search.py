@@ -8,6 +8,7 @@ import itertools
 import math
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from myarm_hil.errors import PlanError, UnreachableError
 from myarm_hil.kinematics import ik
 from myarm_hil.kinematics.lie import make_T, pose_error
 from myarm_hil.sim_backend.kinematic import KinematicSim
+from myarm_hil.supervisor import planner
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
@@ -35,7 +37,8 @@ BOX = "position = [0.10, 0.125, 0.10]\nsize = [0.20, 0.05, 0.20]\nrpy_deg = [0, 
 
 # Each scene: the edits of the shipped scene file (old text → new text).
 SCENES: dict[str, list[tuple[str, str]]] = {
-    # A square hole: the default plan's best yaw pair does not track through depart.
+    # A square hole: the sequential depth search put the place on the other wrist branch and the
+    # best yaw pair did not track through depart; the batched one keeps the lift's branch.
     "hole-tilted-0deg": [(HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 0, 0]")],
     "hole-tilted-90deg": [(HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 90, 0]")],
     "cube-moved-and-turned": [(CUBE, "position = [0.19, -0.03, 0.025]\nrpy_deg = [0, 0, -35]")],
@@ -95,10 +98,27 @@ def test_varied_scenes_plan_and_run_to_done(tmp_path: Path, name: str) -> None:
     assert said[0].startswith("solving the waypoints for 16 grasp/place yaw pairs")
     assert sum(m.startswith("candidate ") and "lost" not in m for m in said) == won + 1
     assert sum(" lost: " in m for m in said) == won
-    if name.startswith("hole-tilted"):
-        assert won > 0  # the best margin's pair fails its dry run; the search goes on
-        assert any("ranked" in n for n in plan.notes)
     run_to_done(plan, scene)
+
+
+def test_a_candidate_that_loses_hands_over_to_the_next(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The best pair losing (as its dry run did in the square hole before the batched search):
+    # the next is tried, its notes say why it was, and the report names the loss.
+    real = planner._candidate_plan
+
+    def first_loses(*args: Any) -> Any:
+        if args[7] == 0:  # rank
+            raise PlanError("depart", "tracking: forced for the test")
+        return real(*args)
+
+    monkeypatch.setattr(planner, "_candidate_plan", first_loses)
+    said: list[str] = []
+    plan = make_plan(MODEL, SCENE, CFG, progress=said.append)
+    assert check_report(plan) == 1
+    assert plan.candidates[0].verdict == "depart: tracking: forced for the test"
+    assert any("ranked 2" in n for n in plan.notes)
+    assert sum(" lost: " in m for m in said) == 1
+    run_to_done(plan, SCENE)
 
 
 def test_the_default_scene_wins_with_its_first_candidate() -> None:

@@ -9,10 +9,16 @@
 3. Every waypoint must have an IK solution inside the joint limits with the required margin;
    otherwise the plan is refused naming the waypoint and the rule it fails: reach, the joint
    limits, or the margin rule with the best margin found and its joint (:class:`UnreachableError`).
+
+The search is batched (:func:`~myarm_hil.kinematics.ik.ik_batch`): every yaw candidate's pose of
+one waypoint level, with all its starts, in one Newton run, their best solutions widened in one
+walk; the depth search tries a grid of depths per batch. The search on the way to a refusal
+(more restarts, the rule's reason) stays one pose at a time.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -21,10 +27,19 @@ import numpy as np
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import UnreachableError
 from myarm_hil.kinematics.arm import ArmModel, joint_transforms
-from myarm_hil.kinematics.ik import IKResult, IKStatus, ik
+from myarm_hil.kinematics.ik import (
+    FIRST_GUESS,
+    IKBatch,
+    IKResult,
+    IKStatus,
+    ik,
+    ik_batch,
+    reach_check,
+    widen_margin_batch,
+)
 from myarm_hil.kinematics.lie import Array
-from myarm_hil.supervisor.safety import SafetyContext, body_clearance
-from myarm_hil.supervisor.scene import TaskPoses, centred_depth, task_poses
+from myarm_hil.supervisor.safety import SafetyContext, body_clearance, body_clearance_batch
+from myarm_hil.supervisor.scene import TaskPoses, centred_depth, insertion_axis, task_poses
 from myarm_hil.task import WAYPOINTS, seed_of, step
 
 YAWS = (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)
@@ -145,6 +160,159 @@ def _solve(pc: _Planning, T: Array, seed: Array, margin: float, *, thorough: boo
     return result
 
 
+# The last joint's turns of the starts (the tool's own axis), as _solve adds them.
+_TURNS = np.array([k * 0.5 * math.pi for k in range(4)])
+
+
+def _scores(ctx: SafetyContext, Q: Array, C: Array) -> Array:
+    """:func:`_solve`'s score of configurations Q (m, n) with joint-major chains C
+    (n + 2, m, 4, 4): min(joint margin, clearance·w, enough), every row at once."""
+    model = ctx.model
+    margin = np.minimum(Q - model.q_min, model.q_max - Q).min(axis=1)
+    clear = _CLEARANCE_WEIGHT * body_clearance_batch(ctx, C[:-1].transpose(1, 0, 2, 3))
+    out: Array = np.minimum(np.minimum(margin, clear), _ENOUGH_MARGIN)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _Widened:
+    """A converged solution after its self-motion walk: q, joint margin [rad], score, errors."""
+
+    q: Array
+    margin: float
+    score: float
+    position_error: float
+    rotation_error: float
+
+
+def _solve_batch(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list[float]) -> list[IKResult]:
+    """:func:`_solve` (not thorough) of every (T, seed, margin) at once, through the same cache:
+    a pose already solved, or met earlier in the list, is not solved again."""
+    keys = [(T.round(9).tobytes(), round(m, 9), False) for T, m in zip(Ts, margins, strict=True)]
+    todo: dict[tuple[bytes, float, bool], int] = {}
+    for i, key in enumerate(keys):
+        if key not in pc.cache and key not in todo:
+            todo[key] = i
+    if todo:
+        new = list(todo.values())
+        solved = _solve_new(pc, [Ts[i] for i in new], [seeds[i] for i in new], [margins[i] for i in new])
+        pc.cache.update(zip(todo, solved, strict=True))
+    return [pc.cache[key] for key in keys]
+
+
+def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list[float]) -> list[IKResult]:
+    """:func:`_solve`'s search for every target at once, with the same candidates and choices.
+
+    Newton runs (50 steps) from each target's four starts and :data:`FIRST_GUESS` (the retry
+    each of ``_solve``'s ik calls makes) in one batch; the two best converged by score less the
+    seed cost, and the solutions its fallbacks would widen (from FIRST_GUESS when it converged
+    within the 10 steps of the widening call's retry; from the seed, start 0), walk their
+    self-motion in one batch; then each target's choice in ``_solve``'s order.
+    """
+    ctx = pc.safety
+    model = ctx.model
+    n = model.n
+    out: list[IKResult | None] = [None] * len(Ts)
+    live = []
+    for i, T in enumerate(Ts):
+        far = reach_check(model, T)
+        if far:
+            home = np.clip(model.home_q, model.q_min, model.q_max)
+            out[i] = IKResult(IKStatus.OUT_OF_REACH, home, math.inf, math.inf, -math.inf, 0, 0, far)
+        else:
+            live.append(i)
+    if not live:
+        return [r for r in out if r is not None]
+    S = np.array([seeds[i] for i in live])
+    fg = n == FIRST_GUESS.size
+    k = 5 if fg else 4  # rows per target: the four starts, then FIRST_GUESS
+    starts = np.repeat(S[:, None, :], k, axis=1)
+    starts[:, :4, -1] = (S[:, -1:] + _TURNS + math.pi) % (2.0 * math.pi) - math.pi
+    if fg:
+        starts[:, 4] = FIRST_GUESS
+    starts = np.clip(starts, model.q_min, model.q_max)
+    T_rows = np.repeat(np.array([Ts[i] for i in live]), k, axis=0)
+    res = ik_batch(model, T_rows, starts.reshape(-1, n), max_iterations=50)
+    conv = res.converged
+    value = np.full(len(conv), -math.inf)
+    c = np.flatnonzero(conv)
+    if c.size:
+        seed_cost = _SEED_COST * np.sqrt(((res.q[c] - np.repeat(S, k, axis=0)[c]) ** 2).sum(axis=1))
+        value[c] = _scores(ctx, res.q[c], res.chains[:, c]) - seed_cost
+    # What _solve would widen, per target: its two best, then its fallbacks' solutions.
+    plans: list[tuple[list[int], int | None, list[int]]] = []
+    walk: list[int] = []
+    for j in range(len(live)):
+        base = j * k
+        fg_row = base + 4 if fg and conv[base + 4] else None
+        found = [base + s if conv[base + s] else fg_row for s in range(4)]
+        top = sorted((r for r in found if r is not None), key=lambda r: -value[r])[:2]
+        retry = fg_row if fg_row is not None and res.iterations[fg_row] < 10 else None
+        fallback = [r for r in (base if conv[base] else None, fg_row) if r is not None]
+        plans.append((top, retry, fallback))
+        walk.extend(r for r in (*top, retry, *fallback) if r is not None and r not in walk)
+    widened: dict[int, _Widened] = {}  # Newton row → its solution moved along the self-motion
+    if walk:
+        rows = np.array(walk)
+        w = widen_margin_batch(model, T_rows[rows], res.q[rows], lambda Q, C: _scores(ctx, Q, C))
+        sc = _scores(ctx, w.q, w.chains).tolist()
+        jm = np.minimum(w.q - model.q_min, model.q_max - w.q).min(axis=1).tolist()
+        ep, er = w.position_error.tolist(), w.rotation_error.tolist()
+        for i, r in enumerate(walk):
+            widened[r] = _Widened(w.q[i], jm[i], sc[i], ep[i], er[i])
+    for j, i in enumerate(live):
+        top, retry, fallback = plans[j]
+        out[i] = _choose(model, res, widened, top, retry, fallback, margins[i], j * k, k)
+    return [r for r in out if r is not None]
+
+
+def _choose(
+    model: ArmModel,
+    res: IKBatch,
+    widened: dict[int, _Widened],
+    top: list[int],
+    retry: int | None,
+    fallback: list[int],
+    margin: float,
+    base: int,
+    k: int,
+) -> IKResult:
+    """One target's result from its widened rows, as :func:`_solve` picks it: of the two best,
+    each or else its FIRST_GUESS retry, the best score that keeps ``margin``; failing that, the
+    seed's (start 0's) or FIRST_GUESS's solution that keeps it; else why not."""
+
+    def keeps(r: int | None) -> bool:
+        return r is not None and widened[r].margin >= margin
+
+    def score(r: int) -> float:
+        return widened[r].score
+
+    best: int | None = None
+    for r in top:
+        pick = r if keeps(r) else retry if keeps(retry) else None
+        if pick is not None and (best is None or score(pick) > score(best)):
+            best = pick
+    if best is None:
+        best = next((r for r in fallback if keeps(r)), None)
+    iterations = int(res.iterations[base : base + k].sum())
+    if best is not None:
+        w = widened[best]
+        return IKResult(IKStatus.CONVERGED, w.q, w.position_error, w.rotation_error, w.margin, k, iterations)
+    if fallback:  # converged, short of the margin: the best score of the fallback's solutions
+        w = widened[max(fallback, key=score)]
+        why = f"best joint margin {math.degrees(w.margin):.2f}° < required {math.degrees(margin):.2f}°"
+        return IKResult(
+            IKStatus.MARGIN, w.q, w.position_error, w.rotation_error, w.margin, k, iterations, why
+        )
+    miss = res.position_error[base : base + k] + res.rotation_error[base : base + k]
+    r = base + int(np.argmin(miss))
+    q = res.q[r]
+    ep, er = float(res.position_error[r]), float(res.rotation_error[r])
+    why = f"no solution inside the joint limits from the seeded starts (closest: {ep * 1000:.1f} mm away)"
+    jm = float(np.min(np.minimum(q - model.q_min, model.q_max - q)))
+    return IKResult(IKStatus.NOT_CONVERGED, q, ep, er, jm, k, iterations, why)
+
+
 def _chain(
     pc: _Planning,
     poses: TaskPoses,
@@ -168,6 +336,61 @@ def _chain(
     return _Chain(True, qs, worst)
 
 
+def _waves(names: tuple[str, ...]) -> list[tuple[str, ...]]:
+    """``names`` in groups, each waypoint in the group after its seed's (one batch per group):
+    the place side's semi_final and retreat both start from the place."""
+    level: dict[str, int] = {}
+    for name in names:
+        level[name] = level.get(seed_of(name), -1) + 1
+    return [tuple(n for n in names if level[n] == k) for k in range(max(level.values(), default=-1) + 1)]
+
+
+def _chains(
+    pc: _Planning,
+    poses: list[TaskPoses],
+    names: tuple[str, ...],
+    solved: list[dict[str, Array]],
+    margins: dict[str, float],
+    *,
+    thorough: bool,
+) -> list[_Chain]:
+    """:func:`_chain` of every ``poses[i]`` from ``solved[i]``. Thorough (on the way to a refusal):
+    one after the other. Otherwise in waves (:func:`_waves`), each wave's waypoints of every
+    chain in one batch; a chain's failure is its first in the order of ``names``, as
+    :func:`_chain` stops there (a waypoint after it in that order may have been solved too)."""
+    if thorough:
+        return [_chain(pc, p, names, s, margins, thorough=True) for p, s in zip(poses, solved, strict=True)]
+    done: list[dict[str, IKResult]] = [{} for _ in poses]
+    seeds: dict[tuple[int, str], Array] = {}
+    for wave in _waves(names):
+        todo = []
+        for i, name in itertools.product(range(len(poses)), wave):
+            rs_i = done[i]
+            if any(not r.ok and names.index(f) < names.index(name) for f, r in rs_i.items()):
+                continue  # this chain failed before it
+            s = seed_of(name)
+            seed = rs_i[s].q if s in rs_i else solved[i].get(s)
+            if seed is not None and (s not in rs_i or rs_i[s].ok):
+                todo.append((i, name, seed))
+        Ts = [poses[i].tool[name] for i, name, _ in todo]
+        rs = _solve_batch(pc, Ts, [seed for _, _, seed in todo], [margins[name] for _, name, _ in todo])
+        for (i, name, seed), r in zip(todo, rs, strict=True):
+            done[i][name] = r
+            seeds[i, name] = seed
+    out = []
+    for i, rs_i in enumerate(done):
+        first = next((n for n in names if n in rs_i and not rs_i[n].ok), "")
+        kept = {
+            n: r.q for n, r in rs_i.items() if r.ok and (not first or names.index(n) < names.index(first))
+        }
+        if first:
+            r = rs_i[first]
+            out.append(_Chain(False, kept, -math.inf, first, (poses[i].tool[first], seeds[i, first], r)))
+        else:
+            out.append(_Chain(True, kept, min((r.margin for r in rs_i.values()), default=math.inf)))
+    return out
+
+
 def _fmt_pose(T: Array) -> str:
     return "(" + ", ".join(f"{x:.3f}" for x in T[:3, 3]) + ")"
 
@@ -183,21 +406,25 @@ def _scan(
 ) -> tuple[list[Candidate], str, str]:
     """Every (grasp yaw, place yaw) pair at insertion depth ``depth`` [m]: the feasible ones, best
     margin first (ties in scan order), and the waypoint that failed furthest along the solving
-    order with why."""
+    order with why. The grasp side of every grasp yaw is solved first, then the place side of
+    every pair whose grasp side holds (:func:`_chains`: in batches unless ``thorough``)."""
     home = {"home": pc.safety.model.home_q}
+    g_poses = [task_poses(scene, gy, 0.0, depth) for gy in yaws[0]]
+    grasp = _chains(pc, g_poses, GRASP_SIDE, [home] * len(g_poses), margins, thorough=thorough)
+    pairs = [(g, gy, py) for g, gy in zip(grasp, yaws[0], strict=True) if g.ok for py in yaws[1]]
+    p_poses = [task_poses(scene, gy, py, depth) for _, gy, py in pairs]
+    p_solved = [g.q for g, _, _ in pairs]
+    place = iter(_chains(pc, p_poses, PLACE_SIDE, p_solved, margins, thorough=thorough))
     found: list[Candidate] = []
     failure: tuple[tuple[int, bool, float], _Chain, str] | None = None  # the furthest, the closest
-    for gy in yaws[0]:
-        poses = task_poses(scene, gy, 0.0, depth)
-        g = _chain(pc, poses, GRASP_SIDE, home, margins, thorough=thorough)
+    for g, gy in zip(grasp, yaws[0], strict=True):  # in scan order: the first of equal failures
         if not g.ok:
             rank = _failure_rank(GRASP_SIDE.index(g.failed), g)
             if failure is None or rank > failure[0]:
                 failure = (rank, g, "")
             continue
         for py in yaws[1]:
-            poses = task_poses(scene, gy, py, depth)
-            p = _chain(pc, poses, PLACE_SIDE, g.q, margins, thorough=thorough)
+            p = next(place)
             if not p.ok:
                 rank = _failure_rank(len(GRASP_SIDE) + PLACE_SIDE.index(p.failed), p)
                 if failure is None or rank > failure[0]:
@@ -315,10 +542,14 @@ def _deepen(
     are replaced by those at that depth, and a note says why it is not centred."""
     depth, q_place = _deepest(pc, scene, gy, py, qs["place"], depth0, scene.insertion_margin)
     qs["place"] = q_place
-    # The rest of the place side again, from the deeper place (one branch for the insertion).
+    # The rest of the place side again, from the deeper place (one branch for the insertion);
+    # from a waypoint the quick search missed on, the thorough one before a refusal.
     poses = task_poses(scene, gy, py, depth)
     margin = pc.safety.cfg.plan_min_joint_margin
-    for name in PLACE_SIDE[1:]:
+    rest = PLACE_SIDE[1:]
+    chain = _chains(pc, [poses], rest, [qs], dict.fromkeys(rest, margin), thorough=False)[0]
+    qs.update(chain.q)
+    for name in rest[rest.index(chain.failed) :] if not chain.ok else ():
         T, seed = poses.tool[name], qs[seed_of(name)]
         r = _solve(pc, T, seed, margin, thorough=True)
         if not r.ok:
@@ -348,6 +579,11 @@ def _worst_joint_text(
     return r.reason
 
 
+# Depths per batch of the insertion-depth search: the 40 mm of the default scene to whole tenths
+# of a millimetre in three batches (a bisection takes eleven solves one after the other).
+_DEPTH_GRID = 8
+
+
 def _deepest(
     pc: _Planning,
     scene: SceneConfig,
@@ -357,24 +593,44 @@ def _deepest(
     lo: float,
     margin: float,
 ) -> tuple[float, Array]:
-    """Bisection on the insertion depth: the deepest place pose with ``margin`` of joint margin."""
+    """The deepest place pose with ``margin`` of joint margin, from ``lo`` [m] (which must keep
+    it) to the centred depth: ``_DEPTH_GRID`` depths in one batch, then as many inside the
+    bracket where the margin was lost, until it holds no whole tenth of a millimetre (as the
+    notes print depths). Each grid is seeded from the solution at its shallow end; the depth
+    kept is the last before the first that fails."""
     T_lo = task_poses(scene, gy, py, lo).tool["place"]
-    r_lo = _solve(pc, T_lo, seed, margin)
+    r_lo = _solve_batch(pc, [T_lo], [seed], [margin])[0]
     if not r_lo.ok:
         why = _rule_reason(pc.safety.model, T_lo, seed, margin, r_lo)
         raise UnreachableError("place", f"at the minimum insertion depth {lo * 1000:.1f} mm: {why}")
     hi = centred_depth(scene)
-    r_hi = _solve(pc, task_poses(scene, gy, py, hi).tool["place"], r_lo.q, margin)
-    if r_hi.ok:
-        return hi, r_hi.q
-    best_q = r_lo.q
-    for _ in range(9):
-        mid = 0.5 * (lo + hi)
-        r = _solve(pc, task_poses(scene, gy, py, mid).tool["place"], best_q, margin)
-        if r.ok:
-            lo, best_q = mid, r.q
-        else:
-            hi = mid
-    depth = math.floor(lo * 1e4) / 1e4  # whole tenths of a millimetre, as the notes print it
-    r = _solve(pc, task_poses(scene, gy, py, depth).tool["place"], best_q, margin)
-    return (depth, r.q) if r.ok else (lo, best_q)
+    axis = insertion_axis(scene)
+    depth, q = lo, r_lo.q
+    grid = [*_tenths(lo, lo + (hi - lo) * (_DEPTH_GRID - 1) / _DEPTH_GRID, _DEPTH_GRID - 1), hi]
+    while grid:
+        Ts = []
+        for d in grid:  # the place pose moves along the insertion axis with the depth
+            T = T_lo.copy()
+            T[:3, 3] += axis * (d - lo)
+            Ts.append(T)
+        top = math.inf
+        for d, r in zip(grid, _solve_batch(pc, Ts, [q] * len(grid), [margin] * len(grid)), strict=True):
+            if not r.ok:
+                top = d
+                break
+            depth, q = d, r.q
+        if depth >= hi:
+            break
+        grid = _tenths(depth, min(top, hi), _DEPTH_GRID)
+    return depth, q
+
+
+def _tenths(lo: float, hi: float, count: int) -> list[float]:
+    """Up to ``count`` whole tenths of a millimetre [m] in (lo, hi), spread evenly (hi itself
+    when it is one and more lie between)."""
+    first = math.floor(lo * 1e4 + 1e-6) + 1
+    last = math.ceil(hi * 1e4 - 1e-6) - 1
+    between = last - first + 1
+    if between <= count:
+        return [i / 1e4 for i in range(first, last + 1)]
+    return [(first - 1 + (j + 1) * (between + 1) // (count + 1)) / 1e4 for j in range(count)]
