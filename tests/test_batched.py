@@ -239,3 +239,16 @@ def test_place_poses_shifted_along_the_axis_are_the_task_poses() -> None:
         T = T0.copy()
         T[:3, 3] += insertion_axis(SCENE) * (d - 0.01)
         np.testing.assert_allclose(T, task_poses(SCENE, 0.0, math.pi, d).tool["place"], atol=1e-15)
+
+
+def test_rows_already_at_the_scores_ceiling_are_not_walked() -> None:
+    T, seeds = targets_and_seeds(REPORT, 6)
+    res = ik_batch(REPORT, T, seeds)
+    ok = np.flatnonzero(res.converged)
+
+    def flat(Q: np.ndarray, C: np.ndarray) -> np.ndarray:
+        return np.full(len(Q), 0.2)  # every configuration scores the ceiling: moving only costs
+
+    w = widen_margin_batch(REPORT, T[ok], res.q[ok], flat, ceiling=0.2)
+    np.testing.assert_array_equal(w.q, res.q[ok])
+    assert (w.iterations == 0).all()

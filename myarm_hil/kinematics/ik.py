@@ -446,6 +446,7 @@ def widen_margin_batch(
     *,
     tol_position: float = 1e-7,
     tol_rotation: float = 1e-7,
+    ceiling: float = math.inf,
 ) -> IKBatch:
     """:func:`_widen_margin` for every row at once: each converged solution Q[i] (m, n) of
     T_targets[i] moved along its self-motion to the best ``score`` less ``_SELF_MOTION_COST``
@@ -457,7 +458,9 @@ def widen_margin_batch(
     once (two rows per solution), re-projecting onto the pose with a few Newton steps, doubling
     the step while the value improves and halving it when not; a walk that moved starts once
     more from its best with a fresh step (the sequential walk's second pass). The better of the
-    two ways wins; an arm with no redundancy, or a row at a singularity, keeps its Q.
+    two ways wins; an arm with no redundancy, or a row at a singularity, keeps its Q. So does a
+    row whose score is already ``ceiling``, a value no configuration's score exceeds: moving can
+    only cost (the walk would try its four shrinking steps and keep Q).
     """
     m, n = Q.shape
     C0 = _chains(model, Q)
@@ -470,13 +473,14 @@ def widen_margin_batch(
     q0 = Q[origin]
     T_w = T_targets[origin]
     direction = np.concatenate((d0, -d0))
-    best = score(Q, C0)[origin]
+    s0 = score(Q, C0)
+    best = s0[origin]
     best_q, qc = q0.copy(), q0.copy()
     best_C, best_ep, best_er = C0[:, origin], ep0[origin], er0[origin]
     h = np.full(2 * m, 0.1)
     restarted = np.zeros(2 * m, dtype=bool)
     moved = np.zeros(2 * m, dtype=bool)
-    alive: BoolArray = np.asarray(np.isfinite(direction).all(axis=1))
+    alive: BoolArray = np.asarray(np.isfinite(direction).all(axis=1) & (s0 < ceiling)[origin])
     while alive.any():
         a = np.flatnonzero(alive)
         steps[a] += 1

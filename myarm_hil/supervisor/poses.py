@@ -254,7 +254,9 @@ def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list
     widened: dict[int, _Widened] = {}  # Newton row → its solution moved along the self-motion
     if walk:
         rows = np.array(walk)
-        w = widen_margin_batch(model, T_rows[rows], res.q[rows], lambda Q, C: _scores(ctx, Q, C))
+        w = widen_margin_batch(
+            model, T_rows[rows], res.q[rows], lambda Q, C: _scores(ctx, Q, C), ceiling=_ENOUGH_MARGIN
+        )
         sc = _scores(ctx, w.q, w.chains).tolist()
         jm = np.minimum(w.q - model.q_min, model.q_max - w.q).min(axis=1).tolist()
         ep, er = w.position_error.tolist(), w.rotation_error.tolist()
