@@ -31,7 +31,7 @@ from myarm_hil.backend import Backend, Clock, SimClock, open_backend
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.ik import ik
+from myarm_hil.kinematics.ik import ik_batch
 from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
@@ -142,12 +142,14 @@ def refine(
     nominal = {n: seg.duration for n, seg in segments.items()}
     refined: dict[str, str] = {}  # what was mended, for the notes
     # A straight tool path the joints cannot follow fails its dry run: mend it before the first.
-    for name, seg in list(segments.items()):
-        line = isinstance(seg, Segment) and seg.pieces == 1 and name not in _IN_CHANNEL
-        why = _broken_line(model, seg) if isinstance(seg, Segment) and line else ""
-        if why:
-            longest = 4.0 * scene.durations.get(name, nominal[name])
-            refined[name] = _mend(model, scene, cfg, segments, name, why, longest, _before(say))
+    lines = {
+        name: seg
+        for name, seg in segments.items()
+        if isinstance(seg, Segment) and seg.pieces == 1 and name not in _IN_CHANNEL
+    }
+    for name, why in _broken_lines(model, lines).items():
+        longest = 4.0 * scene.durations.get(name, nominal[name])
+        refined[name] = _mend(model, scene, cfg, segments, name, why, longest, _before(say))
     run_cfg = cfg if cfg.rate_hz <= SEARCH_RATE_HZ else dataclasses.replace(cfg, rate_hz=SEARCH_RATE_HZ)
     for round_ in range(_MAX_ROUNDS):
         result = dry_run(model, scene, run_cfg, build(segments), backend_factory)
@@ -205,21 +207,33 @@ def _before(say: Say) -> Say:
     return lambda message: say(f"before the dry run: {message}")
 
 
-def _broken_line(model: ArmModel, seg: Segment) -> str:
-    """'' when IK continued along the segment's screw path (at :data:`_LINE_SAMPLES` points,
-    each from the one before) reaches its end without a jump; else where it breaks off (a joint
-    pressed against its limit or a branch change, which the controller cannot track either)."""
-    T_a, T_b = seg.poses[0], seg.poses[-1]
-    X = log6(inv_T(T_a) @ T_b)
-    q = seg.q_path[0]
+def _broken_lines(model: ArmModel, lines: dict[str, Segment]) -> dict[str, str]:
+    """The segments among ``lines`` whose screw path IK cannot continue (at :data:`_LINE_SAMPLES`
+    points, each from the one before, all segments in one batch) to its end without a jump,
+    with where it breaks off (a joint pressed against its limit or a branch change, which the
+    controller cannot track either)."""
+    names = list(lines)
+    if not names:
+        return {}
+    T_a = np.array([lines[n].poses[0] for n in names])
+    X = np.array([log6(inv_T(lines[n].poses[0]) @ lines[n].poses[-1]) for n in names])
+    Q = np.array([lines[n].q_path[0] for n in names])
+    broken: dict[str, str] = {}
+    alive = np.arange(len(names))
     for k in range(1, _LINE_SAMPLES + 1):
-        r = ik(model, T_a @ exp6(X * (k / _LINE_SAMPLES)), (q,), restarts=0, optimize_margin=False)
-        if not r.ok or float(np.max(np.abs(r.q - q))) > _LINE_JUMP:
-            return (
+        targets = np.array([T_a[i] @ exp6(X[i] * (k / _LINE_SAMPLES)) for i in alive])
+        r = ik_batch(model, targets, Q[alive])
+        jump = np.max(np.abs(r.q - Q[alive]), axis=1)
+        ok = r.converged & (jump <= _LINE_JUMP)
+        for i in alive[~ok]:
+            broken[names[i]] = (
                 f"the joints cannot follow the straight tool path past {100 * (k - 1) / _LINE_SAMPLES:.0f} %"
             )
-        q = r.q
-    return ""
+        Q[alive[ok]] = r.q[ok]
+        alive = alive[ok]
+        if not len(alive):
+            break
+    return {n: broken[n] for n in names if n in broken}
 
 
 def _mend(
