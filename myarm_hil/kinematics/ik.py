@@ -377,16 +377,11 @@ def _newton_batch(
     iterations = np.full(m, max_iterations, dtype=np.int64)
     e_pos = np.full(m, math.inf)
     e_rot = np.full(m, math.inf)
-    rows = np.arange(m)  # the rows in the batch, and their state below
-    q = q_out.copy()
+    rows = np.arange(m)  # the rows still running, and their state below
+    q = q_out
     R_t, p_t = T_targets[:, :3, :3], T_targets[:, :3, 3]
     best = np.full(m, math.inf)
     stalled = np.zeros(m, dtype=np.int64)
-    # The steps a row ended with (converged or stalled), −1 while it runs. An ended row holds
-    # its q (its step is zeroed) until a quarter of the batch has ended: then the ended rows'
-    # results go out and the batch shrinks (a dozen indexing calls, as costly as a step).
-    ended = np.full(m, -1, dtype=np.int64)
-    held = False  # some ended rows are still in the batch
     for it in range(max_iterations):
         C = _chains(model, q)
         V, ep, er = _pose_errors(C[-1], R_t, p_t)
@@ -395,34 +390,25 @@ def _newton_batch(
         improved = e < 0.999 * best
         best = np.where(improved, e, best)
         stalled = np.where(improved, 0, stalled + 1)
-        end = (done | (stalled >= _STALL_STEPS)) & (ended < 0)
+        end = done | (stalled >= _STALL_STEPS)
         if np.count_nonzero(end):
-            ended = np.where(end, it + 1 - done, ended)  # converged: `it` steps; stalled: it + 1
-            closed = ended >= 0
-            held = bool(4 * np.count_nonzero(closed) < rows.size)
-            if not held:
-                f = rows[closed]
-                q_out[f], C_out[:, f], converged[f] = q[closed], C[:, closed], done[closed]
-                iterations[f], e_pos[f], e_rot[f] = ended[closed], ep[closed], er[closed]
-                keep = ~closed
-                rows, q, C, V, ended = rows[keep], q[keep], C[:, keep], V[keep], ended[keep]
-                R_t, p_t, best, stalled = R_t[keep], p_t[keep], best[keep], stalled[keep]
-                if not rows.size:
-                    break
+            f = rows[end]
+            q_out[f], C_out[:, f], converged[f] = q[end], C[:, end], done[end]
+            iterations[f], e_pos[f], e_rot[f] = it + 1 - done[end], ep[end], er[end]  # stalled: it + 1
+            keep = ~end
+            rows, q, C, V = rows[keep], q[keep], C[:, keep], V[keep]
+            R_t, p_t, best, stalled = R_t[keep], p_t[keep], best[keep], stalled[keep]
+            if not rows.size:
+                break
         J = jacobian_from_chains(model, C)
         dq = _dls_rows(J, V, 1e-8)  # λ only regularises: Newton needs the full step
         step = abs(dq).max(axis=1)
         dq *= (0.5 / np.maximum(step, 0.5))[:, None]  # capped at 0.5 rad
-        if held:
-            dq[ended >= 0] = 0.0
         q = np.minimum(np.maximum(q + dq, lo), hi)
     if rows.size:  # out of iterations: the last step's q, as the single-row run returns it
         C = _chains(model, q)
         _, ep, er = _pose_errors(C[-1], R_t, p_t)
-        closed = ended >= 0
         q_out[rows], C_out[:, rows], e_pos[rows], e_rot[rows] = q, C, ep, er
-        converged[rows] = closed & (er < tol_r) & (ep < tol_p)
-        iterations[rows] = np.where(closed, ended, max_iterations)
     return IKBatch(q_out, converged, iterations, e_pos, e_rot, C_out)
 
 
