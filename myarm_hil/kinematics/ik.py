@@ -382,7 +382,6 @@ def _newton_batch(
     R_t, p_t = T_targets[:, :3, :3], T_targets[:, :3, 3]
     best = np.full(m, math.inf)
     stalled = np.zeros(m, dtype=np.int64)
-    C = np.empty((n + 2, 0, 4, 4))
     for it in range(max_iterations):
         C = _chains(model, q)
         V, ep, er = _pose_errors(C[-1], R_t, p_t)
@@ -392,11 +391,10 @@ def _newton_batch(
         best = np.where(improved, e, best)
         stalled = np.where(improved, 0, stalled + 1)
         end = done | (stalled >= _STALL_STEPS)
-        if end.any():
+        if np.count_nonzero(end):
             f = rows[end]
             q_out[f], C_out[:, f], converged[f] = q[end], C[:, end], done[end]
-            iterations[f] = np.where(done[end], it, it + 1)
-            e_pos[f], e_rot[f] = ep[end], er[end]
+            iterations[f], e_pos[f], e_rot[f] = it + 1 - done[end], ep[end], er[end]  # stalled: it + 1
             keep = ~end
             rows, q, C, V = rows[keep], q[keep], C[:, keep], V[keep]
             R_t, p_t, best, stalled = R_t[keep], p_t[keep], best[keep], stalled[keep]
@@ -481,18 +479,19 @@ def widen_margin_batch(
     restarted = np.zeros(2 * m, dtype=bool)
     moved = np.zeros(2 * m, dtype=bool)
     alive: BoolArray = np.asarray(np.isfinite(direction).all(axis=1) & (s0 < ceiling)[origin])
-    while alive.any():
+    while np.count_nonzero(alive):
         a = np.flatnonzero(alive)
         steps[a] += 1
-        q_try = np.minimum(np.maximum(qc[a] + direction[a] * h[a, None], model.q_min), model.q_max)
+        ha = h[a]
+        q_try = np.minimum(np.maximum(qc[a] + direction[a] * ha[:, None], model.q_min), model.q_max)
         res = _newton_batch(model, T_w[a], q_try, tol_position, tol_rotation, 20)
         v = np.full(a.size, -math.inf)
         ok = res.converged
-        if ok.any():
+        if np.count_nonzero(ok):
             dist = np.sqrt(((res.q[ok] - q0[a[ok]]) ** 2).sum(axis=1))
             v[ok] = score(res.q[ok], res.chains[:, ok]) - _SELF_MOTION_COST * dist
         better = v > best[a] + 1e-9
-        if better.any():
+        if np.count_nonzero(better):
             b = a[better]
             qc[b] = best_q[b] = res.q[better]
             best[b] = v[better]
@@ -501,11 +500,13 @@ def widen_margin_batch(
             moved[b] = True
             # The curve's direction at the new point: the last one projected onto J's null space.
             direction[b] = _project_null(jacobian_from_chains(model, res.chains[:, better]), direction[b])
-        h[a] = np.where(better, np.minimum(2.0 * h[a], 0.2), 0.5 * h[a])
-        ended = a[h[a] <= 0.01]
+        ha = np.where(better, np.minimum(2.0 * ha, 0.2), 0.5 * ha)
+        h[a] = ha
+        ended = a[ha <= 0.01]
         again = ended[moved[ended] & ~restarted[ended]]
         h[again], restarted[again] = 0.1, True
-        alive[np.setdiff1d(ended, again, assume_unique=True)] = False
+        alive[ended] = False
+        alive[again] = True
     pick = np.where(best[m:] > best[:m], np.arange(m, 2 * m), np.arange(m))
     converged = np.ones(m, dtype=bool)
     return IKBatch(
