@@ -24,6 +24,7 @@ from myarm_hil.supervisor import planner
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
+from myarm_hil.supervisor.scene import task_poses
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -185,3 +186,25 @@ def test_out_of_reach_names_the_reach_rule(tmp_path: Path) -> None:
         make_plan(MODEL, far, CFG, dry_run=False)
     assert exc.value.where == "hover"
     assert "reach: wrist centre" in exc.value.reason and "reach is 0.243 m" in exc.value.reason
+
+
+def test_a_place_outside_the_joint_limits_names_that_rule_after_the_wider_search(tmp_path: Path) -> None:
+    # The box 20 mm nearer the base and 10 mm back: the place pose is in reach, but no
+    # configuration inside the joint limits reaches it (none in 300 more restarts either).
+    moved = edited(
+        tmp_path,
+        [
+            (BOX, "position = [0.08, 0.135, 0.10]\nsize = [0.20, 0.05, 0.20]\nrpy_deg = [0, 0, 0]"),
+            (HOLE, "position = [0.08, 0.135, 0.10]\nrpy_deg = [0, 45, 0]"),
+        ],
+    )
+    with pytest.raises(UnreachableError) as exc:
+        make_plan(MODEL, moved, CFG, dry_run=False)
+    assert exc.value.where == "place"
+    found = re.search(
+        r"joint limits: no solution inside the joint limits after (\d+) attempts", exc.value.reason
+    )
+    assert found is not None and int(found.group(1)) > 80, exc.value.reason  # the wider search's count
+    assert "tried every tool yaw" in exc.value.reason
+    poses = task_poses(moved, 0.0, math.pi, moved.min_insertion_depth)
+    assert not ik(MODEL, poses.tool["place"], [MODEL.home_q], restarts=300).ok

@@ -470,7 +470,8 @@ def _rule_reason(model: ArmModel, T: Array, seed: Array, margin: float, r: IKRes
             f"{rule}: solutions inside the joint limits keep at most {math.degrees(best.margin):.2f}° "
             f"({_worst_joint(model, best.q)})"
         )
-    return f"joint limits: {r.reason}"
+    # The wider search's count and closest miss (it started from the planner's closest).
+    return f"joint limits: {(wide if wide.status is IKStatus.NOT_CONVERGED else r).reason}"
 
 
 def _worst_joint(model: ArmModel, q: Array) -> str:
