@@ -54,6 +54,9 @@ SEARCH_RATE_HZ = 20.0
 # run, and the largest joint step between two of them that is still continuous [rad].
 _LINE_SAMPLES = 20
 _LINE_JUMP = 0.5
+# Newton steps from one sample to the next (a twentieth of the path takes 2–4; the batch runs
+# as long as its slowest row, and a row that needs more than this is breaking off).
+_LINE_STEPS = 30
 # Segments inside the hole's channel: their tool path must stay the straight line.
 _IN_CHANNEL = frozenset(s.name for s in STEPS if s.in_channel)
 
@@ -222,7 +225,7 @@ def _broken_lines(model: ArmModel, lines: dict[str, Segment]) -> dict[str, str]:
     alive = np.arange(len(names))
     for k in range(1, _LINE_SAMPLES + 1):
         targets = np.array([T_a[i] @ exp6(X[i] * (k / _LINE_SAMPLES)) for i in alive])
-        r = ik_batch(model, targets, Q[alive])
+        r = ik_batch(model, targets, Q[alive], max_iterations=_LINE_STEPS)
         jump = np.max(np.abs(r.q - Q[alive]), axis=1)
         ok = r.converged & (jump <= _LINE_JUMP)
         for i in alive[~ok]:
