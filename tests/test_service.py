@@ -336,7 +336,9 @@ class StateLog:
                 if pred(msg):
                     return msg
             last = self.items[-1][1] if self.items else {}
-            assert time.monotonic() < deadline, f"{what}: last state mode={last.get('mode')}"
+            assert time.monotonic() < deadline, (
+                f"{what}: last state mode={last.get('mode')}, fault={last.get('fault')}"
+            )
             time.sleep(0.02)
 
     def close(self) -> None:
