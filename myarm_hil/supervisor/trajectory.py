@@ -125,6 +125,7 @@ class Segment:
     line: bool = False
     _screws: tuple[Array, ...] = field(default=(), repr=False)
     _twists: tuple[Array, ...] = field(default=(), repr=False)  # Ad(T_a) X per piece
+    _points: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
     _tangents: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
 
     def __post_init__(self) -> None:
@@ -140,8 +141,9 @@ class Segment:
         object.__setattr__(self, "_screws", screws)
         twists = tuple(adjoint(a) @ X for a, X in zip(self.poses[:-1], screws, strict=True))
         object.__setattr__(self, "_twists", twists)
-        if self.line:
-            object.__setattr__(self, "_tangents", spline_tangents(np.array(self.q_path, dtype=np.float64)))
+        if self.line:  # the spline's points and tangents, once (a tick reads them)
+            object.__setattr__(self, "_points", np.array(self.q_path, dtype=np.float64))
+            object.__setattr__(self, "_tangents", spline_tangents(self._points))
 
     @property
     def pieces(self) -> int:
@@ -174,7 +176,7 @@ class Segment:
         T_d = self.poses[j] @ exp6(self._screws[j] * u)
         V_d = self._twists[j] * (sd * m)
         if self.line and m > 1:
-            q_nom, dq_du = _hermite(np.asarray(self.q_path), self._tangents, j, u)
+            q_nom, dq_du = _hermite(self._points, self._tangents, j, u)
             return Reference(T_d, V_d, q_nom, dq_du * (sd * m), self.name, s, sd, sdd)
         step = self.q_path[j + 1] - self.q_path[j]
         q_nom = self.q_path[j] + step * u
