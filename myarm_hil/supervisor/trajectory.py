@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from myarm_hil.errors import PlanError
-from myarm_hil.kinematics.arm import ArmModel, fk, space_jacobian
+from myarm_hil.kinematics.arm import ArmModel, chains, fk, jacobian_from_chains
 from myarm_hil.kinematics.lie import Array, adjoint, exp6, inv_T, log6
 
 SCALINGS = ("cubic", "quintic")
@@ -287,10 +287,9 @@ class JointSegment:
         interpolated (relative error ~1e-5 on a straight path), instead of evaluating two
         Jacobians; the feedback takes up the rest."""
         k = self.pieces * max(16, -(-_TWIST_SAMPLES // self.pieces))
-        W = np.empty((k + 1, 6))
-        for i in range(k + 1):
-            q, dq_ds = self.at(i / k)
-            W[i] = space_jacobian(self.model, q) @ dq_ds
+        at = [self.at(i / k) for i in range(k + 1)]
+        J = jacobian_from_chains(self.model, chains(self.model, np.array([q for q, _ in at])))
+        W: Array = np.einsum("mij,mj->mi", J, np.array([dq for _, dq in at]))
         return W
 
     def _twist_per_s(self, s: float) -> Array:
