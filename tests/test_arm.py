@@ -28,6 +28,7 @@ from myarm_hil.kinematics import (
 )
 from myarm_hil.kinematics.arm import (
     dls_solve,
+    fk_jacobian_fk,
     fk_plain,
     joint_transforms,
     joint_transforms_plain,
@@ -215,6 +216,20 @@ def test_fk_jacobian_at_a_second_configuration_is_one_batched_pass_of_both(model
         fk_jacobian(model, model.home_q, np.zeros(6))
     with pytest.raises(KinematicsError, match="finite"):
         fk_jacobian(model, model.home_q, np.full(7, np.nan))
+
+
+def test_fk_jacobian_fk_is_the_pair_and_a_third_pose_in_one_pass(model: ArmModel) -> None:
+    """The loop's triple when its reference is a joint path's FK."""
+    qs = [*_random_qs(model, 10), model.home_q, np.zeros(7)]
+    for q, q_J, q_f in zip(qs, qs[1:] + qs[:1], qs[2:] + qs[:2], strict=True):
+        T, J, T_f = fk_jacobian_fk(model, q, q_J, q_f)
+        np.testing.assert_allclose(T, fk_plain(model, q), atol=1e-14)
+        np.testing.assert_allclose(
+            J, space_jacobian_plain(model, joint_transforms_plain(model, q_J)), atol=1e-14
+        )
+        np.testing.assert_allclose(T_f, fk_plain(model, q_f), atol=1e-14)
+    with pytest.raises(KinematicsError, match="finite"):
+        fk_jacobian_fk(model, model.home_q, model.home_q, np.full(7, np.inf))
 
 
 def test_condition_number(report: ArmModel) -> None:

@@ -403,6 +403,25 @@ def test_spline_joint_segment_passes_every_point_with_a_continuous_velocity(mode
         assert np.linalg.norm(seg.sample(t).V_d - V_num) <= 2e-3 * np.linalg.norm(V_num)
 
 
+@pytest.mark.parametrize("spline", [True, False])
+def test_joint_segment_takes_its_tool_reference_from_the_callers_fk(model: ArmModel, spline: bool) -> None:
+    """The loop computes FK(fk_q(t)) in the batch of its own chains and passes it to sample:
+    the reference is then the one sample makes alone."""
+    seg = JointSegment("path", _corner_path(model), 4.0, model, spline=spline)
+    traj = Trajectory(
+        (Segment("screw", (fk(model, model.home_q), seg.start), (model.home_q, seg.q_path[0]), 1.0), seg)
+    )
+    assert traj.fk_q(0.5) is None  # a screw path: T_d in closed form
+    for t in (0.0, 0.7, 1.9, 2.5, 3.3, 4.0):
+        q = seg.fk_q(t)
+        np.testing.assert_array_equal(q, seg.sample(t).q_nom)
+        np.testing.assert_array_equal(traj.fk_q(1.0 + t), q)
+        alone, given = seg.sample(t), traj.sample(1.0 + t, fk(model, q))
+        np.testing.assert_array_equal(given.T_d, alone.T_d)
+        np.testing.assert_array_equal(given.V_d, alone.V_d)
+        np.testing.assert_array_equal(given.dq_nom, alone.dq_nom)
+
+
 def test_joint_segment_path_speed_bounds_the_reference_speed(model: ArmModel) -> None:
     seg = JointSegment("spline", _corner_path(model), 4.0, model)
     bound = seg.path_speed() * peak_rate("quintic") / 4.0

@@ -168,9 +168,9 @@ def _chains(model: ArmModel, Q: Array) -> Array:
     P = np.repeat(tab.base[:, None], m, axis=1)
     X = P[1:]  # the factors e^[S_1]q_1 … e^[S_n]q_n, M
     X[:n, :, :3, :] = _exponentials(tab, Q.T)
-    if m > 2:
+    if m > 4:
         _prefix_products_rows(X)
-    else:  # the control loop's one or two configurations: BLAS's few products are cheaper
+    else:  # the control loop's one to three configurations: fewer calls beat fewer products
         _prefix_products(X)
     return P
 
@@ -289,8 +289,16 @@ def fk_jacobian(model: ArmModel, q: Array, q_jacobian: Array | None = None) -> t
     if q_jacobian is None:
         P = _chain(model, q)
         return P[-1], jacobian_from_transforms(model, P)
-    C = _chains(model, np.stack((checked_q(model, q), checked_q(model, q_jacobian))))
+    C = _chains(model, np.array((checked_q(model, q), checked_q(model, q_jacobian))))
     return C[-1, 0], jacobian_from_transforms(model, C[:, 1])
+
+
+def fk_jacobian_fk(model: ArmModel, q: Array, q_jacobian: Array, q_fk: Array) -> tuple[Array, Array, Array]:
+    """(T_s_ee(q), J_s(q_jacobian), T_s_ee(q_fk)) from one batched evaluation of the three
+    chains: the loop's tick when its reference is the FK of a joint path (a chain costs about
+    the same numpy calls for one row as for three)."""
+    C = _chains(model, np.array((checked_q(model, q), checked_q(model, q_jacobian), checked_q(model, q_fk))))
+    return C[-1, 0], jacobian_from_transforms(model, C[:, 1]), C[-1, 2]
 
 
 def fk_batch(model: ArmModel, Q: Array) -> Array:

@@ -28,7 +28,7 @@ import numpy as np
 from myarm_hil.backend import Backend, Clock, JointCommand, JointState
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
-from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, joint_margin
+from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, fk_jacobian_fk, joint_margin
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import (
@@ -257,12 +257,18 @@ class Supervisor:
         # last, which predicts the midpoint (one SVD per tick; cond and σ_min are then those of
         # the midpoint, half a period ahead of the measured pose). Both chains in one pass.
         q_J = state.q + self._dq_prev * (0.5 * dt) if self._midpoint else None
-        T, J = fk_jacobian(self.model, state.q, q_J)
+        tau, speed = self._tau, self._speed
+        # A joint path's tool reference is its FK: the third chain of the same batch.
+        q_ref = self._playing.fk_q(tau) if self._playing is not None else None
+        T_ref: Array | None = None
+        if q_J is not None and q_ref is not None:
+            T, J, T_ref = fk_jacobian_fk(self.model, state.q, q_J, q_ref)
+        else:
+            T, J = fk_jacobian(self.model, state.q, q_J)
         if self.T_ee_cube is not None:
             self.T_s_cube = T @ self.T_ee_cube
         fsm_state = self.fsm.state
-        tau, speed = self._tau, self._speed
-        ref, finished = self._reference(tau, speed)
+        ref, finished = self._reference(tau, speed, T_ref)
         if not (all_finite(ref.T_d) and all_finite(ref.V_d) and all_finite(ref.q_nom)):
             self.backend.hold()
             raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref.segment!r}")
@@ -384,12 +390,13 @@ class Supervisor:
             f"{self.cfg.max_tracking_rotation * 1000:.0f} mrad) in {state.value}{why}",
         )
 
-    def _reference(self, tau: float, speed: float) -> tuple[Reference, bool]:
-        """The reference at state time ``tau`` played at ``speed``; and whether the state's
-        motion is over (a grip holds: never)."""
+    def _reference(self, tau: float, speed: float, T_d: Array | None = None) -> tuple[Reference, bool]:
+        """The reference at state time ``tau`` played at ``speed`` (``T_d``: FK of the playing
+        trajectory's ``fk_q(tau)``, when computed); and whether the state's motion is over (a
+        grip holds: never)."""
         traj = self._playing
         if traj is not None:
-            ref = traj.sample(tau)
+            ref = traj.sample(tau, T_d)
             if speed != 1.0:
                 ref = replace(ref, V_d=ref.V_d * speed, dq_nom=ref.dq_nom * speed, sd=ref.sd * speed)
             return ref, tau >= traj.duration - 1e-9

@@ -78,6 +78,14 @@ def spline_tangents(P: Array) -> Array:
     return M
 
 
+def _hermite_value(P: Array, M: Array, j: int, u: float) -> Array:
+    """The value alone of :func:`_hermite`."""
+    u2, u3 = u * u, u * u * u
+    out: Array = (2 * u3 - 3 * u2 + 1) * P[j] + (u3 - 2 * u2 + u) * M[j] + (3 * u2 - 2 * u3) * P[j + 1]
+    out += (u3 - u2) * M[j + 1]
+    return out
+
+
 def _hermite(P: Array, M: Array, j: int, u: float) -> tuple[Array, Array]:
     """(value, derivative per unit of piece) of the cubic Hermite piece j at u ∈ [0, 1]."""
     p0, p1, m0, m1 = P[j], P[j + 1], M[j], M[j + 1]
@@ -169,8 +177,13 @@ class Segment:
         j = min(int(x), m - 1)
         return s, sd, sdd, j, x - j
 
-    def sample(self, t: float) -> Reference:
-        """The reference at local time t [s] (clamped to the segment)."""
+    def fk_q(self, t: float) -> None:
+        """None: a screw path's T_d is in closed form (see :meth:`JointSegment.fk_q`)."""
+        return None
+
+    def sample(self, t: float, T_d: Array | None = None) -> Reference:
+        """The reference at local time t [s] (clamped to the segment); ``T_d`` is not used (a
+        screw path has no joint path to take it from)."""
         s, sd, sdd, j, u = self._locate(t)
         m = self.pieces
         T_d = self.poses[j] @ exp6(self._screws[j] * u)
@@ -300,11 +313,26 @@ class JointSegment:
         out: Array = W[i] + (W[i + 1] - W[i]) * u
         return out
 
-    def sample(self, t: float) -> Reference:
-        """The reference at local time t [s] (clamped to the segment)."""
+    def fk_q(self, t: float) -> Array:
+        """q(s) at local time t: the configuration whose FK is the tool reference. The loop
+        evaluates that FK in the batch of its own chains and passes it to :meth:`sample`."""
+        m = self.pieces
+        x = min(max(time_scaling(self.scaling, t, self.duration)[0], 0.0), 1.0) * m
+        j = min(int(x), m - 1)
+        u = x - j
+        p0, p1 = self._points[j], self._points[j + 1]
+        if not self.spline or m == 1:
+            out: Array = p0 + (p1 - p0) * u
+            return out
+        return _hermite_value(self._points, self._tangents, j, u)
+
+    def sample(self, t: float, T_d: Array | None = None) -> Reference:
+        """The reference at local time t [s] (clamped to the segment); ``T_d``, when given, is
+        FK of :meth:`fk_q` at the same t, computed by the caller."""
         s, sd, sdd = time_scaling(self.scaling, t, self.duration)
         q, dq_ds = self.at(s)
-        return Reference(fk(self.model, q), self._twist_per_s(s) * sd, q, dq_ds * sd, self.name, s, sd, sdd)
+        T = fk(self.model, q) if T_d is None else T_d
+        return Reference(T, self._twist_per_s(s) * sd, q, dq_ds * sd, self.name, s, sd, sdd)
 
     def twist(self, t: float) -> Array:
         """V_d alone at local time t (the controller's midpoint feed-forward)."""
@@ -335,7 +363,10 @@ class Hold:
         if not self.duration >= 0.0:
             raise PlanError(self.name, f"hold duration must be ≥ 0, got {self.duration}")
 
-    def sample(self, t: float) -> Reference:
+    def fk_q(self, t: float) -> None:
+        return None
+
+    def sample(self, t: float, T_d: Array | None = None) -> Reference:
         return Reference(self.pose, np.zeros(6), self.q, np.zeros_like(self.q), self.name)
 
     def twist(self, t: float) -> Array:
@@ -380,9 +411,16 @@ class Trajectory:
         i = max(0, min(i, len(self.segments) - 1))
         return i, t - self._starts[i]
 
-    def sample(self, t: float) -> Reference:
+    def fk_q(self, t: float) -> Array | None:
+        """The configuration whose FK is T_d at time t, when the segment playing is a joint path
+        (:meth:`JointSegment.fk_q`); else None."""
         i, local = self.locate(t)
-        return self.segments[i].sample(local)
+        return self.segments[i].fk_q(local)
+
+    def sample(self, t: float, T_d: Array | None = None) -> Reference:
+        """The reference at time t; ``T_d``: FK of :meth:`fk_q` at t, when the caller has it."""
+        i, local = self.locate(t)
+        return self.segments[i].sample(local, T_d)
 
     def twist(self, t: float) -> Array:
         """V_d alone at time t."""
