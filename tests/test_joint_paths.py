@@ -208,3 +208,36 @@ def test_without_ompl_the_straight_path_serves_and_a_blocked_one_says_what_to_in
     hint = r"inside the box; a path around needs OMPL: pip install 'myarm-hil\[plan\]'"
     with pytest.raises(PlanError, match=hint):
         joint_path(model, scene, cfg, _turned(model, 150.0), model.home_q, "home")
+
+
+def test_the_batched_check_agrees_with_the_sample_walk(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    rules: PathRules,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """path_problem's batch answers "clear" only where its own walk, sample by sample, finds
+    nothing either; on paths through the box, near the limits and near the elbow singularity
+    it defers to the walk, which names the problem."""
+    rng = np.random.default_rng(3)
+    lo, hi = model.q_min + 0.05, model.q_max - 0.05
+    paths = [(model.home_q, _turned(model, 100.0)), (model.home_q, model.home_q + 0.3)]
+    paths += [(rng.uniform(lo, hi), rng.uniform(lo, hi)) for _ in range(30)]
+    paths += [(model.home_q, model.home_q + rng.normal(0.0, 0.3, model.n)) for _ in range(30)]
+    batched = [joint_paths._clear_throughout(rules, p) for p in paths]
+    with monkeypatch.context() as m:
+        m.setattr(joint_paths, "_clear_throughout", lambda _rules, _waypoints: False)
+        walked = [path_problem(rules, p) for p in paths]
+    assert any(batched) and any(w is not None for w in walked)  # both answers occur
+    for clear, walk in zip(batched, walked, strict=True):
+        if clear:
+            assert walk is None
+    # Where the batch says clear, every sample of its grid keeps the safety layer's own check.
+    ctx = SafetyContext.build(model, scene, cfg)
+    for (q_a, q_b), clear in zip(paths, batched, strict=True):
+        if clear:
+            for u in np.linspace(0.0, 1.0, 41):
+                assert (
+                    check_geometry(ctx, joint_transforms(model, q_a + (q_b - q_a) * u), None, False) is None
+                )

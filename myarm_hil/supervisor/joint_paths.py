@@ -44,7 +44,9 @@ from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.arm import (
     ArmModel,
+    chains,
     condition_number,
+    jacobian_from_chains,
     jacobian_from_transforms,
     joint_margin,
     joint_transforms,
@@ -54,6 +56,7 @@ from myarm_hil.supervisor.safety import (
     Limit,
     SafetyContext,
     body_clearance,
+    body_clearance_batch,
     check_geometry,
     in_clearance,
     leaves_clearance,
@@ -196,6 +199,8 @@ def path_problem(rules: PathRules, waypoints: Sequence[Array]) -> tuple[int, flo
     break them before it has travelled that far, so the next sample is taken after the larger
     of that and the clearance of travel (:meth:`PathRules.samples`); and at least every degree
     of joint travel, for cond(J)."""
+    if _clear_throughout(rules, waypoints):
+        return None
     leaving = _Leaving()
     first = True
     slack = 0.0
@@ -213,6 +218,40 @@ def path_problem(rules: PathRules, waypoints: Sequence[Array]) -> tuple[int, flo
                 break
             u += _advance(rules, travel, turn, slack)
     return None
+
+
+def _clear_throughout(rules: PathRules, waypoints: Sequence[Array]) -> bool:
+    """True when the path keeps every rule outright, checked in one batch on samples at most
+    ``step`` of body travel and :data:`_COND_STEP` of joint travel apart (the spacing the walk of
+    :func:`path_problem` takes where it has no slack): the walk's verdict, None, without its
+    sample-by-sample loop. A sample on or near a rule answers False, and the walk then finds
+    and names the problem (or sees the start leave it)."""
+    ctx, cfg = rules.ctx, rules.cfg
+    model = ctx.model
+    rows = []
+    for q_a, q_b in itertools.pairwise(waypoints):
+        dq = q_b - q_a
+        travel, turn = float(rules.lever @ np.abs(dq)), float(np.max(np.abs(dq)))
+        k = max(1, math.ceil(travel / rules.step), math.ceil(turn / _COND_STEP))
+        rows.append(q_a + dq * (np.arange(k) / k)[:, None])
+    rows.append(np.asarray(waypoints[-1], dtype=np.float64)[None])
+    Q = np.concatenate(rows)
+    if float(np.minimum(Q - model.q_min, model.q_max - Q).min()) < cfg.plan_min_joint_margin + _NEAR:
+        return False
+    C = chains(model, Q)
+    # Clear of the table and the box by more than the clearance (the safety layer's points and
+    # radii), the tool inside the workspace, both with a micrometre to spare.
+    if float(body_clearance_batch(ctx, C[:-1].transpose(1, 0, 2, 3)).min()) <= _NEAR:
+        return False
+    tcp = C[-1, :, :3, 3]
+    if float(np.minimum(tcp - cfg.workspace_min, np.asarray(cfg.workspace_max) - tcp).min()) <= _NEAR:
+        return False
+    sig = np.linalg.svd(jacobian_from_chains(model, C), compute_uv=False)
+    return bool((sig[:, 0] < cfg.cond_slow * (1.0 - _NEAR) * sig[:, -1]).all())
+
+
+# What "outright" means in _clear_throughout: this much [m, rad, or a relative cond] inside.
+_NEAR = 1e-6
 
 
 def _advance(rules: PathRules, travel: float, turn: float, slack: float) -> float:
