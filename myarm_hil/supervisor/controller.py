@@ -103,13 +103,18 @@ def _solve(q: Array, J: Array, ref: Reference, V_cmd: Array, V_err: Array, gains
     # J⁺V + N θ̇_nom + N k (θ_nom − θ); damped, only the correction is throttled, so a
     # reference that follows a joint path out of a singularity (the start at q = 0) is not.
     m = sig.size
-    dq = ref.dq_nom + ((V_cmd - J @ ref.dq_nom) @ U * (sig / (sig * sig + lam2))) @ Vt[:m]
+    # σ/(σ² + λ²): 1/σ undamped (the common case: one numpy call instead of three).
+    w = 1.0 / sig if lam2 == 0.0 and s_min > 1e-12 else sig / (sig * sig + lam2)
+    dq = ref.dq_nom + ((V_cmd - J @ ref.dq_nom) @ U * w) @ Vt[:m]
     # Exact projector onto the null space of J: right singular vectors with σ ≈ 0 or past rank.
     rank = m
     tiny = 1e-9 * max(s_max, 1.0)
     while rank and float(sig[rank - 1]) <= tiny:
         rank -= 1
     null = Vt[rank:]
-    if null.shape[0] and gains.null_gain > 0.0:
+    if len(null) == 1 and gains.null_gain > 0.0:  # 7 joints, full rank: one null direction
+        v = null[0]
+        dq = dq + (gains.null_gain * float((ref.q_nom - q) @ v)) * v
+    elif len(null) and gains.null_gain > 0.0:
         dq = dq + ((gains.null_gain * (ref.q_nom - q)) @ null.T) @ null
     return ControlOutput(dq, V_err, V_cmd, s_min, cond, math.sqrt(lam2))

@@ -78,21 +78,25 @@ def spline_tangents(P: Array) -> Array:
     return M
 
 
-def _hermite_value(P: Array, M: Array, j: int, u: float) -> Array:
-    """The value alone of :func:`_hermite`."""
-    u2, u3 = u * u, u * u * u
-    out: Array = (2 * u3 - 3 * u2 + 1) * P[j] + (u3 - 2 * u2 + u) * M[j] + (3 * u2 - 2 * u3) * P[j + 1]
-    out += (u3 - u2) * M[j + 1]
+def hermite_pieces(P: Array, M: Array) -> Array:
+    """Per piece of the points P (k, n) with tangents M, its cubic Hermite data stacked as
+    (k − 1, 4, n): [p_j, m_j, p_j+1, m_j+1] (a tick evaluates a piece with one product)."""
+    out: Array = np.stack((P[:-1], M[:-1], P[1:], M[1:]), axis=1)
     return out
 
 
-def _hermite(P: Array, M: Array, j: int, u: float) -> tuple[Array, Array]:
-    """(value, derivative per unit of piece) of the cubic Hermite piece j at u ∈ [0, 1]."""
-    p0, p1, m0, m1 = P[j], P[j + 1], M[j], M[j + 1]
+def _hermite(H: Array, j: int, u: float) -> tuple[Array, Array]:
+    """(value, derivative per unit of piece) of the cubic Hermite piece j of H
+    (:func:`hermite_pieces`) at u ∈ [0, 1]: both from one (2, 4) @ (4, n) product."""
     u2, u3 = u * u, u * u * u
-    q = (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * m0 + (3 * u2 - 2 * u3) * p1 + (u3 - u2) * m1
-    dq = (6 * u2 - 6 * u) * p0 + (3 * u2 - 4 * u + 1) * m0 + (6 * u - 6 * u2) * p1 + (3 * u2 - 2 * u) * m1
-    return q, dq
+    basis = np.array(
+        (
+            (2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, 3 * u2 - 2 * u3, u3 - u2),
+            (6 * u2 - 6 * u, 3 * u2 - 4 * u + 1, 6 * u - 6 * u2, 3 * u2 - 2 * u),
+        )
+    )
+    both = basis @ H[j]
+    return both[0], both[1]
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,8 +137,7 @@ class Segment:
     line: bool = False
     _screws: tuple[Array, ...] = field(default=(), repr=False)
     _twists: tuple[Array, ...] = field(default=(), repr=False)  # Ad(T_a) X per piece
-    _points: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
-    _tangents: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+    _spline_data: Array = field(default_factory=lambda: np.zeros((0, 4, 0)), repr=False)
 
     def __post_init__(self) -> None:
         if len(self.poses) < 2 or len(self.poses) != len(self.q_path):
@@ -149,9 +152,9 @@ class Segment:
         object.__setattr__(self, "_screws", screws)
         twists = tuple(adjoint(a) @ X for a, X in zip(self.poses[:-1], screws, strict=True))
         object.__setattr__(self, "_twists", twists)
-        if self.line:  # the spline's points and tangents, once (a tick reads them)
-            object.__setattr__(self, "_points", np.array(self.q_path, dtype=np.float64))
-            object.__setattr__(self, "_tangents", spline_tangents(self._points))
+        if self.line:  # the spline's pieces, once (a tick reads them)
+            P = np.array(self.q_path, dtype=np.float64)
+            object.__setattr__(self, "_spline_data", hermite_pieces(P, spline_tangents(P)))
 
     @property
     def pieces(self) -> int:
@@ -189,7 +192,7 @@ class Segment:
         T_d = self.poses[j] @ exp6(self._screws[j] * u)
         V_d = self._twists[j] * (sd * m)
         if self.line and m > 1:
-            q_nom, dq_du = _hermite(self._points, self._tangents, j, u)
+            q_nom, dq_du = _hermite(self._spline_data, j, u)
             return Reference(T_d, V_d, q_nom, dq_du * (sd * m), self.name, s, sd, sdd)
         step = self.q_path[j + 1] - self.q_path[j]
         q_nom = self.q_path[j] + step * u
@@ -228,7 +231,7 @@ class JointSegment:
     scaling: str = "quintic"
     spline: bool = True
     _points: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
-    _tangents: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
+    _spline_data: Array = field(default_factory=lambda: np.zeros((0, 4, 0)), repr=False)
 
     def __post_init__(self) -> None:
         if len(self.q_path) < 2:
@@ -241,7 +244,7 @@ class JointSegment:
             )
         P = np.array(self.q_path, dtype=np.float64)
         object.__setattr__(self, "_points", P)
-        object.__setattr__(self, "_tangents", spline_tangents(P))
+        object.__setattr__(self, "_spline_data", hermite_pieces(P, spline_tangents(P)))
 
     @property
     def pieces(self) -> int:
@@ -278,7 +281,7 @@ class JointSegment:
         p0, p1 = self._points[j], self._points[j + 1]
         if not self.spline or m == 1:
             return p0 + (p1 - p0) * u, (p1 - p0) * m
-        q, dq = _hermite(self._points, self._tangents, j, u)
+        q, dq = _hermite(self._spline_data, j, u)
         return q, dq * m
 
     def samples(self, per_piece: int = 8) -> Array:
@@ -324,7 +327,7 @@ class JointSegment:
         if not self.spline or m == 1:
             out: Array = p0 + (p1 - p0) * u
             return out
-        return _hermite_value(self._points, self._tangents, j, u)
+        return _hermite(self._spline_data, j, u)[0]
 
     def sample(self, t: float, T_d: Array | None = None) -> Reference:
         """The reference at local time t [s] (clamped to the segment); ``T_d``, when given, is
