@@ -80,7 +80,10 @@ class KinematicSim(BackendBase):
         self._q = np.clip(q_init, model.q_min, model.q_max)
         self._dq = np.zeros(model.n)
         self._rest = np.zeros(model.n)  # the target when no command is in force
-        self._q_lo, self._q_hi = model.q_min - 1e-9, model.q_max + 1e-9  # what counts as out of limits
+        # What counts as out of limits, and the limits, as floats for the per-command tests.
+        self._lo_list = (model.q_min - 1e-9).tolist()
+        self._hi_list = (model.q_max + 1e-9).tolist()
+        self._q_min_list, self._q_max_list = model.q_min.tolist(), model.q_max.tolist()
         self.lag = lag
         self.latency = latency
         self.gripper_time = gripper_time
@@ -217,8 +220,11 @@ class KinematicSim(BackendBase):
         self._advance(now)
         # The target is not integrated here (it is recorded), the velocity is.
         dq, q_target = command.dq, command.q
-        self.targets.append((now, q_target.copy(), dq.copy()))
-        if ((q_target < self._q_lo) | (q_target > self._q_hi)).any():
+        dq = dq.copy()  # the sim's own (the caller may reuse its array); nothing writes to it
+        self.targets.append((now, q_target.copy(), dq))
+        # Seven floats: a Python pass costs less than four numpy calls (the dry run's every tick).
+        lo, hi = self._lo_list, self._hi_list
+        if not all(a <= x <= b for x, a, b in zip(q_target.tolist(), lo, hi, strict=True)):
             self.out_of_limit_targets += 1
         self.commands_received += 1
         if "power_loss" in self._faults:
@@ -268,9 +274,13 @@ class KinematicSim(BackendBase):
         else:
             dq_new = target
             q = self._q + target * h
-        clipped = np.minimum(np.maximum(q, self.model.q_min), self.model.q_max)
-        dq_new = np.where(clipped != q, 0.0, dq_new)
-        self._q, self._dq = clipped, dq_new
+        # A joint that reaches its limit stops there (the common case, none does, in floats).
+        lo, hi = self._q_min_list, self._q_max_list
+        if not all(a <= x <= b for x, a, b in zip(q.tolist(), lo, hi, strict=True)):
+            clipped = np.minimum(np.maximum(q, self.model.q_min), self.model.q_max)
+            dq_new = np.where(clipped != q, 0.0, dq_new)
+            q = clipped
+        self._q, self._dq = q, dq_new
         if self.gripper_time > 0.0:
             step = h / self.gripper_time
             self._gripper += max(-step, min(step, self._gripper_target - self._gripper))

@@ -408,7 +408,8 @@ class Supervisor:
         """V_d alone at state time ``tau`` (what the midpoint law needs of the next half step)."""
         traj = self._playing
         if traj is not None:
-            return traj.twist(tau) * speed
+            V = traj.twist(tau)
+            return V if speed == 1.0 else V * speed
         return np.zeros(6)
 
     # ------------------------------------------------------------------ the gripper

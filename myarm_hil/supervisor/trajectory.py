@@ -85,6 +85,18 @@ def hermite_pieces(P: Array, M: Array) -> Array:
     return out
 
 
+def linear_pieces(P: Array) -> Array:
+    """Per piece of the points P (k, n): [p_j, p_j+1 − p_j] stacked as (k − 1, 2, n)."""
+    out: Array = np.stack((P[:-1], np.diff(P, axis=0)), axis=1)
+    return out
+
+
+def _linear(L: Array, j: int, u: float, rate: float) -> tuple[Array, Array]:
+    """(p_j + u Δ_j, rate · Δ_j) of the pieces L (:func:`linear_pieces`) in one product."""
+    both = np.array(((1.0, u), (0.0, rate))) @ L[j]
+    return both[0], both[1]
+
+
 def _hermite(H: Array, j: int, u: float) -> tuple[Array, Array]:
     """(value, derivative per unit of piece) of the cubic Hermite piece j of H
     (:func:`hermite_pieces`) at u ∈ [0, 1]: both from one (2, 4) @ (4, n) product."""
@@ -138,6 +150,7 @@ class Segment:
     _screws: tuple[Array, ...] = field(default=(), repr=False)
     _twists: tuple[Array, ...] = field(default=(), repr=False)  # Ad(T_a) X per piece
     _spline_data: Array = field(default_factory=lambda: np.zeros((0, 4, 0)), repr=False)
+    _linear_data: Array = field(default_factory=lambda: np.zeros((0, 2, 0)), repr=False)
 
     def __post_init__(self) -> None:
         if len(self.poses) < 2 or len(self.poses) != len(self.q_path):
@@ -152,8 +165,10 @@ class Segment:
         object.__setattr__(self, "_screws", screws)
         twists = tuple(adjoint(a) @ X for a, X in zip(self.poses[:-1], screws, strict=True))
         object.__setattr__(self, "_twists", twists)
-        if self.line:  # the spline's pieces, once (a tick reads them)
-            P = np.array(self.q_path, dtype=np.float64)
+        # The nominal joints' pieces, once (a tick reads them): a spline's on a line, else linear.
+        P = np.array(self.q_path, dtype=np.float64)
+        object.__setattr__(self, "_linear_data", linear_pieces(P))
+        if self.line:
             object.__setattr__(self, "_spline_data", hermite_pieces(P, spline_tangents(P)))
 
     @property
@@ -194,9 +209,7 @@ class Segment:
         if self.line and m > 1:
             q_nom, dq_du = _hermite(self._spline_data, j, u)
             return Reference(T_d, V_d, q_nom, dq_du * (sd * m), self.name, s, sd, sdd)
-        step = self.q_path[j + 1] - self.q_path[j]
-        q_nom = self.q_path[j] + step * u
-        dq_nom = step * (sd * m)
+        q_nom, dq_nom = _linear(self._linear_data, j, u, sd * m)
         return Reference(T_d, V_d, q_nom, dq_nom, self.name, s, sd, sdd)
 
     def twist(self, t: float) -> Array:
@@ -230,8 +243,8 @@ class JointSegment:
     model: ArmModel
     scaling: str = "quintic"
     spline: bool = True
-    _points: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
     _spline_data: Array = field(default_factory=lambda: np.zeros((0, 4, 0)), repr=False)
+    _linear_data: Array = field(default_factory=lambda: np.zeros((0, 2, 0)), repr=False)
 
     def __post_init__(self) -> None:
         if len(self.q_path) < 2:
@@ -243,7 +256,7 @@ class JointSegment:
                 self.name, f"unknown time scaling {self.scaling!r}; allowed: {', '.join(SCALINGS)}"
             )
         P = np.array(self.q_path, dtype=np.float64)
-        object.__setattr__(self, "_points", P)
+        object.__setattr__(self, "_linear_data", linear_pieces(P))
         object.__setattr__(self, "_spline_data", hermite_pieces(P, spline_tangents(P)))
 
     @property
@@ -278,9 +291,8 @@ class JointSegment:
         x = min(max(s, 0.0), 1.0) * m
         j = min(int(x), m - 1)
         u = x - j
-        p0, p1 = self._points[j], self._points[j + 1]
         if not self.spline or m == 1:
-            return p0 + (p1 - p0) * u, (p1 - p0) * m
+            return _linear(self._linear_data, j, u, m)
         q, dq = _hermite(self._spline_data, j, u)
         return q, dq * m
 
@@ -305,15 +317,17 @@ class JointSegment:
         k = self.pieces * max(16, -(-_TWIST_SAMPLES // self.pieces))
         at = [self.at(i / k) for i in range(k + 1)]
         J = jacobian_from_chains(self.model, chains(self.model, np.array([q for q, _ in at])))
-        W: Array = np.einsum("mij,mj->mi", J, np.array([dq for _, dq in at]))
-        return W
+        W = np.einsum("mij,mj->mi", J, np.array([dq for _, dq in at]))
+        # Per interval [W_i, W_i+1 − W_i] (k, 2, 6): a tick reads it with one product.
+        out: Array = np.stack((W[:-1], np.diff(W, axis=0)), axis=1)
+        return out
 
-    def _twist_per_s(self, s: float) -> Array:
+    def _twist(self, s: float, sd: float) -> Array:
+        """W(s) ṡ, linearly interpolated in the table."""
         W = self._twist_table
-        x = min(max(s, 0.0), 1.0) * (len(W) - 1)
-        i = min(int(x), len(W) - 2)
-        u = x - i
-        out: Array = W[i] + (W[i + 1] - W[i]) * u
+        x = min(max(s, 0.0), 1.0) * len(W)
+        i = min(int(x), len(W) - 1)
+        out: Array = np.array((sd, (x - i) * sd)) @ W[i]
         return out
 
     def fk_q(self, t: float) -> Array:
@@ -323,10 +337,8 @@ class JointSegment:
         x = min(max(time_scaling(self.scaling, t, self.duration)[0], 0.0), 1.0) * m
         j = min(int(x), m - 1)
         u = x - j
-        p0, p1 = self._points[j], self._points[j + 1]
         if not self.spline or m == 1:
-            out: Array = p0 + (p1 - p0) * u
-            return out
+            return _linear(self._linear_data, j, u, m)[0]
         return _hermite(self._spline_data, j, u)[0]
 
     def sample(self, t: float, T_d: Array | None = None) -> Reference:
@@ -335,12 +347,12 @@ class JointSegment:
         s, sd, sdd = time_scaling(self.scaling, t, self.duration)
         q, dq_ds = self.at(s)
         T = fk(self.model, q) if T_d is None else T_d
-        return Reference(T, self._twist_per_s(s) * sd, q, dq_ds * sd, self.name, s, sd, sdd)
+        return Reference(T, self._twist(s, sd), q, dq_ds * sd, self.name, s, sd, sdd)
 
     def twist(self, t: float) -> Array:
         """V_d alone at local time t (the controller's midpoint feed-forward)."""
         s, sd, _ = time_scaling(self.scaling, t, self.duration)
-        return self._twist_per_s(s) * sd
+        return self._twist(s, sd)
 
     def with_duration(self, duration: float) -> JointSegment:
         out = JointSegment(self.name, self.q_path, duration, self.model, self.scaling, self.spline)
