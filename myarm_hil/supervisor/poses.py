@@ -205,11 +205,12 @@ def _solve_batch(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: li
 def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list[float]) -> list[IKResult]:
     """:func:`_solve`'s search for every target at once, with the same candidates and choices.
 
-    Newton runs (50 steps) from each target's four starts and :data:`FIRST_GUESS` (the retry
-    each of ``_solve``'s ik calls makes) in one batch; the two best converged by score less the
-    seed cost, and the solutions its fallbacks would widen (from FIRST_GUESS when it converged
-    within the 10 steps of the widening call's retry; from the seed, start 0), walk their
-    self-motion in one batch; then each target's choice in ``_solve``'s order.
+    Newton runs (``_START_STEPS``) from each target's four starts and :data:`FIRST_GUESS` (the
+    retry each of ``_solve``'s ik calls makes) in one batch; the two best converged by score less
+    the seed cost walk their self-motion in one batch, then, for the targets whose choice needs
+    them, the solutions its fallbacks would widen (from FIRST_GUESS when it converged within the
+    10 steps of the widening call's retry; from the seed, start 0) in a second; then each
+    target's choice in ``_solve``'s order.
     """
     ctx = pc.safety
     model = ctx.model
@@ -245,7 +246,6 @@ def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list
         value[c] = _scores(ctx, res.q[c], res.chains[:, c]) - seed_cost
     # What _solve would widen, per target: its two best, then its fallbacks' solutions.
     plans: list[tuple[list[int], int | None, list[int]]] = []
-    walk: list[int] = []
     for j in range(len(live)):
         base = j * k
         fg_row = base + 4 if fg and conv[base + 4] else None
@@ -254,22 +254,38 @@ def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list
         retry = fg_row if fg_row is not None and res.iterations[fg_row] < 10 else None
         fallback = [r for r in (base if conv[base] else None, fg_row) if r is not None]
         plans.append((top, retry, fallback))
-        walk.extend(r for r in (*top, retry, *fallback) if r is not None and r not in walk)
     widened: dict[int, _Widened] = {}  # Newton row → its solution moved along the self-motion
-    if walk:
-        rows = np.array(walk)
-        w = widen_margin_batch(
-            model, T_rows[rows], res.q[rows], lambda Q, C: _scores(ctx, Q, C), ceiling=_ENOUGH_MARGIN
-        )
-        sc = _scores(ctx, w.q, w.chains).tolist()
-        jm = np.minimum(w.q - model.q_min, model.q_max - w.q).min(axis=1).tolist()
-        ep, er = w.position_error.tolist(), w.rotation_error.tolist()
-        for i, r in enumerate(walk):
-            widened[r] = _Widened(w.q[i], jm[i], sc[i], ep[i], er[i])
+    # The two best first; _choose looks at the retry only for a best row short of the margin and
+    # at the fallbacks only when no best row keeps it, so those walk (in a second batch) only then.
+    _widen(ctx, T_rows, res.q, [r for top, _, _ in plans for r in top], widened)
+    later: list[int] = []
+    for j, (top, retry, fallback) in enumerate(plans):
+        keep = [widened[r].margin >= margins[live[j]] for r in top]
+        if not all(keep) or not top:
+            later.extend(r for r in (retry, *(fallback if not any(keep) else ())) if r is not None)
+    _widen(ctx, T_rows, res.q, later, widened)
     for j, i in enumerate(live):
         top, retry, fallback = plans[j]
         out[i] = _choose(model, res, widened, top, retry, fallback, margins[i], j * k, k)
     return [r for r in out if r is not None]
+
+
+def _widen(ctx: SafetyContext, T_rows: Array, Q: Array, rows: list[int], out: dict[int, _Widened]) -> None:
+    """The Newton solutions Q[r] of ``rows`` not yet in ``out`` walked along their self-motion
+    in one batch (:func:`widen_margin_batch`, to :func:`_scores`), into ``out``."""
+    walk = list(dict.fromkeys(r for r in rows if r not in out))
+    if not walk:
+        return
+    model = ctx.model
+    idx = np.array(walk)
+    w = widen_margin_batch(
+        model, T_rows[idx], Q[idx], lambda Q, C: _scores(ctx, Q, C), ceiling=_ENOUGH_MARGIN
+    )
+    sc = _scores(ctx, w.q, w.chains).tolist()
+    jm = np.minimum(w.q - model.q_min, model.q_max - w.q).min(axis=1).tolist()
+    ep, er = w.position_error.tolist(), w.rotation_error.tolist()
+    for i, r in enumerate(walk):
+        out[r] = _Widened(w.q[i], jm[i], sc[i], ep[i], er[i])
 
 
 def _choose(
