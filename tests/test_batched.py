@@ -17,13 +17,14 @@ from myarm_hil.config.scene import SceneConfig
 from myarm_hil.errors import KinematicsError
 from myarm_hil.kinematics import ArmModel, fk, ik, joint_margin, space_jacobian
 from myarm_hil.kinematics.arm import chains, jacobian_from_chains, joint_transforms
-from myarm_hil.kinematics.ik import ik_batch, widen_margin_batch
+from myarm_hil.kinematics.ik import IKBatch, IKResult, ik_batch, widen_margin_batch
 from myarm_hil.kinematics.lie import cross_rows, exp6, log6, log6_batch, pose_error
-from myarm_hil.supervisor.poses import PoseSearch, _tenths
+from myarm_hil.supervisor.poses import PoseSearch, _tenths, _Widened
 from myarm_hil.supervisor.safety import SafetyContext, body_clearance, body_clearance_batch
 from myarm_hil.supervisor.scene import insertion_axis, task_poses
 
 ik_module = importlib.import_module("myarm_hil.kinematics.ik")
+poses_module = importlib.import_module("myarm_hil.supervisor.poses")
 
 REPORT = load_robot()
 VENDOR = load_robot(DATA_DIR / "robot-vendor-urdf.toml")
@@ -252,3 +253,47 @@ def test_rows_already_at_the_scores_ceiling_are_not_walked() -> None:
     w = widen_margin_batch(REPORT, T[ok], res.q[ok], flat, ceiling=0.2)
     np.testing.assert_array_equal(w.q, res.q[ok])
     assert (w.iterations == 0).all()
+
+
+@pytest.mark.parametrize("hole_rpy", ["[0, 45, 0]", "[-15, 45, 0]", "[30, 45, 0]"])
+def test_widening_the_fallbacks_only_when_needed_chooses_what_widening_every_row_does(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, hole_rpy: str
+) -> None:
+    # The pose search widens the retry and fallback rows only for the targets whose choice looks
+    # at them; every choice must be the one made with every row widened.
+    scene = edited(tmp_path, HOLE, HOLE.replace("[0, 45, 0]", hole_rpy))
+    walks: list[tuple[SafetyContext, np.ndarray, np.ndarray]] = []
+    widen, choose = poses_module._widen, poses_module._choose
+    checked = 0
+
+    def recording_widen(
+        ctx: SafetyContext, T_rows: np.ndarray, Q: np.ndarray, rows: list[int], out: dict[int, _Widened]
+    ) -> None:
+        walks.append((ctx, T_rows, Q))
+        widen(ctx, T_rows, Q, rows, out)
+
+    def checking_choose(
+        model: ArmModel,
+        res: IKBatch,
+        widened: dict[int, _Widened],
+        top: list[int],
+        retry: int | None,
+        fallback: list[int],
+        *rest: float,
+    ) -> IKResult:
+        nonlocal checked
+        got = choose(model, res, widened, top, retry, fallback, *rest)
+        ctx, T_rows, Q = walks[-1]
+        every = dict(widened)
+        widen(ctx, T_rows, Q, [r for r in (*top, retry, *fallback) if r is not None], every)
+        want = choose(model, res, every, top, retry, fallback, *rest)
+        assert (got.status, got.reason) == (want.status, want.reason)
+        np.testing.assert_allclose(got.q, want.q, atol=1e-12)
+        checked += 1
+        return got
+
+    monkeypatch.setattr(poses_module, "_widen", recording_widen)
+    monkeypatch.setattr(poses_module, "_choose", checking_choose)
+    search = PoseSearch(REPORT, scene, CFG)
+    search.resolve(search.candidates()[0], 0)
+    assert checked > 20
