@@ -435,6 +435,12 @@ def _dls_rows(J: Array, V: Array, lam2: float) -> Array:
 
 _EYE6 = np.eye(6)
 
+# Newton steps back onto the pose from a step along the self-motion: the projections converge in
+# 1–2 (the step is at most 0.2 rad along the curve's tangent), so a row still off after 6 is a
+# failed step; the batch runs as long as its slowest row (20, the single-row walk's, cost a
+# whole walk step's worth of Newton steps for one row that never converged).
+_WALK_STEPS = 6
+
 
 def widen_margin_batch(
     model: ArmModel,
@@ -484,7 +490,7 @@ def widen_margin_batch(
         steps[a] += 1
         ha = h[a]
         q_try = np.minimum(np.maximum(qc[a] + direction[a] * ha[:, None], model.q_min), model.q_max)
-        res = _newton_batch(model, T_w[a], q_try, tol_position, tol_rotation, 20)
+        res = _newton_batch(model, T_w[a], q_try, tol_position, tol_rotation, _WALK_STEPS)
         v = np.full(a.size, -math.inf)
         ok = res.converged
         if np.count_nonzero(ok):
