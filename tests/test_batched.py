@@ -297,3 +297,59 @@ def test_widening_the_fallbacks_only_when_needed_chooses_what_widening_every_row
     search = PoseSearch(REPORT, scene, CFG)
     search.resolve(search.candidates()[0], 0)
     assert checked > 20
+
+
+def step_by_step_walk(
+    model: ArmModel, T: np.ndarray, Q: np.ndarray, score: ik_module.BatchScore
+) -> tuple[np.ndarray, np.ndarray]:
+    """widen_margin_batch's walk one step per Newton batch, as it was before it tried each
+    row's halving ladder at once: the reference for the ladder."""
+    m = len(Q)
+    C0 = chains(model, Q)
+    d0 = ik_module._null_directions(jacobian_from_chains(model, C0))
+    origin = np.concatenate((np.arange(m), np.arange(m)))
+    q0, T_w, direction = Q[origin], T[origin], np.concatenate((d0, -d0))
+    best, best_q, qc = score(Q, C0)[origin], q0.copy(), q0.copy()
+    h, steps = np.full(2 * m, 0.1), np.zeros(2 * m, dtype=int)
+    restarted, moved = np.zeros(2 * m, dtype=bool), np.zeros(2 * m, dtype=bool)
+    alive = np.isfinite(direction).all(axis=1)
+    while alive.any():
+        a = np.flatnonzero(alive)
+        steps[a] += 1
+        ha = h[a]
+        q_try = np.clip(qc[a] + direction[a] * ha[:, None], model.q_min, model.q_max)
+        res = ik_module._newton_batch(model, T_w[a], q_try, 1e-7, 1e-7, ik_module._WALK_STEPS)
+        v = np.full(a.size, -math.inf)
+        ok = res.converged
+        dist = np.sqrt(((res.q[ok] - q0[a[ok]]) ** 2).sum(axis=1))
+        v[ok] = score(res.q[ok], res.chains[:, ok]) - ik_module._SELF_MOTION_COST * dist
+        better = v > best[a] + 1e-9
+        b = a[better]
+        qc[b] = best_q[b] = res.q[better]
+        best[b], moved[b] = v[better], True
+        J = jacobian_from_chains(model, res.chains[:, better])
+        direction[b] = ik_module._project_null(J, direction[b])
+        ha = np.where(better, np.minimum(2.0 * ha, 0.2), 0.5 * ha)
+        h[a] = ha
+        ended = a[ha <= 0.01]
+        again = ended[moved[ended] & ~restarted[ended]]
+        h[again], restarted[again] = 0.1, True
+        alive[ended] = False
+        alive[again] = True
+    pick = np.where(best[m:] > best[:m], np.arange(m, 2 * m), np.arange(m))
+    return best_q[pick], steps[:m] + steps[m:]
+
+
+def test_the_walk_trying_each_halving_ladder_at_once_is_the_step_by_step_walk(model: ArmModel) -> None:
+    T, seeds = targets_and_seeds(model, 24)
+    res = ik_batch(model, T, seeds)
+    ok = np.flatnonzero(res.converged)
+
+    def margins(Q: np.ndarray, C: np.ndarray) -> np.ndarray:
+        return np.minimum(Q - model.q_min, model.q_max - Q).min(axis=1)
+
+    w = widen_margin_batch(model, T[ok], res.q[ok], margins)
+    q, steps = step_by_step_walk(model, T[ok], res.q[ok], margins)
+    np.testing.assert_allclose(w.q, q, atol=1e-12)
+    np.testing.assert_array_equal(w.iterations, steps)
+    assert (steps > 8).sum() > len(ok) // 3  # most walks moved, some more than once

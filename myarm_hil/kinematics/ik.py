@@ -440,6 +440,8 @@ _EYE6 = np.eye(6)
 # failed step; the batch runs as long as its slowest row (20, the single-row walk's, cost a
 # whole walk step's worth of Newton steps for one row that never converged).
 _WALK_STEPS = 6
+# The walk's step sizes after 0, 1, … failed steps from one point (h ≤ 0.2: five at most).
+_LADDER = 0.5 ** np.arange(5.0)
 
 
 def widen_margin_batch(
@@ -487,28 +489,37 @@ def widen_margin_batch(
     alive: BoolArray = np.asarray(np.isfinite(direction).all(axis=1) & (s0 < ceiling)[origin])
     while np.count_nonzero(alive):
         a = np.flatnonzero(alive)
-        steps[a] += 1
-        ha = h[a]
-        q_try = np.minimum(np.maximum(qc[a] + direction[a] * ha[:, None], model.q_min), model.q_max)
-        res = _newton_batch(model, T_w[a], q_try, tol_position, tol_rotation, _WALK_STEPS)
-        v = np.full(a.size, -math.inf)
+        # A failed step only halves h, so the steps a row would try from qc until one is better
+        # (h, h/2, … while above 0.01) are all known now: try its whole ladder in one batch.
+        ladder = h[a][:, None] * _LADDER
+        tried = ladder > 0.01
+        tried[:, 0] = True
+        r, j = np.nonzero(tried)
+        hr = ladder[r, j]
+        q_try = np.minimum(np.maximum(qc[a[r]] + direction[a[r]] * hr[:, None], model.q_min), model.q_max)
+        res = _newton_batch(model, T_w[a[r]], q_try, tol_position, tol_rotation, _WALK_STEPS)
+        v = np.full(r.size, -math.inf)
         ok = res.converged
         if np.count_nonzero(ok):
-            dist = np.sqrt(((res.q[ok] - q0[a[ok]]) ** 2).sum(axis=1))
+            dist = np.sqrt(((res.q[ok] - q0[a[r[ok]]]) ** 2).sum(axis=1))
             v[ok] = score(res.q[ok], res.chains[:, ok]) - _SELF_MOTION_COST * dist
-        better = v > best[a] + 1e-9
-        if np.count_nonzero(better):
-            b = a[better]
-            qc[b] = best_q[b] = res.q[better]
-            best[b] = v[better]
-            best_C[:, b] = res.chains[:, better]
-            best_ep[b], best_er[b] = res.position_error[better], res.rotation_error[better]
+        better = np.zeros(tried.shape, dtype=bool)
+        better[r, j] = v > best[a[r]] + 1e-9
+        win = better.any(axis=1)
+        first = better.argmax(axis=1)  # the step the sequential walk takes: the first better one
+        steps[a] += np.where(win, first + 1, tried.sum(axis=1))
+        if np.count_nonzero(win):
+            b = a[win]
+            t = np.flatnonzero(better[r, j] & (j == first[r]))  # the winning trial of each row
+            qc[b] = best_q[b] = res.q[t]
+            best[b] = v[t]
+            best_C[:, b] = res.chains[:, t]
+            best_ep[b], best_er[b] = res.position_error[t], res.rotation_error[t]
             moved[b] = True
             # The curve's direction at the new point: the last one projected onto J's null space.
-            direction[b] = _project_null(jacobian_from_chains(model, res.chains[:, better]), direction[b])
-        ha = np.where(better, np.minimum(2.0 * ha, 0.2), 0.5 * ha)
-        h[a] = ha
-        ended = a[ha <= 0.01]
+            direction[b] = _project_null(jacobian_from_chains(model, res.chains[:, t]), direction[b])
+            h[b] = np.minimum(2.0 * ladder[win, first[win]], 0.2)
+        ended = a[~win]
         again = ended[moved[ended] & ~restarted[ended]]
         h[again], restarted[again] = 0.1, True
         alive[ended] = False
