@@ -54,9 +54,10 @@ SEARCH_RATE_HZ = 20.0
 # run, and the largest joint step between two of them that is still continuous [rad].
 _LINE_SAMPLES = 20
 _LINE_JUMP = 0.5
-# Newton steps from one sample to the next (a twentieth of the path takes 2–4; the batch runs
-# as long as its slowest row, and a row that needs more than this is breaking off).
-_LINE_STEPS = 30
+# Newton steps from one sample to the next (a twentieth of the path takes 2–3 on the tests'
+# scenes; the batch runs as long as its slowest row, and a row that needs more than this is
+# breaking off: those stalled after 11–12 or had not converged after 30, the bound before).
+_LINE_STEPS = 8
 # Segments inside the hole's channel: their tool path must stay the straight line.
 _IN_CHANNEL = frozenset(s.name for s in STEPS if s.in_channel)
 
