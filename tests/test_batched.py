@@ -353,3 +353,31 @@ def test_the_walk_trying_each_halving_ladder_at_once_is_the_step_by_step_walk(mo
     np.testing.assert_allclose(w.q, q, atol=1e-12)
     np.testing.assert_array_equal(w.iterations, steps)
     assert (steps > 8).sum() > len(ok) // 3  # most walks moved, some more than once
+
+
+def test_the_next_depths_are_the_tenths_around_where_the_margin_reaches_the_rule() -> None:
+    two = math.radians(2.0)
+    # The default scene's first grid: 2.01° kept at 23.1 mm, 1.17° at 27.5 mm: 2° is reached at
+    # 23.15 mm, the first tenths after 23.1 mm.
+    got = poses_module._next_depths(0.0231, 0.0275, math.radians(2.01), math.radians(1.17), two)
+    assert got == [0.0232, 0.0233, 0.0234, 0.0235, 0.0236, 0.0237, 0.0238, 0.0239]
+    mid = poses_module._next_depths(0.02, 0.03, math.radians(3.0), math.radians(1.0), two)
+    assert mid == [0.0247, 0.0248, 0.0249, 0.025, 0.0251, 0.0252, 0.0253, 0.0254]  # 2° at 25 mm
+    # No margin known at the failing end (not converged there): the even spread.
+    assert poses_module._next_depths(0.02, 0.025, two, math.nan, two) == _tenths(0.02, 0.025, 8)
+
+
+@pytest.mark.parametrize("hole_rpy", ["[0, 45, 0]", "[0, 0, 0]", "[-5, 40, 0]", "[30, 45, 0]"])
+def test_the_depth_search_finds_the_depth_the_even_spread_found(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, hole_rpy: str
+) -> None:
+    scene = edited(tmp_path, HOLE, HOLE.replace("[0, 45, 0]", hole_rpy))
+
+    def depth_and_notes() -> tuple[float, list[str]]:
+        search = PoseSearch(REPORT, scene, CFG)
+        poses, _, notes = search.resolve(search.candidates()[0], 0)
+        return poses.depth, notes
+
+    got = depth_and_notes()
+    monkeypatch.setattr(poses_module, "_next_depths", lambda lo, hi, *_: _tenths(lo, hi, 8))
+    assert got == depth_and_notes()

@@ -18,6 +18,7 @@ walk; the depth search tries a grid of depths per batch. The search on the way t
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -605,7 +606,7 @@ def _worst_joint_text(
 
 
 # Depths per batch of the insertion-depth search: the 40 mm of the default scene to whole tenths
-# of a millimetre in three batches (a bisection takes eleven solves one after the other).
+# of a millimetre in two batches (a bisection takes eleven solves one after the other).
 _DEPTH_GRID = 8
 
 
@@ -620,9 +621,9 @@ def _deepest(
 ) -> tuple[float, Array]:
     """The deepest place pose with ``margin`` of joint margin, from ``lo`` [m] (which must keep
     it) to the centred depth: ``_DEPTH_GRID`` depths in one batch, then as many inside the
-    bracket where the margin was lost, until it holds no whole tenth of a millimetre (as the
-    notes print depths). Each grid is seeded from the solution at its shallow end; the depth
-    kept is the last before the first that fails."""
+    bracket where the margin was lost (:func:`_next_depths`), until it holds no whole tenth of a
+    millimetre (as the notes print depths). Each grid is seeded from the solution at its shallow
+    end; the depth kept is the last before the first that fails."""
     T_lo = task_poses(scene, gy, py, lo).tool["place"]
     r_lo = _solve_batch(pc, [T_lo], [seed], [margin])[0]
     if not r_lo.ok:
@@ -630,7 +631,8 @@ def _deepest(
         raise UnreachableError("place", f"at the minimum insertion depth {lo * 1000:.1f} mm: {why}")
     hi = centred_depth(scene)
     axis = insertion_axis(scene)
-    depth, q = lo, r_lo.q
+    depth, q, m_depth = lo, r_lo.q, r_lo.margin
+    fail, m_fail = math.inf, math.nan  # the shallowest depth known to fail, and its margin
     grid = [*_tenths(lo, lo + (hi - lo) * (_DEPTH_GRID - 1) / _DEPTH_GRID, _DEPTH_GRID - 1), hi]
     while grid:
         Ts = []
@@ -638,16 +640,30 @@ def _deepest(
             T = T_lo.copy()
             T[:3, 3] += axis * (d - lo)
             Ts.append(T)
-        top = math.inf
         for d, r in zip(grid, _solve_batch(pc, Ts, [q] * len(grid), [margin] * len(grid)), strict=True):
             if not r.ok:
-                top = d
+                fail, m_fail = d, r.margin if r.status is IKStatus.MARGIN else math.nan
                 break
-            depth, q = d, r.q
+            depth, q, m_depth = d, r.q, r.margin
         if depth >= hi:
             break
-        grid = _tenths(depth, min(top, hi), _DEPTH_GRID)
+        grid = _next_depths(depth, min(fail, hi), m_depth, m_fail, margin)
     return depth, q
+
+
+def _next_depths(lo: float, hi: float, m_lo: float, m_hi: float, margin: float) -> list[float]:
+    """The next grid of the depth search in (lo, hi) [m], lo keeping ``margin`` with m_lo and hi
+    short of it with m_hi (NaN: not known): the ``_DEPTH_GRID`` whole tenths of a millimetre
+    around the depth where the margin, taken as linear in the depth between them, reaches
+    ``margin`` (it changes smoothly: the bracket then holds no tenth after one batch, where the
+    even spread takes two); without m_hi, :func:`_tenths`' even spread."""
+    if not m_lo >= margin > m_hi:
+        return _tenths(lo, hi, _DEPTH_GRID)
+    every = _tenths(lo, hi, 10**6)
+    cross = lo + (m_lo - margin) / (m_lo - m_hi) * (hi - lo)
+    start = bisect.bisect(every, cross) - _DEPTH_GRID // 2
+    start = max(0, min(start, len(every) - _DEPTH_GRID))
+    return every[start : start + _DEPTH_GRID]
 
 
 def _tenths(lo: float, hi: float, count: int) -> list[float]:
