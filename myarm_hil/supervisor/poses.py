@@ -98,6 +98,15 @@ class _Planning:
 
     safety: SafetyContext
     cache: dict[tuple[bytes, float, bool], IKResult] = field(default_factory=dict)
+    poses: dict[tuple[float, float, float], TaskPoses] = field(default_factory=dict)
+
+    def task_poses(self, scene: SceneConfig, gy: float, py: float, depth: float) -> TaskPoses:
+        """:func:`task_poses`, once per (yaws, depth) of the call (the scan's grasp side and the
+        depth search meet those of the place side again)."""
+        key = (gy, py, depth)
+        if key not in self.poses:
+            self.poses[key] = task_poses(scene, gy, py, depth)
+        return self.poses[key]
 
 
 @dataclass(frozen=True, eq=False)
@@ -434,10 +443,10 @@ def _scan(
     order with why. The grasp side of every grasp yaw is solved first, then the place side of
     every pair whose grasp side holds (:func:`_chains`: in batches unless ``thorough``)."""
     home = {"home": pc.safety.model.home_q}
-    g_poses = [task_poses(scene, gy, 0.0, depth) for gy in yaws[0]]
+    g_poses = [pc.task_poses(scene, gy, 0.0, depth) for gy in yaws[0]]
     grasp = _chains(pc, g_poses, GRASP_SIDE, [home] * len(g_poses), margins, thorough=thorough)
     pairs = [(g, gy, py) for g, gy in zip(grasp, yaws[0], strict=True) if g.ok for py in yaws[1]]
-    p_poses = [task_poses(scene, gy, py, depth) for _, gy, py in pairs]
+    p_poses = [pc.task_poses(scene, gy, py, depth) for _, gy, py in pairs]
     p_solved = [g.q for g, _, _ in pairs]
     place = iter(_chains(pc, p_poses, PLACE_SIDE, p_solved, margins, thorough=thorough))
     found: list[Candidate] = []
@@ -552,7 +561,7 @@ class PoseSearch:
         depth = self.depth0
         if self.scene.insertion_depth is None:
             depth = _deepen(self.pc, self.scene, gy, py, qs, self.depth0, notes)
-        return task_poses(self.scene, gy, py, depth), qs, notes
+        return self.pc.task_poses(self.scene, gy, py, depth), qs, notes
 
 
 def _deepen(
@@ -570,7 +579,7 @@ def _deepen(
     qs["place"] = q_place
     # The rest of the place side again, from the deeper place (one branch for the insertion);
     # from a waypoint the quick search missed on, the thorough one before a refusal.
-    poses = task_poses(scene, gy, py, depth)
+    poses = pc.task_poses(scene, gy, py, depth)
     margin = pc.safety.cfg.plan_min_joint_margin
     rest = PLACE_SIDE[1:]
     chain = _chains(pc, [poses], rest, [qs], dict.fromkeys(rest, margin), thorough=False)[0]
@@ -624,7 +633,7 @@ def _deepest(
     bracket where the margin was lost (:func:`_next_depths`), until it holds no whole tenth of a
     millimetre (as the notes print depths). Each grid is seeded from the solution at its shallow
     end; the depth kept is the last before the first that fails."""
-    T_lo = task_poses(scene, gy, py, lo).tool["place"]
+    T_lo = pc.task_poses(scene, gy, py, lo).tool["place"]
     r_lo = _solve_batch(pc, [T_lo], [seed], [margin])[0]
     if not r_lo.ok:
         why = _rule_reason(pc.safety.model, T_lo, seed, margin, r_lo)
