@@ -381,3 +381,13 @@ def test_the_depth_search_finds_the_depth_the_even_spread_found(
     got = depth_and_notes()
     monkeypatch.setattr(poses_module, "_next_depths", lambda lo, hi, *_: _tenths(lo, hi, 8))
     assert got == depth_and_notes()
+
+
+def test_surely_in_reach_only_where_reach_check_finds_the_pose_in_reach(model: ArmModel) -> None:
+    T, _ = targets_and_seeds(model, 40)
+    rng = np.random.default_rng(6)
+    T[::2, :3, 3] *= rng.uniform(1.0, 3.0, size=(20, 1))  # half of them pushed outwards
+    got = ik_module.surely_in_reach(model, T)
+    want = np.array([ik_module.reach_check(model, t) == "" for t in T])
+    assert not (got & ~want).any()
+    assert got.any() and (~want).any() and (got == want).mean() > 0.9

@@ -87,6 +87,21 @@ def reach_check(model: ArmModel, T_s_ee: Array) -> str:
     return ""
 
 
+def surely_in_reach(model: ArmModel, T_s_ee: Array) -> NDArray[np.bool_]:
+    """For poses T_s_ee (m, 4, 4), all at once: True where :func:`reach_check` says '' with room
+    to spare (the wrist centre 1 µm or more inside the reach, beyond any rounding of this
+    batched product); the others must be asked one by one."""
+    named = {c.name: c for c in model.chain}
+    if not {"shoulder", "elbow", "wrist"} <= named.keys():
+        return np.ones(len(T_s_ee), dtype=bool)
+    sh, el, wr = (named[k].p0 for k in ("shoulder", "elbow", "wrist"))
+    reach = float(np.linalg.norm(el - sh) + np.linalg.norm(wr - el))
+    wrist_in_tool = (inv_T(model.M) @ np.append(wr, 1.0))[:3]
+    d = T_s_ee[:, :3, :3] @ wrist_in_tool + T_s_ee[:, :3, 3] - sh
+    out: NDArray[np.bool_] = np.sqrt((d * d).sum(axis=1)) < reach - 1e-6
+    return out
+
+
 def ik(
     model: ArmModel,
     T_target: Array,

@@ -36,6 +36,7 @@ from myarm_hil.kinematics.ik import (
     ik,
     ik_batch,
     reach_check,
+    surely_in_reach,
     widen_margin_batch,
 )
 from myarm_hil.kinematics.lie import Array
@@ -227,8 +228,9 @@ def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list
     n = model.n
     out: list[IKResult | None] = [None] * len(Ts)
     live = []
+    inside = surely_in_reach(model, np.array(Ts)).tolist()
     for i, T in enumerate(Ts):
-        far = reach_check(model, T)
+        far = "" if inside[i] else reach_check(model, T)
         if far:
             home = np.clip(model.home_q, model.q_min, model.q_max)
             out[i] = IKResult(IKStatus.OUT_OF_REACH, home, math.inf, math.inf, -math.inf, 0, 0, far)
