@@ -262,15 +262,15 @@ def test_widening_the_fallbacks_only_when_needed_chooses_what_widening_every_row
     # The pose search widens the retry and fallback rows only for the targets whose choice looks
     # at them; every choice must be the one made with every row widened.
     scene = edited(tmp_path, HOLE, HOLE.replace("[0, 45, 0]", hole_rpy))
-    walks: list[tuple[SafetyContext, np.ndarray, np.ndarray]] = []
+    walks: list[tuple[SafetyContext, np.ndarray, IKBatch]] = []
     widen, choose = poses_module._widen, poses_module._choose
     checked = 0
 
     def recording_widen(
-        ctx: SafetyContext, T_rows: np.ndarray, Q: np.ndarray, rows: list[int], out: dict[int, _Widened]
+        ctx: SafetyContext, T_rows: np.ndarray, start: IKBatch, rows: list[int], out: dict[int, _Widened]
     ) -> None:
-        walks.append((ctx, T_rows, Q))
-        widen(ctx, T_rows, Q, rows, out)
+        walks.append((ctx, T_rows, start))
+        widen(ctx, T_rows, start, rows, out)
 
     def checking_choose(
         model: ArmModel,
@@ -283,9 +283,9 @@ def test_widening_the_fallbacks_only_when_needed_chooses_what_widening_every_row
     ) -> IKResult:
         nonlocal checked
         got = choose(model, res, widened, top, retry, fallback, *rest)
-        ctx, T_rows, Q = walks[-1]
+        ctx, T_rows, start = walks[-1]
         every = dict(widened)
-        widen(ctx, T_rows, Q, [r for r in (*top, retry, *fallback) if r is not None], every)
+        widen(ctx, T_rows, start, [r for r in (*top, retry, *fallback) if r is not None], every)
         want = choose(model, res, every, top, retry, fallback, *rest)
         assert (got.status, got.reason) == (want.status, want.reason)
         np.testing.assert_allclose(got.q, want.q, atol=1e-12)
@@ -352,6 +352,16 @@ def test_the_walk_trying_each_halving_ladder_at_once_is_the_step_by_step_walk(mo
     q, steps = step_by_step_walk(model, T[ok], res.q[ok], margins)
     np.testing.assert_allclose(w.q, q, atol=1e-12)
     np.testing.assert_array_equal(w.iterations, steps)
+    # Given the Newton run's chains and errors, the same walk.
+    start = IKBatch(
+        *(getattr(res, f)[ok] for f in ("q", "converged", "iterations")),
+        res.position_error[ok],
+        res.rotation_error[ok],
+        res.chains[:, ok],
+    )
+    again = widen_margin_batch(model, T[ok], res.q[ok], margins, start=start)
+    np.testing.assert_allclose(again.q, w.q, atol=1e-12)
+    np.testing.assert_array_equal(again.iterations, w.iterations)
     assert (steps > 8).sum() > len(ok) // 3  # most walks moved, some more than once
 
 

@@ -468,6 +468,7 @@ def widen_margin_batch(
     tol_position: float = 1e-7,
     tol_rotation: float = 1e-7,
     ceiling: float = math.inf,
+    start: IKBatch | None = None,
 ) -> IKBatch:
     """:func:`_widen_margin` for every row at once: each converged solution Q[i] (m, n) of
     T_targets[i] moved along its self-motion to the best ``score`` less ``_SELF_MOTION_COST``
@@ -481,11 +482,15 @@ def widen_margin_batch(
     more from its best with a fresh step (the sequential walk's second pass). The better of the
     two ways wins; an arm with no redundancy, or a row at a singularity, keeps its Q. So does a
     row whose score is already ``ceiling``, a value no configuration's score exceeds: moving can
-    only cost (the walk would try its four shrinking steps and keep Q).
+    only cost (the walk would try its four shrinking steps and keep Q). ``start``, the Newton
+    run that gave Q (``start.q`` is Q), saves computing Q's chains and errors again.
     """
     m, n = Q.shape
-    C0 = _chains(model, Q)
-    _, ep0, er0 = _pose_errors(C0[-1], T_targets[:, :3, :3], T_targets[:, :3, 3])
+    if start is not None:
+        C0, ep0, er0 = start.chains, start.position_error, start.rotation_error
+    else:
+        C0 = _chains(model, Q)
+        _, ep0, er0 = _pose_errors(C0[-1], T_targets[:, :3, :3], T_targets[:, :3, 3])
     steps = np.zeros(2 * m, dtype=np.int64)
     if n <= 6 or m == 0:
         return IKBatch(Q.copy(), np.ones(m, dtype=bool), steps[:m], ep0, er0, C0)

@@ -271,29 +271,39 @@ def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list
     widened: dict[int, _Widened] = {}  # Newton row → its solution moved along the self-motion
     # The two best first; _choose looks at the retry only for a best row short of the margin and
     # at the fallbacks only when no best row keeps it, so those walk (in a second batch) only then.
-    _widen(ctx, T_rows, res.q, [r for top, _, _ in plans for r in top], widened)
+    _widen(ctx, T_rows, res, [r for top, _, _ in plans for r in top], widened)
     later: list[int] = []
     for j, (top, retry, fallback) in enumerate(plans):
         keep = [widened[r].margin >= margins[live[j]] for r in top]
         if not all(keep) or not top:
             later.extend(r for r in (retry, *(fallback if not any(keep) else ())) if r is not None)
-    _widen(ctx, T_rows, res.q, later, widened)
+    _widen(ctx, T_rows, res, later, widened)
     for j, i in enumerate(live):
         top, retry, fallback = plans[j]
         out[i] = _choose(model, res, widened, top, retry, fallback, margins[i], j * k, k)
     return [r for r in out if r is not None]
 
 
-def _widen(ctx: SafetyContext, T_rows: Array, Q: Array, rows: list[int], out: dict[int, _Widened]) -> None:
-    """The Newton solutions Q[r] of ``rows`` not yet in ``out`` walked along their self-motion
-    in one batch (:func:`widen_margin_batch`, to :func:`_scores`), into ``out``."""
+def _widen(
+    ctx: SafetyContext, T_rows: Array, res: IKBatch, rows: list[int], out: dict[int, _Widened]
+) -> None:
+    """The Newton solutions res.q[r] of ``rows`` not yet in ``out`` walked along their
+    self-motion in one batch (:func:`widen_margin_batch`, to :func:`_scores`), into ``out``."""
     walk = list(dict.fromkeys(r for r in rows if r not in out))
     if not walk:
         return
     model = ctx.model
-    idx = np.array(walk)
+    x = np.array(walk)
+    start = IKBatch(
+        res.q[x],
+        res.converged[x],
+        res.iterations[x],
+        res.position_error[x],
+        res.rotation_error[x],
+        res.chains[:, x],
+    )
     w = widen_margin_batch(
-        model, T_rows[idx], Q[idx], lambda Q, C: _scores(ctx, Q, C), ceiling=_ENOUGH_MARGIN
+        model, T_rows[x], start.q, lambda Q, C: _scores(ctx, Q, C), ceiling=_ENOUGH_MARGIN, start=start
     )
     sc = _scores(ctx, w.q, w.chains).tolist()
     jm = np.minimum(w.q - model.q_min, model.q_max - w.q).min(axis=1).tolist()
