@@ -401,3 +401,25 @@ def test_surely_in_reach_only_where_reach_check_finds_the_pose_in_reach(model: A
     want = np.array([ik_module.reach_check(model, t) == "" for t in T])
     assert not (got & ~want).any()
     assert got.any() and (~want).any() and (got == want).mean() > 0.9
+
+
+def test_the_default_depth_search_and_the_rest_of_the_place_side_take_two_batches(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The second grid brackets 23.1 mm to a tenth, and its batch also solved the waypoints seeded
+    # from the place at 23.1 mm: the rest of the place side finds them in the cache.
+    search = PoseSearch(REPORT, SCENE, CFG)
+    best = search.candidates()[0]
+    solve_new, batches = poses_module._solve_new, []
+
+    def counting(*args: object) -> list[IKResult]:
+        batches.append(len(args[1]))  # type: ignore[arg-type]
+        return solve_new(*args)  # type: ignore[no-any-return]
+
+    monkeypatch.setattr(poses_module, "_solve_new", counting)
+    poses, qs, _ = search.resolve(best, 0)
+    assert poses.depth == pytest.approx(0.0231, abs=1e-9)
+    assert len(batches) == 2, batches
+    for w in ("place", "retreat"):
+        ep, er = pose_error(poses.tool[w], fk(REPORT, qs[w]))
+        assert ep < 1e-6 and er < 1e-6, w

@@ -644,7 +644,12 @@ def _deepest(
     it) to the centred depth: ``_DEPTH_GRID`` depths in one batch, then as many inside the
     bracket where the margin was lost (:func:`_next_depths`), until it holds no whole tenth of a
     millimetre (as the notes print depths). Each grid is seeded from the solution at its shallow
-    end; the depth kept is the last before the first that fails."""
+    end; the depth kept is the last before the first that fails.
+
+    Each batch also solves the waypoints :func:`_deepen` solves next from the place (those
+    seeded from it, at the plan's margin), at the bracket's shallow end from its solution: when
+    the batch keeps that depth (the last one does, unless it moves the depth) they are in the
+    cache, and the rest of the place side needs no batch of its own for them."""
     T_lo = pc.task_poses(scene, gy, py, lo).tool["place"]
     r_lo = _solve_batch(pc, [T_lo], [seed], [margin])[0]
     if not r_lo.ok:
@@ -655,13 +660,18 @@ def _deepest(
     depth, q, m_depth = lo, r_lo.q, r_lo.margin
     fail, m_fail = math.inf, math.nan  # the shallowest depth known to fail, and its margin
     grid = [*_tenths(lo, lo + (hi - lo) * (_DEPTH_GRID - 1) / _DEPTH_GRID, _DEPTH_GRID - 1), hi]
+    after = [n for n in PLACE_SIDE if seed_of(n) == "place"]
     while grid:
         Ts = []
         for d in grid:  # the place pose moves along the insertion axis with the depth
             T = T_lo.copy()
             T[:3, 3] += axis * (d - lo)
             Ts.append(T)
-        for d, r in zip(grid, _solve_batch(pc, Ts, [q] * len(grid), [margin] * len(grid)), strict=True):
+        at = pc.task_poses(scene, gy, py, depth).tool
+        Ts += [at[n] for n in after]
+        margins = [margin] * len(grid) + [pc.safety.cfg.plan_min_joint_margin] * len(after)
+        found = _solve_batch(pc, Ts, [q] * len(Ts), margins)[: len(grid)]
+        for d, r in zip(grid, found, strict=True):
             if not r.ok:
                 fail, m_fail = d, r.margin if r.status is IKStatus.MARGIN else math.nan
                 break
