@@ -17,13 +17,14 @@ from myarm_hil.config.scene import SceneConfig
 from myarm_hil.errors import KinematicsError
 from myarm_hil.kinematics import ArmModel, fk, ik, joint_margin, space_jacobian
 from myarm_hil.kinematics.arm import chains, jacobian_from_chains, joint_transforms
-from myarm_hil.kinematics.ik import ik_batch, widen_margin_batch
+from myarm_hil.kinematics.ik import IKBatch, IKResult, ik_batch, widen_margin_batch
 from myarm_hil.kinematics.lie import cross_rows, exp6, log6, log6_batch, pose_error
-from myarm_hil.supervisor.poses import PoseSearch, _tenths
+from myarm_hil.supervisor.poses import PoseSearch, _tenths, _Widened
 from myarm_hil.supervisor.safety import SafetyContext, body_clearance, body_clearance_batch
 from myarm_hil.supervisor.scene import insertion_axis, task_poses
 
 ik_module = importlib.import_module("myarm_hil.kinematics.ik")
+poses_module = importlib.import_module("myarm_hil.supervisor.poses")
 
 REPORT = load_robot()
 VENDOR = load_robot(DATA_DIR / "robot-vendor-urdf.toml")
@@ -252,3 +253,173 @@ def test_rows_already_at_the_scores_ceiling_are_not_walked() -> None:
     w = widen_margin_batch(REPORT, T[ok], res.q[ok], flat, ceiling=0.2)
     np.testing.assert_array_equal(w.q, res.q[ok])
     assert (w.iterations == 0).all()
+
+
+@pytest.mark.parametrize("hole_rpy", ["[0, 45, 0]", "[-15, 45, 0]", "[30, 45, 0]"])
+def test_widening_the_fallbacks_only_when_needed_chooses_what_widening_every_row_does(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, hole_rpy: str
+) -> None:
+    # The pose search widens the retry and fallback rows only for the targets whose choice looks
+    # at them; every choice must be the one made with every row widened.
+    scene = edited(tmp_path, HOLE, HOLE.replace("[0, 45, 0]", hole_rpy))
+    walks: list[tuple[SafetyContext, np.ndarray, IKBatch]] = []
+    widen, choose = poses_module._widen, poses_module._choose
+    checked = 0
+
+    def recording_widen(
+        ctx: SafetyContext, T_rows: np.ndarray, start: IKBatch, rows: list[int], out: dict[int, _Widened]
+    ) -> None:
+        walks.append((ctx, T_rows, start))
+        widen(ctx, T_rows, start, rows, out)
+
+    def checking_choose(
+        model: ArmModel,
+        res: IKBatch,
+        widened: dict[int, _Widened],
+        top: list[int],
+        retry: int | None,
+        fallback: list[int],
+        *rest: float,
+    ) -> IKResult:
+        nonlocal checked
+        got = choose(model, res, widened, top, retry, fallback, *rest)
+        ctx, T_rows, start = walks[-1]
+        every = dict(widened)
+        widen(ctx, T_rows, start, [r for r in (*top, retry, *fallback) if r is not None], every)
+        want = choose(model, res, every, top, retry, fallback, *rest)
+        assert (got.status, got.reason) == (want.status, want.reason)
+        np.testing.assert_allclose(got.q, want.q, atol=1e-12)
+        checked += 1
+        return got
+
+    monkeypatch.setattr(poses_module, "_widen", recording_widen)
+    monkeypatch.setattr(poses_module, "_choose", checking_choose)
+    search = PoseSearch(REPORT, scene, CFG)
+    search.resolve(search.candidates()[0], 0)
+    assert checked > 20
+
+
+def step_by_step_walk(
+    model: ArmModel, T: np.ndarray, Q: np.ndarray, score: ik_module.BatchScore
+) -> tuple[np.ndarray, np.ndarray]:
+    """widen_margin_batch's walk one step per Newton batch, as it was before it tried each
+    row's halving ladder at once: the reference for the ladder."""
+    m = len(Q)
+    C0 = chains(model, Q)
+    d0 = ik_module._null_directions(jacobian_from_chains(model, C0))
+    origin = np.concatenate((np.arange(m), np.arange(m)))
+    q0, T_w, direction = Q[origin], T[origin], np.concatenate((d0, -d0))
+    best, best_q, qc = score(Q, C0)[origin], q0.copy(), q0.copy()
+    h, steps = np.full(2 * m, 0.1), np.zeros(2 * m, dtype=int)
+    restarted, moved = np.zeros(2 * m, dtype=bool), np.zeros(2 * m, dtype=bool)
+    alive = np.isfinite(direction).all(axis=1)
+    while alive.any():
+        a = np.flatnonzero(alive)
+        steps[a] += 1
+        ha = h[a]
+        q_try = np.clip(qc[a] + direction[a] * ha[:, None], model.q_min, model.q_max)
+        res = ik_module._newton_batch(model, T_w[a], q_try, 1e-7, 1e-7, ik_module._WALK_STEPS)
+        v = np.full(a.size, -math.inf)
+        ok = res.converged
+        dist = np.sqrt(((res.q[ok] - q0[a[ok]]) ** 2).sum(axis=1))
+        v[ok] = score(res.q[ok], res.chains[:, ok]) - ik_module._SELF_MOTION_COST * dist
+        better = v > best[a] + 1e-9
+        b = a[better]
+        qc[b] = best_q[b] = res.q[better]
+        best[b], moved[b] = v[better], True
+        J = jacobian_from_chains(model, res.chains[:, better])
+        direction[b] = ik_module._project_null(J, direction[b])
+        ha = np.where(better, np.minimum(2.0 * ha, 0.2), 0.5 * ha)
+        h[a] = ha
+        ended = a[ha <= 0.01]
+        again = ended[moved[ended] & ~restarted[ended]]
+        h[again], restarted[again] = 0.1, True
+        alive[ended] = False
+        alive[again] = True
+    pick = np.where(best[m:] > best[:m], np.arange(m, 2 * m), np.arange(m))
+    return best_q[pick], steps[:m] + steps[m:]
+
+
+def test_the_walk_trying_each_halving_ladder_at_once_is_the_step_by_step_walk(model: ArmModel) -> None:
+    T, seeds = targets_and_seeds(model, 24)
+    res = ik_batch(model, T, seeds)
+    ok = np.flatnonzero(res.converged)
+
+    def margins(Q: np.ndarray, C: np.ndarray) -> np.ndarray:
+        return np.minimum(Q - model.q_min, model.q_max - Q).min(axis=1)
+
+    w = widen_margin_batch(model, T[ok], res.q[ok], margins)
+    q, steps = step_by_step_walk(model, T[ok], res.q[ok], margins)
+    np.testing.assert_allclose(w.q, q, atol=1e-12)
+    np.testing.assert_array_equal(w.iterations, steps)
+    # Given the Newton run's chains and errors, the same walk.
+    start = IKBatch(
+        *(getattr(res, f)[ok] for f in ("q", "converged", "iterations")),
+        res.position_error[ok],
+        res.rotation_error[ok],
+        res.chains[:, ok],
+    )
+    again = widen_margin_batch(model, T[ok], res.q[ok], margins, start=start)
+    np.testing.assert_allclose(again.q, w.q, atol=1e-12)
+    np.testing.assert_array_equal(again.iterations, w.iterations)
+    assert (steps > 8).sum() > len(ok) // 3  # most walks moved, some more than once
+
+
+def test_the_next_depths_are_the_tenths_around_where_the_margin_reaches_the_rule() -> None:
+    two = math.radians(2.0)
+    # The default scene's first grid: 2.01° kept at 23.1 mm, 1.17° at 27.5 mm: 2° is reached at
+    # 23.15 mm, the first tenths after 23.1 mm.
+    got = poses_module._next_depths(0.0231, 0.0275, math.radians(2.01), math.radians(1.17), two)
+    assert got == [0.0232, 0.0233, 0.0234, 0.0235, 0.0236, 0.0237, 0.0238, 0.0239]
+    mid = poses_module._next_depths(0.02, 0.03, math.radians(3.0), math.radians(1.0), two)
+    assert mid == [0.0247, 0.0248, 0.0249, 0.025, 0.0251, 0.0252, 0.0253, 0.0254]  # 2° at 25 mm
+    # No margin known at the failing end (not converged there): the even spread.
+    assert poses_module._next_depths(0.02, 0.025, two, math.nan, two) == _tenths(0.02, 0.025, 8)
+
+
+@pytest.mark.parametrize("hole_rpy", ["[0, 45, 0]", "[0, 0, 0]", "[-5, 40, 0]", "[30, 45, 0]"])
+def test_the_depth_search_finds_the_depth_the_even_spread_found(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, hole_rpy: str
+) -> None:
+    scene = edited(tmp_path, HOLE, HOLE.replace("[0, 45, 0]", hole_rpy))
+
+    def depth_and_notes() -> tuple[float, list[str]]:
+        search = PoseSearch(REPORT, scene, CFG)
+        poses, _, notes = search.resolve(search.candidates()[0], 0)
+        return poses.depth, notes
+
+    got = depth_and_notes()
+    monkeypatch.setattr(poses_module, "_next_depths", lambda lo, hi, *_: _tenths(lo, hi, 8))
+    assert got == depth_and_notes()
+
+
+def test_surely_in_reach_only_where_reach_check_finds_the_pose_in_reach(model: ArmModel) -> None:
+    T, _ = targets_and_seeds(model, 40)
+    rng = np.random.default_rng(6)
+    T[::2, :3, 3] *= rng.uniform(1.0, 3.0, size=(20, 1))  # half of them pushed outwards
+    got = ik_module.surely_in_reach(model, T)
+    want = np.array([ik_module.reach_check(model, t) == "" for t in T])
+    assert not (got & ~want).any()
+    assert got.any() and (~want).any() and (got == want).mean() > 0.9
+
+
+def test_the_default_depth_search_and_the_rest_of_the_place_side_take_two_batches(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The second grid brackets 23.1 mm to a tenth, and its batch also solved the waypoints seeded
+    # from the place at 23.1 mm: the rest of the place side finds them in the cache.
+    search = PoseSearch(REPORT, SCENE, CFG)
+    best = search.candidates()[0]
+    solve_new, batches = poses_module._solve_new, []
+
+    def counting(*args: object) -> list[IKResult]:
+        batches.append(len(args[1]))  # type: ignore[arg-type]
+        return solve_new(*args)  # type: ignore[no-any-return]
+
+    monkeypatch.setattr(poses_module, "_solve_new", counting)
+    poses, qs, _ = search.resolve(best, 0)
+    assert poses.depth == pytest.approx(0.0231, abs=1e-9)
+    assert len(batches) == 2, batches
+    for w in ("place", "retreat"):
+        ep, er = pose_error(poses.tool[w], fk(REPORT, qs[w]))
+        assert ep < 1e-6 and er < 1e-6, w

@@ -87,6 +87,21 @@ def reach_check(model: ArmModel, T_s_ee: Array) -> str:
     return ""
 
 
+def surely_in_reach(model: ArmModel, T_s_ee: Array) -> NDArray[np.bool_]:
+    """For poses T_s_ee (m, 4, 4), all at once: True where :func:`reach_check` says '' with room
+    to spare (the wrist centre 1 µm or more inside the reach, beyond any rounding of this
+    batched product); the others must be asked one by one."""
+    named = {c.name: c for c in model.chain}
+    if not {"shoulder", "elbow", "wrist"} <= named.keys():
+        return np.ones(len(T_s_ee), dtype=bool)
+    sh, el, wr = (named[k].p0 for k in ("shoulder", "elbow", "wrist"))
+    reach = float(np.linalg.norm(el - sh) + np.linalg.norm(wr - el))
+    wrist_in_tool = (inv_T(model.M) @ np.append(wr, 1.0))[:3]
+    d = T_s_ee[:, :3, :3] @ wrist_in_tool + T_s_ee[:, :3, 3] - sh
+    out: NDArray[np.bool_] = np.sqrt((d * d).sum(axis=1)) < reach - 1e-6
+    return out
+
+
 def ik(
     model: ArmModel,
     T_target: Array,
@@ -435,6 +450,14 @@ def _dls_rows(J: Array, V: Array, lam2: float) -> Array:
 
 _EYE6 = np.eye(6)
 
+# Newton steps back onto the pose from a step along the self-motion: the projections converge in
+# 1–2 (the step is at most 0.2 rad along the curve's tangent), so a row still off after 6 is a
+# failed step; the batch runs as long as its slowest row (20, the single-row walk's, cost a
+# whole walk step's worth of Newton steps for one row that never converged).
+_WALK_STEPS = 6
+# The walk's step sizes after 0, 1, … failed steps from one point (h ≤ 0.2: five at most).
+_LADDER = 0.5 ** np.arange(5.0)
+
 
 def widen_margin_batch(
     model: ArmModel,
@@ -445,6 +468,7 @@ def widen_margin_batch(
     tol_position: float = 1e-7,
     tol_rotation: float = 1e-7,
     ceiling: float = math.inf,
+    start: IKBatch | None = None,
 ) -> IKBatch:
     """:func:`_widen_margin` for every row at once: each converged solution Q[i] (m, n) of
     T_targets[i] moved along its self-motion to the best ``score`` less ``_SELF_MOTION_COST``
@@ -458,11 +482,15 @@ def widen_margin_batch(
     more from its best with a fresh step (the sequential walk's second pass). The better of the
     two ways wins; an arm with no redundancy, or a row at a singularity, keeps its Q. So does a
     row whose score is already ``ceiling``, a value no configuration's score exceeds: moving can
-    only cost (the walk would try its four shrinking steps and keep Q).
+    only cost (the walk would try its four shrinking steps and keep Q). ``start``, the Newton
+    run that gave Q (``start.q`` is Q), saves computing Q's chains and errors again.
     """
     m, n = Q.shape
-    C0 = _chains(model, Q)
-    _, ep0, er0 = _pose_errors(C0[-1], T_targets[:, :3, :3], T_targets[:, :3, 3])
+    if start is not None:
+        C0, ep0, er0 = start.chains, start.position_error, start.rotation_error
+    else:
+        C0 = _chains(model, Q)
+        _, ep0, er0 = _pose_errors(C0[-1], T_targets[:, :3, :3], T_targets[:, :3, 3])
     steps = np.zeros(2 * m, dtype=np.int64)
     if n <= 6 or m == 0:
         return IKBatch(Q.copy(), np.ones(m, dtype=bool), steps[:m], ep0, er0, C0)
@@ -481,28 +509,37 @@ def widen_margin_batch(
     alive: BoolArray = np.asarray(np.isfinite(direction).all(axis=1) & (s0 < ceiling)[origin])
     while np.count_nonzero(alive):
         a = np.flatnonzero(alive)
-        steps[a] += 1
-        ha = h[a]
-        q_try = np.minimum(np.maximum(qc[a] + direction[a] * ha[:, None], model.q_min), model.q_max)
-        res = _newton_batch(model, T_w[a], q_try, tol_position, tol_rotation, 20)
-        v = np.full(a.size, -math.inf)
+        # A failed step only halves h, so the steps a row would try from qc until one is better
+        # (h, h/2, … while above 0.01) are all known now: try its whole ladder in one batch.
+        ladder = h[a][:, None] * _LADDER
+        tried = ladder > 0.01
+        tried[:, 0] = True
+        r, j = np.nonzero(tried)
+        hr = ladder[r, j]
+        q_try = np.minimum(np.maximum(qc[a[r]] + direction[a[r]] * hr[:, None], model.q_min), model.q_max)
+        res = _newton_batch(model, T_w[a[r]], q_try, tol_position, tol_rotation, _WALK_STEPS)
+        v = np.full(r.size, -math.inf)
         ok = res.converged
         if np.count_nonzero(ok):
-            dist = np.sqrt(((res.q[ok] - q0[a[ok]]) ** 2).sum(axis=1))
+            dist = np.sqrt(((res.q[ok] - q0[a[r[ok]]]) ** 2).sum(axis=1))
             v[ok] = score(res.q[ok], res.chains[:, ok]) - _SELF_MOTION_COST * dist
-        better = v > best[a] + 1e-9
-        if np.count_nonzero(better):
-            b = a[better]
-            qc[b] = best_q[b] = res.q[better]
-            best[b] = v[better]
-            best_C[:, b] = res.chains[:, better]
-            best_ep[b], best_er[b] = res.position_error[better], res.rotation_error[better]
+        better = np.zeros(tried.shape, dtype=bool)
+        better[r, j] = v > best[a[r]] + 1e-9
+        win = better.any(axis=1)
+        first = better.argmax(axis=1)  # the step the sequential walk takes: the first better one
+        steps[a] += np.where(win, first + 1, tried.sum(axis=1))
+        if np.count_nonzero(win):
+            b = a[win]
+            t = np.flatnonzero(better[r, j] & (j == first[r]))  # the winning trial of each row
+            qc[b] = best_q[b] = res.q[t]
+            best[b] = v[t]
+            best_C[:, b] = res.chains[:, t]
+            best_ep[b], best_er[b] = res.position_error[t], res.rotation_error[t]
             moved[b] = True
             # The curve's direction at the new point: the last one projected onto J's null space.
-            direction[b] = _project_null(jacobian_from_chains(model, res.chains[:, better]), direction[b])
-        ha = np.where(better, np.minimum(2.0 * ha, 0.2), 0.5 * ha)
-        h[a] = ha
-        ended = a[ha <= 0.01]
+            direction[b] = _project_null(jacobian_from_chains(model, res.chains[:, t]), direction[b])
+            h[b] = np.minimum(2.0 * ladder[win, first[win]], 0.2)
+        ended = a[~win]
         again = ended[moved[ended] & ~restarted[ended]]
         h[again], restarted[again] = 0.1, True
         alive[ended] = False

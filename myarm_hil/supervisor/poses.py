@@ -18,6 +18,7 @@ walk; the depth search tries a grid of depths per batch. The search on the way t
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ from myarm_hil.kinematics.ik import (
     ik,
     ik_batch,
     reach_check,
+    surely_in_reach,
     widen_margin_batch,
 )
 from myarm_hil.kinematics.lie import Array
@@ -51,7 +53,7 @@ _ENOUGH_MARGIN = math.radians(12.0)
 # Cost per radian of distance from the previous waypoint's configuration.
 _SEED_COST = 0.05
 # Newton steps from each start of the batched search (see _solve_new).
-_START_STEPS = 25
+_START_STEPS = 12
 # Random restarts of the search that tells "outside the limits" from "inside, short of the
 # margin" for a refusal's message (only on the way to a refusal).
 _WIDE_RESTARTS = 80
@@ -97,6 +99,15 @@ class _Planning:
 
     safety: SafetyContext
     cache: dict[tuple[bytes, float, bool], IKResult] = field(default_factory=dict)
+    poses: dict[tuple[float, float, float], TaskPoses] = field(default_factory=dict)
+
+    def task_poses(self, scene: SceneConfig, gy: float, py: float, depth: float) -> TaskPoses:
+        """:func:`task_poses`, once per (yaws, depth) of the call (the scan's grasp side and the
+        depth search meet those of the place side again)."""
+        key = (gy, py, depth)
+        if key not in self.poses:
+            self.poses[key] = task_poses(scene, gy, py, depth)
+        return self.poses[key]
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,19 +216,21 @@ def _solve_batch(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: li
 def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list[float]) -> list[IKResult]:
     """:func:`_solve`'s search for every target at once, with the same candidates and choices.
 
-    Newton runs (50 steps) from each target's four starts and :data:`FIRST_GUESS` (the retry
-    each of ``_solve``'s ik calls makes) in one batch; the two best converged by score less the
-    seed cost, and the solutions its fallbacks would widen (from FIRST_GUESS when it converged
-    within the 10 steps of the widening call's retry; from the seed, start 0), walk their
-    self-motion in one batch; then each target's choice in ``_solve``'s order.
+    Newton runs (``_START_STEPS``) from each target's four starts and :data:`FIRST_GUESS` (the
+    retry each of ``_solve``'s ik calls makes) in one batch; the two best converged by score less
+    the seed cost walk their self-motion in one batch, then, for the targets whose choice needs
+    them, the solutions its fallbacks would widen (from FIRST_GUESS when it converged within the
+    10 steps of the widening call's retry; from the seed, start 0) in a second; then each
+    target's choice in ``_solve``'s order.
     """
     ctx = pc.safety
     model = ctx.model
     n = model.n
     out: list[IKResult | None] = [None] * len(Ts)
     live = []
+    inside = surely_in_reach(model, np.array(Ts)).tolist()
     for i, T in enumerate(Ts):
-        far = reach_check(model, T)
+        far = "" if inside[i] else reach_check(model, T)
         if far:
             home = np.clip(model.home_q, model.q_min, model.q_max)
             out[i] = IKResult(IKStatus.OUT_OF_REACH, home, math.inf, math.inf, -math.inf, 0, 0, far)
@@ -234,8 +247,10 @@ def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list
         starts[:, 4] = FIRST_GUESS
     starts = np.clip(starts, model.q_min, model.q_max)
     T_rows = np.repeat(np.array([Ts[i] for i in live]), k, axis=0)
-    # 25 Newton steps: the starts that converge take 2–17 here; the batch runs as long as its
-    # slowest row, and a start that creeps on past 25 is a poor one (50 cost a fifth more).
+    # 12 Newton steps: the batch runs as long as its slowest row, and the rows that do not
+    # converge creep (pressed against a limit) to the end. Of the starts that converge on the
+    # tests' scenes 99.4 % take 2–11 and none more than 17; those few late ones never made a
+    # choice (the same candidates and solutions as with 25, which cost a fifth more, 50 still more).
     res = ik_batch(model, T_rows, starts.reshape(-1, n), max_iterations=_START_STEPS)
     conv = res.converged
     value = np.full(len(conv), -math.inf)
@@ -245,7 +260,6 @@ def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list
         value[c] = _scores(ctx, res.q[c], res.chains[:, c]) - seed_cost
     # What _solve would widen, per target: its two best, then its fallbacks' solutions.
     plans: list[tuple[list[int], int | None, list[int]]] = []
-    walk: list[int] = []
     for j in range(len(live)):
         base = j * k
         fg_row = base + 4 if fg and conv[base + 4] else None
@@ -254,22 +268,48 @@ def _solve_new(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list
         retry = fg_row if fg_row is not None and res.iterations[fg_row] < 10 else None
         fallback = [r for r in (base if conv[base] else None, fg_row) if r is not None]
         plans.append((top, retry, fallback))
-        walk.extend(r for r in (*top, retry, *fallback) if r is not None and r not in walk)
     widened: dict[int, _Widened] = {}  # Newton row → its solution moved along the self-motion
-    if walk:
-        rows = np.array(walk)
-        w = widen_margin_batch(
-            model, T_rows[rows], res.q[rows], lambda Q, C: _scores(ctx, Q, C), ceiling=_ENOUGH_MARGIN
-        )
-        sc = _scores(ctx, w.q, w.chains).tolist()
-        jm = np.minimum(w.q - model.q_min, model.q_max - w.q).min(axis=1).tolist()
-        ep, er = w.position_error.tolist(), w.rotation_error.tolist()
-        for i, r in enumerate(walk):
-            widened[r] = _Widened(w.q[i], jm[i], sc[i], ep[i], er[i])
+    # The two best first; _choose looks at the retry only for a best row short of the margin and
+    # at the fallbacks only when no best row keeps it, so those walk (in a second batch) only then.
+    _widen(ctx, T_rows, res, [r for top, _, _ in plans for r in top], widened)
+    later: list[int] = []
+    for j, (top, retry, fallback) in enumerate(plans):
+        keep = [widened[r].margin >= margins[live[j]] for r in top]
+        if not all(keep) or not top:
+            later.extend(r for r in (retry, *(fallback if not any(keep) else ())) if r is not None)
+    _widen(ctx, T_rows, res, later, widened)
     for j, i in enumerate(live):
         top, retry, fallback = plans[j]
         out[i] = _choose(model, res, widened, top, retry, fallback, margins[i], j * k, k)
     return [r for r in out if r is not None]
+
+
+def _widen(
+    ctx: SafetyContext, T_rows: Array, res: IKBatch, rows: list[int], out: dict[int, _Widened]
+) -> None:
+    """The Newton solutions res.q[r] of ``rows`` not yet in ``out`` walked along their
+    self-motion in one batch (:func:`widen_margin_batch`, to :func:`_scores`), into ``out``."""
+    walk = list(dict.fromkeys(r for r in rows if r not in out))
+    if not walk:
+        return
+    model = ctx.model
+    x = np.array(walk)
+    start = IKBatch(
+        res.q[x],
+        res.converged[x],
+        res.iterations[x],
+        res.position_error[x],
+        res.rotation_error[x],
+        res.chains[:, x],
+    )
+    w = widen_margin_batch(
+        model, T_rows[x], start.q, lambda Q, C: _scores(ctx, Q, C), ceiling=_ENOUGH_MARGIN, start=start
+    )
+    sc = _scores(ctx, w.q, w.chains).tolist()
+    jm = np.minimum(w.q - model.q_min, model.q_max - w.q).min(axis=1).tolist()
+    ep, er = w.position_error.tolist(), w.rotation_error.tolist()
+    for i, r in enumerate(walk):
+        out[r] = _Widened(w.q[i], jm[i], sc[i], ep[i], er[i])
 
 
 def _choose(
@@ -415,10 +455,10 @@ def _scan(
     order with why. The grasp side of every grasp yaw is solved first, then the place side of
     every pair whose grasp side holds (:func:`_chains`: in batches unless ``thorough``)."""
     home = {"home": pc.safety.model.home_q}
-    g_poses = [task_poses(scene, gy, 0.0, depth) for gy in yaws[0]]
+    g_poses = [pc.task_poses(scene, gy, 0.0, depth) for gy in yaws[0]]
     grasp = _chains(pc, g_poses, GRASP_SIDE, [home] * len(g_poses), margins, thorough=thorough)
     pairs = [(g, gy, py) for g, gy in zip(grasp, yaws[0], strict=True) if g.ok for py in yaws[1]]
-    p_poses = [task_poses(scene, gy, py, depth) for _, gy, py in pairs]
+    p_poses = [pc.task_poses(scene, gy, py, depth) for _, gy, py in pairs]
     p_solved = [g.q for g, _, _ in pairs]
     place = iter(_chains(pc, p_poses, PLACE_SIDE, p_solved, margins, thorough=thorough))
     found: list[Candidate] = []
@@ -533,7 +573,7 @@ class PoseSearch:
         depth = self.depth0
         if self.scene.insertion_depth is None:
             depth = _deepen(self.pc, self.scene, gy, py, qs, self.depth0, notes)
-        return task_poses(self.scene, gy, py, depth), qs, notes
+        return self.pc.task_poses(self.scene, gy, py, depth), qs, notes
 
 
 def _deepen(
@@ -551,7 +591,7 @@ def _deepen(
     qs["place"] = q_place
     # The rest of the place side again, from the deeper place (one branch for the insertion);
     # from a waypoint the quick search missed on, the thorough one before a refusal.
-    poses = task_poses(scene, gy, py, depth)
+    poses = pc.task_poses(scene, gy, py, depth)
     margin = pc.safety.cfg.plan_min_joint_margin
     rest = PLACE_SIDE[1:]
     chain = _chains(pc, [poses], rest, [qs], dict.fromkeys(rest, margin), thorough=False)[0]
@@ -587,7 +627,7 @@ def _worst_joint_text(
 
 
 # Depths per batch of the insertion-depth search: the 40 mm of the default scene to whole tenths
-# of a millimetre in three batches (a bisection takes eleven solves one after the other).
+# of a millimetre in two batches (a bisection takes eleven solves one after the other).
 _DEPTH_GRID = 8
 
 
@@ -602,34 +642,59 @@ def _deepest(
 ) -> tuple[float, Array]:
     """The deepest place pose with ``margin`` of joint margin, from ``lo`` [m] (which must keep
     it) to the centred depth: ``_DEPTH_GRID`` depths in one batch, then as many inside the
-    bracket where the margin was lost, until it holds no whole tenth of a millimetre (as the
-    notes print depths). Each grid is seeded from the solution at its shallow end; the depth
-    kept is the last before the first that fails."""
-    T_lo = task_poses(scene, gy, py, lo).tool["place"]
+    bracket where the margin was lost (:func:`_next_depths`), until it holds no whole tenth of a
+    millimetre (as the notes print depths). Each grid is seeded from the solution at its shallow
+    end; the depth kept is the last before the first that fails.
+
+    Each batch also solves the waypoints :func:`_deepen` solves next from the place (those
+    seeded from it, at the plan's margin), at the bracket's shallow end from its solution: when
+    the batch keeps that depth (the last one does, unless it moves the depth) they are in the
+    cache, and the rest of the place side needs no batch of its own for them."""
+    T_lo = pc.task_poses(scene, gy, py, lo).tool["place"]
     r_lo = _solve_batch(pc, [T_lo], [seed], [margin])[0]
     if not r_lo.ok:
         why = _rule_reason(pc.safety.model, T_lo, seed, margin, r_lo)
         raise UnreachableError("place", f"at the minimum insertion depth {lo * 1000:.1f} mm: {why}")
     hi = centred_depth(scene)
     axis = insertion_axis(scene)
-    depth, q = lo, r_lo.q
+    depth, q, m_depth = lo, r_lo.q, r_lo.margin
+    fail, m_fail = math.inf, math.nan  # the shallowest depth known to fail, and its margin
     grid = [*_tenths(lo, lo + (hi - lo) * (_DEPTH_GRID - 1) / _DEPTH_GRID, _DEPTH_GRID - 1), hi]
+    after = [n for n in PLACE_SIDE if seed_of(n) == "place"]
     while grid:
         Ts = []
         for d in grid:  # the place pose moves along the insertion axis with the depth
             T = T_lo.copy()
             T[:3, 3] += axis * (d - lo)
             Ts.append(T)
-        top = math.inf
-        for d, r in zip(grid, _solve_batch(pc, Ts, [q] * len(grid), [margin] * len(grid)), strict=True):
+        at = pc.task_poses(scene, gy, py, depth).tool
+        Ts += [at[n] for n in after]
+        margins = [margin] * len(grid) + [pc.safety.cfg.plan_min_joint_margin] * len(after)
+        found = _solve_batch(pc, Ts, [q] * len(Ts), margins)[: len(grid)]
+        for d, r in zip(grid, found, strict=True):
             if not r.ok:
-                top = d
+                fail, m_fail = d, r.margin if r.status is IKStatus.MARGIN else math.nan
                 break
-            depth, q = d, r.q
+            depth, q, m_depth = d, r.q, r.margin
         if depth >= hi:
             break
-        grid = _tenths(depth, min(top, hi), _DEPTH_GRID)
+        grid = _next_depths(depth, min(fail, hi), m_depth, m_fail, margin)
     return depth, q
+
+
+def _next_depths(lo: float, hi: float, m_lo: float, m_hi: float, margin: float) -> list[float]:
+    """The next grid of the depth search in (lo, hi) [m], lo keeping ``margin`` with m_lo and hi
+    short of it with m_hi (NaN: not known): the ``_DEPTH_GRID`` whole tenths of a millimetre
+    around the depth where the margin, taken as linear in the depth between them, reaches
+    ``margin`` (it changes smoothly: the bracket then holds no tenth after one batch, where the
+    even spread takes two); without m_hi, :func:`_tenths`' even spread."""
+    if not m_lo >= margin > m_hi:
+        return _tenths(lo, hi, _DEPTH_GRID)
+    every = _tenths(lo, hi, 10**6)
+    cross = lo + (m_lo - margin) / (m_lo - m_hi) * (hi - lo)
+    start = bisect.bisect(every, cross) - _DEPTH_GRID // 2
+    start = max(0, min(start, len(every) - _DEPTH_GRID))
+    return every[start : start + _DEPTH_GRID]
 
 
 def _tenths(lo: float, hi: float, count: int) -> list[float]:
