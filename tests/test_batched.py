@@ -214,8 +214,15 @@ def test_the_batched_search_finds_what_the_sequential_one_found(tmp_path: Path, 
     found = search.candidates()
     want, depth = SEQUENTIAL[name]
     got = [(round(math.degrees(c.grasp_yaw)), round(math.degrees(c.place_yaw))) for c in found]
-    assert got == [(g, p) for g, p, _ in want]
-    np.testing.assert_allclose([math.degrees(c.margin) for c in found], [m for _, _, m in want], atol=2e-3)
+    # The same candidates with the same margins, best first. Pairs a whole turn apart reach the
+    # same place pose and tie: among equal margins the order is the scan's (the sequential
+    # search broke those ties on its last digits).
+    margins = [math.degrees(c.margin) for c in found]
+    assert margins == sorted(margins, reverse=True)
+    by_pair = dict(zip(got, margins, strict=True))
+    assert sorted(by_pair) == sorted((g, p) for g, p, _ in want)
+    for g, p, m in want:
+        assert by_pair[g, p] == pytest.approx(m, abs=2e-3), (g, p)
     poses, qs, notes = search.resolve(found[0], 0)
     assert poses.depth * 1000 == pytest.approx(depth, abs=1e-9)
     for w, q in qs.items():
@@ -423,3 +430,15 @@ def test_the_default_depth_search_and_the_rest_of_the_place_side_take_two_batche
     for w in ("place", "retreat"):
         ep, er = pose_error(poses.tool[w], fk(REPORT, qs[w]))
         assert ep < 1e-6 and er < 1e-6, w
+
+
+def test_the_ik_cache_takes_a_pose_with_negative_zeros_for_the_same_pose() -> None:
+    """Yaw pairs a whole turn apart reach the same place pose with −0.0 where the other has 0.0:
+    it is solved once, not once per pair."""
+    T = fk(REPORT, REPORT.home_q)
+    T[0, 1] = 0.0
+    T_neg = T.copy()
+    T_neg[0, 1] = -0.0
+    assert T.tobytes() != T_neg.tobytes()
+    assert poses_module._pose_key(T) == poses_module._pose_key(T_neg)
+    assert poses_module._pose_key(T) != poses_module._pose_key(T + 1e-6)

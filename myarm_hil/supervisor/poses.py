@@ -125,6 +125,12 @@ class Candidate:
         return f"grasp {math.degrees(self.grasp_yaw):.0f}°, place {math.degrees(self.place_yaw):.0f}°"
 
 
+def _pose_key(T: Array) -> bytes:
+    """The IK cache's key of the pose T: rounded to 1e-9, with −0.0 made 0.0 (the same pose
+    reached by two yaw pairs a whole turn apart differs in the sign of its zeros)."""
+    return (T.round(9) + 0.0).tobytes()
+
+
 def _solve(pc: _Planning, T: Array, seed: Array, margin: float, *, thorough: bool = False) -> IKResult:
     """IK near ``seed`` that keeps ``margin`` of joint margin.
 
@@ -143,7 +149,7 @@ def _solve(pc: _Planning, T: Array, seed: Array, margin: float, *, thorough: boo
         # Past a comfortable margin, staying near the seed matters more than more margin.
         return min(m, clear, _ENOUGH_MARGIN)
 
-    key = (T.round(9).tobytes(), round(margin, 9), thorough)
+    key = (_pose_key(T), round(margin, 9), thorough)
     cached = pc.cache.get(key)
     if cached is not None:
         return cached
@@ -201,7 +207,7 @@ class _Widened:
 def _solve_batch(pc: _Planning, Ts: list[Array], seeds: list[Array], margins: list[float]) -> list[IKResult]:
     """:func:`_solve` (not thorough) of every (T, seed, margin) at once, through the same cache:
     a pose already solved, or met earlier in the list, is not solved again."""
-    keys = [(T.round(9).tobytes(), round(m, 9), False) for T, m in zip(Ts, margins, strict=True)]
+    keys = [(_pose_key(T), round(m, 9), False) for T, m in zip(Ts, margins, strict=True)]
     todo: dict[tuple[bytes, float, bool], int] = {}
     for i, key in enumerate(keys):
         if key not in pc.cache and key not in todo:
