@@ -89,11 +89,10 @@ def checked_q(model: ArmModel, q: Array) -> Array:
 class _Tables:
     """Per-model constants of the fast path, computed once (FK runs every tick)."""
 
-    # (n, 3, 12): row k of joint i is the flattened 3×4 block [R | t] of e^[S_i]θ multiplied by
-    # coefficient k of (sin θ, cos θ, θ); ``constant`` is the rest. Rodrigues for unit-ω screws:
-    # all n exponentials come out of one batched product.
+    # (n, 4, 12): row k of joint i is the flattened 3×4 block [R | t] of e^[S_i]θ multiplied by
+    # coefficient k of (sin θ, cos θ, θ, 1), the last the constant part. Rodrigues for unit-ω
+    # screws: all n exponentials come out of one batched product.
     rodrigues: Array
-    constant: Array  # (n, 3, 4)
     # (n, 2, 3): rows ω_i and v_i, so this @ R_{i−1}ᵀ gives both halves of Ad(P_{i−1}) S_i.
     axes_t: Array
     base: Array  # (n + 2, 4, 4): P_0 = I, the factors' bottom rows [0 0 0 1], and M last
@@ -117,18 +116,16 @@ def _tables(model: ArmModel) -> _Tables | None:
             v = S[3:].T
             Kv = np.einsum("nij,nj->ni", K, v)
             K2v = np.einsum("nij,nj->ni", K2, v)
-            block = np.zeros((n, 3, 3, 4))
+            block = np.zeros((n, 4, 3, 4))
             block[:, 0, :, :3], block[:, 0, :, 3] = K, -K2v  # · sin θ
             block[:, 1, :, :3], block[:, 1, :, 3] = -K2, -Kv  # · cos θ
             block[:, 2, :, 3] = v + K2v  # · θ
-            constant = np.zeros((n, 3, 4))
-            constant[:, :, :3] = np.eye(3) + K2
-            constant[:, :, 3] = Kv
+            block[:, 3, :, :3], block[:, 3, :, 3] = np.eye(3) + K2, Kv  # · 1
             base = np.zeros((n + 2, 4, 4))
             base[:, 3, 3] = 1.0
             base[0] = np.eye(4)
             base[-1] = model.M
-            tables = _Tables(block.reshape(n, 3, 12), constant, np.stack([S[:3].T, v], axis=1), base)
+            tables = _Tables(block.reshape(n, 4, 12), np.stack([S[:3].T, v], axis=1), base)
         model._exp_cache["tables"] = tables
     return model._exp_cache["tables"]  # type: ignore[return-value]
 
@@ -149,11 +146,11 @@ def joint_transforms_plain(model: ArmModel, q: Array) -> list[Array]:
 def _exponentials(tab: _Tables, qT: Array) -> Array:
     """The [R | t] blocks (n, m, 3, 4) of e^[S_i]q for the joint-major angles qT (n, m)."""
     n, m = qT.shape
-    coef = np.empty((n, m, 3))
-    coef[:, :, 0] = np.sin(qT)
-    coef[:, :, 1] = np.cos(qT)
+    coef = np.ones((n, m, 4))  # (sin θ, cos θ, θ, 1): the constant part rides in the product
+    np.sin(qT, out=coef[:, :, 0])
+    np.cos(qT, out=coef[:, :, 1])
     coef[:, :, 2] = qT
-    return (coef @ tab.rodrigues).reshape(n, m, 3, 4) + tab.constant[:, None]
+    return (coef @ tab.rodrigues).reshape(n, m, 3, 4)
 
 
 def _chains(model: ArmModel, Q: Array) -> Array:

@@ -352,13 +352,17 @@ def ik_batch(
     tol_position: float = 1e-7,
     tol_rotation: float = 1e-7,
     max_iterations: int = 120,
+    check: bool = True,
 ) -> IKBatch:
     """One damped Newton run per row, all rows at once: row i from ``seeds[i]`` (m, n) toward
     ``T_targets[i]`` (m, 4, 4). The step rule of :func:`ik`'s attempts (V = log(T_target T⁻¹),
     the TCP position error checked directly, DLS with λ = 1e-4, the step capped at 0.5 rad,
     clipped to the joint limits, a row stalls after ``_STALL_STEPS`` steps without 0.1 %
     improvement), without restarts, margin rule or widening: each row's result is that of the
-    single-row run from the same seed."""
+    single-row run from the same seed. ``check=False`` skips the input checks, for float arrays
+    of rigid transforms and finite seeds the caller made itself (a loop of many small batches)."""
+    if not check:
+        return _newton_batch(model, T_targets, seeds, tol_position, tol_rotation, max_iterations)
     T = np.asarray(T_targets, dtype=np.float64)
     if T.ndim != 3 or T.shape[1:] != (4, 4) or not np.isfinite(T).all():
         raise KinematicsError(f"T_targets must be finite (m, 4, 4) transforms, got shape {T.shape}")

@@ -226,7 +226,8 @@ def _broken_lines(model: ArmModel, lines: dict[str, Segment]) -> dict[str, str]:
     alive = np.arange(len(names))
     for k in range(1, _LINE_SAMPLES + 1):
         targets = np.array([T_a[i] @ exp6(X[i] * (k / _LINE_SAMPLES)) for i in alive])
-        r = ik_batch(model, targets, Q[alive], max_iterations=_LINE_STEPS)
+        # The targets are screw samples and the seeds the solutions before: nothing to check.
+        r = ik_batch(model, targets, Q[alive], max_iterations=_LINE_STEPS, check=False)
         jump = np.max(np.abs(r.q - Q[alive]), axis=1)
         ok = r.converged & (jump <= _LINE_JUMP)
         for i in alive[~ok]:
