@@ -108,6 +108,12 @@ def verdicts(r: dict[str, Any]) -> list[tuple[str, float | None, str, bool | Non
     pi = r.get("plan_instructions")
     if pi and not isinstance(pi["plan"], dict):  # issue 17
         add("plan instructions [G]", pi["plan"] / 1e9, "≤ 1.0", pi["plan"] <= 1e9)
+        ins = r.get("instructions")
+        if ins and "per_tick" in ins:
+            # The planner's own work: the plan less its one dry run (the task's ticks at the
+            # tick's cost, which issue 20 bounds). ≤ 0.5 G keeps the plan ≤ 1.0 G at 800 k a tick.
+            own = pi["plan"] - ins["per_tick"] * ins["ticks"]
+            add("plan less one task run [G]", own / 1e9, "≤ 0.5", own <= 0.5e9)
         fast = pi.get("plan_fast")
         if fast is not None and not isinstance(fast, dict):
             x = fast / pi["plan"]

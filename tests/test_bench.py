@@ -123,3 +123,20 @@ def test_the_driver_benchmark_runs_and_its_late_reply_findings_hold() -> None:
     assert late["pymycobot"]["previous_position"] >= 1  # the vendor library's one-reply lag
     for stream in late["ours_back_to_back"]:
         assert stream["late_read_age_ms"] is None and stream["unread_bytes_after"] == 0
+
+
+def test_the_plan_rows_judge_the_plan_and_the_plan_less_its_task_run() -> None:
+    """The plan's bound, and the planner's own work: the plan less one task run at the counted
+    instructions per tick."""
+    from bench.__main__ import verdicts
+
+    r = {
+        "plan_instructions": {"plan": 1.2e9, "plan_fast": 1.2e9},
+        "instructions": {"ticks": 600, "per_tick": 1.3e6},
+    }
+    rows = {name: (value, ok) for name, value, _, ok in verdicts(r)}
+    assert rows["plan instructions [G]"] == (pytest.approx(1.2), False)
+    assert rows["plan less one task run [G]"] == (pytest.approx(0.42), True)
+    assert rows["plan at 500 Hz / plan"] == (pytest.approx(1.0), True)
+    r["instructions"] = {"skipped": "valgrind is not installed"}
+    assert "plan less one task run [G]" not in {v[0] for v in verdicts(r)}
