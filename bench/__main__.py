@@ -233,10 +233,11 @@ def report(r: dict[str, Any]) -> str:
                 f"({d['wire_limit_cycles_per_s']:.1f}/s for {d['cycle_bytes']} bytes); "
                 f"pymycobot {d['pymycobot_cycles_per_s']:.0f}/s ({d['vs_pymycobot']:.2f}×)"
             )
-    lines += ["", "targets (issue 7)"]
+    lines += ["", "targets (issues 7 and 17)"]
     for name, value, bound, ok in r["verdicts"]:
         mark = "—" if ok is None else ("met" if ok else "NOT MET")
-        lines.append(f"  {name:<45}{fmt(value):>10}  {bound:<9}{mark}")
+        digits = 2 if name.endswith("[G]") else 1  # a bound of 0.5 G needs its hundredths
+        lines.append(f"  {name:<45}{fmt(value, digits):>10}  {bound:<9}{mark}")
     return "\n".join(lines)
 
 

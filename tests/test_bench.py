@@ -27,7 +27,7 @@ def test_python_m_bench_quick_prints_the_table_and_one_json_object() -> None:
     lines = proc.stdout.strip().splitlines()
     r = json.loads(lines[-1])
     table = "\n".join(lines[:-1])
-    assert "targets (issue 7)" in table and "per call [µs]" in table
+    assert "targets (issues 7 and 17)" in table and "per call [µs]" in table
     k = r["kinematics"]
     for row in ("fk", "jacobian", "fk_jacobian"):
         assert k[row]["ours"] > 0.0
