@@ -110,10 +110,11 @@ def verdicts(r: dict[str, Any]) -> list[tuple[str, float | None, str, bool | Non
         add("plan instructions [G]", pi["plan"] / 1e9, "≤ 1.0", pi["plan"] <= 1e9)
         ins = r.get("instructions")
         if ins and "per_tick" in ins:
-            # The planner's own work: the plan less its one dry run (the task's ticks at the
-            # tick's cost, which issue 20 bounds). ≤ 0.5 G keeps the plan ≤ 1.0 G at 800 k a tick.
-            own = pi["plan"] - ins["per_tick"] * ins["ticks"]
-            add("plan less one task run [G]", own / 1e9, "≤ 0.5", own <= 0.5e9)
+            # The planner's own work, the plan less its one dry run (the task's ticks at the
+            # tick's cost), against what the 1.0 G bound leaves it at this tick.
+            run = ins["per_tick"] * ins["ticks"]
+            own, left = pi["plan"] - run, 1e9 - run
+            add("plan less one task run [G]", own / 1e9, f"≤ {left / 1e9:.2f}", own <= left)
         fast = pi.get("plan_fast")
         if fast is not None and not isinstance(fast, dict):
             x = fast / pi["plan"]

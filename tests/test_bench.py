@@ -126,8 +126,8 @@ def test_the_driver_benchmark_runs_and_its_late_reply_findings_hold() -> None:
 
 
 def test_the_plan_rows_judge_the_plan_and_the_plan_less_its_task_run() -> None:
-    """The plan's bound, and the planner's own work: the plan less one task run at the counted
-    instructions per tick."""
+    """The plan's bound, and the planner's own work (the plan less one task run at the counted
+    instructions per tick) against what that bound leaves it."""
     from bench.__main__ import verdicts
 
     r = {
@@ -136,7 +136,9 @@ def test_the_plan_rows_judge_the_plan_and_the_plan_less_its_task_run() -> None:
     }
     rows = {name: (value, ok) for name, value, _, ok in verdicts(r)}
     assert rows["plan instructions [G]"] == (pytest.approx(1.2), False)
-    assert rows["plan less one task run [G]"] == (pytest.approx(0.42), True)
+    assert rows["plan less one task run [G]"] == (pytest.approx(0.42), False)  # 0.22 G left
+    bounds = {name: bound for name, _, bound, _ in verdicts(r)}
+    assert bounds["plan less one task run [G]"] == "≤ 0.22"
     assert rows["plan at 500 Hz / plan"] == (pytest.approx(1.0), True)
     r["instructions"] = {"skipped": "valgrind is not installed"}
     assert "plan less one task run [G]" not in {v[0] for v in verdicts(r)}
