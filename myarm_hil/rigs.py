@@ -43,15 +43,23 @@ class EmulatedArmBackend(MyArmBackend):
         *,
         clock: Clock | None = None,
         url: str = "emulator://",
+        link_timeout: float | None = None,
     ) -> None:
+        """``link_timeout`` [s]: how long the driver waits for a reply; by default a real arm's
+        (0.1 s, or five query delays). Tests on a loaded machine give more: the emulator is a
+        thread of this process, which the machine can hold past that."""
         self.emulator = emulator
         self._device = ""
+        self._link_timeout = link_timeout
         link = SerialLink("<not started>")  # the pty is opened at connect
         super().__init__(link, model, clock=clock, full_speed=emulator.full_speed, url=url)
 
     @classmethod
-    def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> Self:
-        """``emulator://?...`` (module docstring); ConfigError for an unknown option or a bad value."""
+    def from_url(
+        cls, url: str, *, model: ArmModel, clock: Clock | None = None, link_timeout: float | None = None
+    ) -> Self:
+        """``emulator://?...`` (module docstring); ConfigError for an unknown option or a bad value.
+        ``link_timeout``: see the constructor."""
         options = UrlOptions(url, ("query_delay", "motion_ack", "full_speed_deg_s"))
         # What the URL leaves out is the emulator's own default.
         given: dict[str, Any] = {
@@ -63,7 +71,7 @@ class EmulatedArmBackend(MyArmBackend):
             full_speed=full_speed_option(options),
             **{key: value for key, value in given.items() if value is not None},
         )
-        return cls(emulator, model, clock=clock, url=url)
+        return cls(emulator, model, clock=clock, url=url, link_timeout=link_timeout)
 
     @property
     def simulated(self) -> bool:
@@ -75,7 +83,8 @@ class EmulatedArmBackend(MyArmBackend):
     def _connect(self) -> None:
         if not self._device:
             self._device = self.emulator.serve_pty()
-            self.link = SerialLink(self._device, timeout=max(0.1, 5.0 * self.emulator.query_delay))
+            wait = self._link_timeout or max(0.1, 5.0 * self.emulator.query_delay)
+            self.link = SerialLink(self._device, timeout=wait)
             self.arm.link = self.link
         super()._connect()
 

@@ -35,6 +35,9 @@ from myarm_hil.sim_backend.emulator import FirmwareEmulator
 ROOT = Path(__file__).resolve().parent.parent
 MODEL = load_robot()
 TOL = math.radians(0.02)
+# A reply wait [s] for tests that are not about timing: the emulator is a thread of this
+# process, which a loaded machine can hold past the arm's 0.1 s.
+LOADED = 1.0
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -322,7 +325,7 @@ def test_probe_sets_fresh_mode_and_takes_the_narrower_limits() -> None:
         with setup:
             setup.send(p.encode_set_joint_limit_deg(Command.SET_JOINT_MIN, 4, -100.0))
             time.sleep(0.05)
-        backend = MyArmBackend(SerialLink(path), MODEL, clock=WallClock())
+        backend = MyArmBackend(SerialLink(path, timeout=LOADED), MODEL, clock=WallClock())
         assert isinstance(backend, Backend)
         with backend:
             assert em.fresh_mode == 1
@@ -346,7 +349,7 @@ def test_a_new_backend_reads_the_gripper_it_finds(emulator: FirmwareEmulator) ->
     # A supervisor restarted mid-transport: the gripper is closed on the cube. The new backend
     # must say so from its first reading, not assume it open.
     path = emulator.serve_pty()
-    first = MyArmBackend(SerialLink(path), MODEL, clock=WallClock())
+    first = MyArmBackend(SerialLink(path, timeout=LOADED), MODEL, clock=WallClock())
     with first:
         assert first.read().gripper == pytest.approx(1.0)
         first.set_gripper(0.0)
@@ -355,7 +358,7 @@ def test_a_new_backend_reads_the_gripper_it_finds(emulator: FirmwareEmulator) ->
             assert time.monotonic() < deadline, "the emulated gripper did not close"
             time.sleep(0.02)
     asked = emulator.commands[Command.GET_GRIPPER_VALUE]
-    second = MyArmBackend(SerialLink(path), MODEL, clock=WallClock())
+    second = MyArmBackend(SerialLink(path, timeout=LOADED), MODEL, clock=WallClock())
     with second:
         assert emulator.commands[Command.GET_GRIPPER_VALUE] == asked + 1  # once, at connect
         assert second.read().gripper == 0.0

@@ -34,6 +34,8 @@ from myarm_hil.supervisor.planner import make_plan
 
 N_SIM = int(os.environ.get("MYARM_SOAK_SIM", "3"))
 N_EMULATOR = int(os.environ.get("MYARM_SOAK_EMULATOR", "1"))
+# The emulator's reply wait, the loop's overrun limit and the command timeout [s] in wall time.
+LOADED = 1.0
 SHIFT = 0.005  # cube displacement, each of x and y, at most [m]
 TURN = math.radians(5.0)  # and about z
 LINES: list[str] = []  # one per cycle, shown in the terminal summary (conftest.py)
@@ -58,7 +60,13 @@ def soak(kind: str, cycles: int, model: ArmModel, scene: SceneConfig, cfg: Super
         backend = KinematicSim(model, clock=clock)
     else:
         clock = WallClock()
-        backend = EmulatedArmBackend.from_url("emulator://?query_delay=0.005", model=model, clock=clock)
+        backend = EmulatedArmBackend.from_url(
+            "emulator://?query_delay=0.005", model=model, clock=clock, link_timeout=LOADED
+        )
+        # In wall time, on a machine that may be loaded: a stall of the loop or of the emulator's
+        # thread past the shipped 0.1 s is the machine's, not the task's (the loop's tests see
+        # an overrun latch in simulated time).
+        cfg = dataclasses.replace(cfg, overrun=LOADED, command_timeout=LOADED)
     lines: list[str] = []
     lo, hi = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
     backend.connect()

@@ -106,12 +106,23 @@ class _Emulate:
 
 
 @pytest.mark.timeout(300)
-def test_task_runs_over_serial_socket_to_emulate_tcp() -> None:
+def test_task_runs_over_serial_socket_to_emulate_tcp(tmp_path: Path) -> None:
+    # In wall time at 20 Hz (about 35 s). The subject is the link: on a loaded machine a stall
+    # of the loop or of the emulating process past the shipped 0.1 s is the machine's, so the
+    # run waits up to 1 s for a reply and for a tick (the loop's tests see an overrun latch in
+    # simulated time, the driver's a missing reply).
+    shipped = (ROOT / "config" / "supervisor.toml").read_text()
+    assert shipped.count("overrun_s = 0.1\n") == 1 and shipped.count("command_timeout_s = 0.1\n") == 1
+    loaded = tmp_path / "supervisor.toml"
+    loaded.write_text(
+        shipped.replace("overrun_s = 0.1\n", "overrun_s = 1.0\n").replace(
+            "command_timeout_s = 0.1\n", "command_timeout_s = 1.0\n"
+        )
+    )
     emulate = _Emulate()
     try:
         host, _, port = emulate.address.rpartition(":")
         assert host == "127.0.0.1" and port.isdigit(), emulate.address
-        # In wall time at 20 Hz (about 35 s) with the shipped overrun limit.
         proc = subprocess.run(
             [
                 sys.executable,
@@ -119,7 +130,9 @@ def test_task_runs_over_serial_socket_to_emulate_tcp() -> None:
                 "myarm_hil.cli",
                 "run",
                 "--backend",
-                f"serial://socket://{emulate.address}",
+                f"serial://socket://{emulate.address}?timeout=1.0",
+                "--config",
+                str(loaded),
                 "--json",
             ],
             cwd=ROOT,
