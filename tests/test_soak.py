@@ -64,8 +64,8 @@ def soak(kind: str, cycles: int, model: ArmModel, scene: SceneConfig, cfg: Super
             "emulator://?query_delay=0.005", model=model, clock=clock, link_timeout=LOADED
         )
         # In wall time, on a machine that may be loaded: a stall of the loop or of the emulator's
-        # thread past the shipped 0.1 s is the machine's, not the task's (the loop's tests see
-        # an overrun latch in simulated time).
+        # thread past the shipped 0.1 s is the machine's, not the task's (test_faults stalls the
+        # loop on purpose and sees the overrun latch).
         cfg = dataclasses.replace(cfg, overrun=LOADED, command_timeout=LOADED)
     lines: list[str] = []
     lo, hi = np.array(cfg.workspace_min), np.array(cfg.workspace_max)

@@ -109,8 +109,8 @@ class _Emulate:
 def test_task_runs_over_serial_socket_to_emulate_tcp(tmp_path: Path) -> None:
     # In wall time at 20 Hz (about 35 s). The subject is the link: on a loaded machine a stall
     # of the loop or of the emulating process past the shipped 0.1 s is the machine's, so the
-    # run waits up to 1 s for a reply and for a tick (the loop's tests see an overrun latch in
-    # simulated time, the driver's a missing reply).
+    # run waits up to 1 s for a reply and for a tick (test_faults stalls the loop on purpose
+    # and sees the overrun latch; test_driver sees a missing reply).
     shipped = (ROOT / "config" / "supervisor.toml").read_text()
     assert shipped.count("overrun_s = 0.1\n") == 1 and shipped.count("command_timeout_s = 0.1\n") == 1
     loaded = tmp_path / "supervisor.toml"
