@@ -70,16 +70,25 @@ class IKResult:
 FIRST_GUESS = np.radians([0.0, 30.0, 0.0, -90.0, 0.0, 30.0, 0.0])
 
 
+def _wrist_reach(model: ArmModel) -> tuple[Array, Array, float] | None:
+    """(shoulder centre, wrist centre in the tool frame, reach [m]) of a spherical-shoulder /
+    spherical-wrist arm (chain points named shoulder, elbow and wrist); None for another arm."""
+    named = {c.name: c for c in model.chain}
+    if not {"shoulder", "elbow", "wrist"} <= named.keys():
+        return None
+    sh, el, wr = (named[k].p0 for k in ("shoulder", "elbow", "wrist"))
+    reach = float(np.linalg.norm(el - sh) + np.linalg.norm(wr - el))
+    return sh, (inv_T(model.M) @ np.append(wr, 1.0))[:3], reach
+
+
 def reach_check(model: ArmModel, T_s_ee: Array) -> str:
     """For a spherical-shoulder / spherical-wrist arm (chain points named shoulder, elbow and
     wrist), '' when the wrist centre of T_s_ee is within reach, else a sentence saying how far.
     """
-    named = {c.name: c for c in model.chain}
-    if not {"shoulder", "elbow", "wrist"} <= named.keys():
+    arm = _wrist_reach(model)
+    if arm is None:
         return ""
-    sh, el, wr = (named[k].p0 for k in ("shoulder", "elbow", "wrist"))
-    reach = float(np.linalg.norm(el - sh) + np.linalg.norm(wr - el))
-    wrist_in_tool = (inv_T(model.M) @ np.append(wr, 1.0))[:3]
+    sh, wrist_in_tool, reach = arm
     p_wrist = (T_s_ee @ np.append(wrist_in_tool, 1.0))[:3]
     d = float(np.linalg.norm(p_wrist - sh))
     if d > reach + 1e-9:
@@ -91,12 +100,10 @@ def surely_in_reach(model: ArmModel, T_s_ee: Array) -> NDArray[np.bool_]:
     """For poses T_s_ee (m, 4, 4), all at once: True where :func:`reach_check` says '' with room
     to spare (the wrist centre 1 µm or more inside the reach, beyond any rounding of this
     batched product); the others must be asked one by one."""
-    named = {c.name: c for c in model.chain}
-    if not {"shoulder", "elbow", "wrist"} <= named.keys():
+    arm = _wrist_reach(model)
+    if arm is None:
         return np.ones(len(T_s_ee), dtype=bool)
-    sh, el, wr = (named[k].p0 for k in ("shoulder", "elbow", "wrist"))
-    reach = float(np.linalg.norm(el - sh) + np.linalg.norm(wr - el))
-    wrist_in_tool = (inv_T(model.M) @ np.append(wr, 1.0))[:3]
+    sh, wrist_in_tool, reach = arm
     d = T_s_ee[:, :3, :3] @ wrist_in_tool + T_s_ee[:, :3, 3] - sh
     out: NDArray[np.bool_] = np.sqrt((d * d).sum(axis=1)) < reach - 1e-6
     return out

@@ -219,8 +219,7 @@ class KinematicSim(BackendBase):
         now = self.clock.now()
         self._advance(now)
         # The target is not integrated here (it is recorded), the velocity is.
-        dq, q_target = command.dq, command.q
-        dq = dq.copy()  # the sim's own (the caller may reuse its array); nothing writes to it
+        dq, q_target = command.dq.copy(), command.q  # the sim's own copy of the velocity
         self.targets.append((now, q_target.copy(), dq))
         # Seven floats: a Python pass costs less than four numpy calls (the dry run's every tick).
         lo, hi = self._lo_list, self._hi_list

@@ -259,7 +259,7 @@ class Supervisor:
         q_J = state.q + self._dq_prev * (0.5 * dt) if self._midpoint else None
         tau, speed = self._tau, self._speed
         # A joint path's tool reference is its FK: the third chain of the same batch.
-        q_ref = self._playing.fk_q(tau) if self._playing is not None else None
+        q_ref = self._playing.fk_q(tau) if q_J is not None and self._playing is not None else None
         T_ref: Array | None = None
         if q_J is not None and q_ref is not None:
             T, J, T_ref = fk_jacobian_fk(self.model, state.q, q_J, q_ref)

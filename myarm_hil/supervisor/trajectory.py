@@ -333,13 +333,7 @@ class JointSegment:
     def fk_q(self, t: float) -> Array:
         """q(s) at local time t: the configuration whose FK is the tool reference. The loop
         evaluates that FK in the batch of its own chains and passes it to :meth:`sample`."""
-        m = self.pieces
-        x = min(max(time_scaling(self.scaling, t, self.duration)[0], 0.0), 1.0) * m
-        j = min(int(x), m - 1)
-        u = x - j
-        if not self.spline or m == 1:
-            return _linear(self._linear_data, j, u, m)[0]
-        return _hermite(self._spline_data, j, u)[0]
+        return self.at(time_scaling(self.scaling, t, self.duration)[0])[0]
 
     def sample(self, t: float, T_d: Array | None = None) -> Reference:
         """The reference at local time t [s] (clamped to the segment); ``T_d``, when given, is
