@@ -34,8 +34,10 @@ from myarm_hil.supervisor.planner import make_plan
 
 N_SIM = int(os.environ.get("MYARM_SOAK_SIM", "3"))
 N_EMULATOR = int(os.environ.get("MYARM_SOAK_EMULATOR", "1"))
-# The emulator's reply wait, the loop's overrun limit and the command timeout [s] in wall time.
-LOADED = 1.0
+# In wall time: the emulator's reply wait and the loop's overrun limit [s], the most the link and
+# the supervisor file allow (a fresh-clone run saw the whole machine stop for 1.4 s), and the
+# command timeout, the most the file allows.
+LOADED, COMMAND_TIMEOUT = 5.0, 1.0
 SHIFT = 0.005  # cube displacement, each of x and y, at most [m]
 TURN = math.radians(5.0)  # and about z
 LINES: list[str] = []  # one per cycle, shown in the terminal summary (conftest.py)
@@ -66,7 +68,7 @@ def soak(kind: str, cycles: int, model: ArmModel, scene: SceneConfig, cfg: Super
         # In wall time, on a machine that may be loaded: a stall of the loop or of the emulator's
         # thread past the shipped 0.1 s is the machine's, not the task's (test_faults stalls the
         # loop on purpose and sees the overrun latch).
-        cfg = dataclasses.replace(cfg, overrun=LOADED, command_timeout=LOADED)
+        cfg = dataclasses.replace(cfg, overrun=LOADED, command_timeout=COMMAND_TIMEOUT)
     lines: list[str] = []
     lo, hi = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
     backend.connect()

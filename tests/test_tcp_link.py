@@ -107,15 +107,16 @@ class _Emulate:
 
 @pytest.mark.timeout(300)
 def test_task_runs_over_serial_socket_to_emulate_tcp(tmp_path: Path) -> None:
-    # In wall time at 20 Hz (about 35 s). The subject is the link: on a loaded machine a stall
-    # of the loop or of the emulating process past the shipped 0.1 s is the machine's, so the
-    # run waits up to 1 s for a reply and for a tick (test_faults stalls the loop on purpose
-    # and sees the overrun latch; test_driver sees a missing reply).
+    # In wall time at 20 Hz (about 35 s). The subject is the link: a stall of the loop or of the
+    # emulating process past the shipped 0.1 s is the machine's (a fresh-clone run saw it stop
+    # for 1.1 s), so the run waits up to 5 s for a reply and for a tick, the most the link and
+    # the file allow, with commands valid 1 s (test_faults stalls the loop on purpose and sees
+    # the overrun latch; test_driver sees a missing reply).
     shipped = (ROOT / "config" / "supervisor.toml").read_text()
     assert shipped.count("overrun_s = 0.1\n") == 1 and shipped.count("command_timeout_s = 0.1\n") == 1
     loaded = tmp_path / "supervisor.toml"
     loaded.write_text(
-        shipped.replace("overrun_s = 0.1\n", "overrun_s = 1.0\n").replace(
+        shipped.replace("overrun_s = 0.1\n", "overrun_s = 5.0\n").replace(
             "command_timeout_s = 0.1\n", "command_timeout_s = 1.0\n"
         )
     )
@@ -130,7 +131,7 @@ def test_task_runs_over_serial_socket_to_emulate_tcp(tmp_path: Path) -> None:
                 "myarm_hil.cli",
                 "run",
                 "--backend",
-                f"serial://socket://{emulate.address}?timeout=1.0",
+                f"serial://socket://{emulate.address}?timeout=5.0",
                 "--config",
                 str(loaded),
                 "--json",
