@@ -98,11 +98,6 @@ class _Tables:
     base: Array  # (n + 2, 4, 4): P_0 = I, the factors' bottom rows [0 0 0 1], and M last
 
 
-_LEVI_CIVITA = np.zeros((3, 3, 3))
-_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
-_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
-
-
 def _tables(model: ArmModel) -> _Tables | None:
     """The fast path's constants, or None when a screw has |ω| ≠ 1 (prismatic joints)."""
     if "tables" not in model._exp_cache:
@@ -244,8 +239,7 @@ def jacobian_from_transforms(model: ArmModel, P: Array | Sequence[Array]) -> Arr
     # Row i of Jᵀ is [R ω; R v] of joint i, from (axesᵀ Rᵀ): one batched product whose (n, 2, 3)
     # result is already laid out as the (n, 6) rows.
     Jt = (tab.axes_t @ P[:n, :3, :3].transpose(0, 2, 1)).reshape(n, 6)
-    # v_i = R v + p × (R ω); einsum with ε is the cheapest cross product for a few rows.
-    Jt[:, 3:] += np.einsum("ijk,nj,nk->ni", _LEVI_CIVITA, P[:n, :3, 3], Jt[:, :3])
+    Jt[:, 3:] += cross_rows(P[:n, :3, 3], Jt[:, :3])  # v_i = R v + p × (R ω)
     return Jt.T
 
 
@@ -286,7 +280,7 @@ def fk_jacobian(model: ArmModel, q: Array, q_jacobian: Array | None = None) -> t
     if q_jacobian is None:
         P = _chain(model, q)
         return P[-1], jacobian_from_transforms(model, P)
-    C = _chains(model, np.array((checked_q(model, q), checked_q(model, q_jacobian))))
+    C = _chains(model, _checked_rows(model, (q, q_jacobian)))
     return C[-1, 0], jacobian_from_transforms(model, C[:, 1])
 
 
@@ -294,8 +288,23 @@ def fk_jacobian_fk(model: ArmModel, q: Array, q_jacobian: Array, q_fk: Array) ->
     """(T_s_ee(q), J_s(q_jacobian), T_s_ee(q_fk)) from one batched evaluation of the three
     chains: the loop's tick when its reference is the FK of a joint path (a chain costs about
     the same numpy calls for one row as for three)."""
-    C = _chains(model, np.array((checked_q(model, q), checked_q(model, q_jacobian), checked_q(model, q_fk))))
+    C = _chains(model, _checked_rows(model, (q, q_jacobian, q_fk)))
     return C[-1, 0], jacobian_from_transforms(model, C[:, 1]), C[-1, 2]
+
+
+def _checked_rows(model: ArmModel, qs: tuple[Array, ...]) -> Array:
+    """The configurations ``qs`` as the rows of one float array, checked as :func:`checked_q`
+    checks each: one check of all rows costs a third of three (the loop's every tick)."""
+    try:
+        Q = np.array(qs, dtype=np.float64)
+    except ValueError:  # rows of different lengths
+        Q = np.zeros(0)
+    if Q.shape != (len(qs), model.n):
+        bad = next((np.shape(q) for q in qs if np.shape(q) != (model.n,)), Q.shape)
+        raise KinematicsError(f"q must have shape ({model.n},), got {bad}")
+    if not all_finite(Q):
+        raise KinematicsError(f"q is not finite: {Q!r}")
+    return Q
 
 
 def fk_batch(model: ArmModel, Q: Array) -> Array:

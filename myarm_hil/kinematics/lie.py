@@ -181,15 +181,18 @@ _LOG_PICK[[5, 6, 1], [0, 1, 2]] = -0.5
 _LOG_PICK[[0, 4, 8], 3] = 1.0
 
 
-_LEVI_CIVITA = np.zeros((3, 3, 3))
-_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
-_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+# a × b = (a ⊗ b) · E: row 3j + k of E holds ε_ijk for output i.
+_CROSS = np.zeros((9, 3))
+_CROSS[[5, 6, 1], [0, 1, 2]] = 1.0  # a_y b_z, a_z b_x, a_x b_y
+_CROSS[[7, 2, 3], [0, 1, 2]] = -1.0  # a_z b_y, a_x b_z, a_y b_x
 
 
 def cross_rows(a: Array, b: Array) -> Array:
-    """a × b over the last axis of (..., 3) arrays: one einsum with ε (np.cross, or the three
-    components one by one, make ten or more numpy calls)."""
-    out: Array = np.einsum("ijk,...j,...k->...i", _LEVI_CIVITA, a, b)
+    """a × b over the last axis of (..., 3) arrays: the outer products times ε as one (9, 3)
+    matrix. Three numpy calls whatever the size; np.cross makes ten or more, and an einsum with
+    ε (the form before) cost 2.4× these on the batched Jacobian's 7 × 20 rows (callgrind)."""
+    outer = (a[..., :, None] * b[..., None, :]).reshape(*np.shape(a)[:-1], 9)
+    out: Array = outer @ _CROSS
     return out
 
 

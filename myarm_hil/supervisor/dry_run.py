@@ -222,18 +222,23 @@ def _broken_lines(model: ArmModel, lines: dict[str, Segment]) -> dict[str, str]:
     T_a = np.array([lines[n].poses[0] for n in names])
     X = np.array([log6(inv_T(lines[n].poses[0]) @ lines[n].poses[-1]) for n in names])
     Q = np.array([lines[n].q_path[0] for n in names])
+    step = np.zeros_like(Q)  # each line's last joint step, the predictor of its next
     broken: dict[str, str] = {}
     alive = np.arange(len(names))
     for k in range(1, _LINE_SAMPLES + 1):
         targets = np.array([T_a[i] @ exp6(X[i] * (k / _LINE_SAMPLES)) for i in alive])
-        # The targets are screw samples and the seeds the solutions before: nothing to check.
-        r = ik_batch(model, targets, Q[alive], max_iterations=_LINE_STEPS, check=False)
+        # Seeded from the solution before plus its step (the samples are equally spaced along
+        # the screw): Newton then converges in 2 steps where it took 3 from the solution alone.
+        # The targets are screw samples and the seeds finite: nothing to check.
+        seeds = np.minimum(np.maximum(Q[alive] + step[alive], model.q_min), model.q_max)
+        r = ik_batch(model, targets, seeds, max_iterations=_LINE_STEPS, check=False)
         jump = np.max(np.abs(r.q - Q[alive]), axis=1)
         ok = r.converged & (jump <= _LINE_JUMP)
         for i in alive[~ok]:
             broken[names[i]] = (
                 f"the joints cannot follow the straight tool path past {100 * (k - 1) / _LINE_SAMPLES:.0f} %"
             )
+        step[alive[ok]] = r.q[ok] - Q[alive[ok]]
         Q[alive[ok]] = r.q[ok]
         alive = alive[ok]
         if not len(alive):
