@@ -18,6 +18,7 @@ from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics import ArmModel, condition_number, fk, ik, link_points, space_jacobian
 from myarm_hil.kinematics.arm import joint_transforms
 from myarm_hil.kinematics.lie import make_T
+from myarm_hil.supervisor.points import EPS
 from myarm_hil.supervisor.safety import (
     Limit,
     SafetyContext,
@@ -729,3 +730,28 @@ def test_quick_geometry_check_agrees_with_first_violation(
     # both outcomes and every kind of violation, with the cube and without
     for held in (False, True):
         assert {(held, None), (held, "table"), (held, "keep_out"), (held, "workspace")} <= outcomes
+
+
+def test_quick_rows_pass_only_where_the_full_map_does(
+    ctx: SafetyContext, model: ArmModel, place: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> None:
+    """check_geometry's one small product accepts a pose only where every bound and box test of
+    the full point map passes, and it does accept the home pose (its reason to exist)."""
+    q_place, _, T_ee_cube = place
+    rng = np.random.default_rng(8)
+    accepted = 0
+    for held in (None, T_ee_cube):
+        pm = ctx.point_map(held)
+        for seed in (model.home_q, q_place):
+            for dq in rng.normal(scale=0.3, size=(150, model.n)):
+                P = joint_transforms(model, np.clip(seed + dq, model.q_min, model.q_max))
+                if pm.quick.dot(P.reshape(-1)[pm.cols]).min() <= 0.0:
+                    continue
+                accepted += 1
+                xyz = (pm.W @ P.reshape(-1) - pm.offset).reshape(3, -1, 3)
+                assert float(np.maximum(pm.lo - xyz[0], xyz[0] - pm.hi).max()) < -EPS
+                gap = np.maximum(abs(xyz[1]) - pm.half_box, 0.0)
+                assert (np.einsum("ij,ij->i", gap, gap) > pm.inflate2).all()
+        P_home = joint_transforms(model, model.home_q)
+        assert pm.quick.dot(P_home.reshape(-1)[pm.cols]).min() > 0.0
+    assert accepted > 50

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import NDArray
 
 from myarm_hil.kinematics.lie import Array
 
@@ -38,6 +39,8 @@ class PointMap:
     inflate2: Array  # (k,): (box inflation + margin)² per point
     axis: Array  # the hole's insertion axis, hole frame
     channel_free: Array  # (k,): a point is in the channel when it is this much off the axis, less the margin
+    cols: NDArray[np.intp]  # (c,): the entries of P.ravel() that ``quick`` takes; cols[0] = 0, P_0[0, 0] = 1
+    quick: Array  # (r, c): every row > 0 ⇒ the tests below pass (see :func:`_quick_rows`)
 
 
 def build_point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> PointMap:
@@ -78,6 +81,7 @@ def build_point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> PointMap:
     lo[:, 2] = np.maximum(lo[:, 2], scene.table_z + floor)
     inflate, channel_r = lim.holding if len(cube) else lim.free
     keep_out = ctx.keep_out
+    cols, quick = _quick_rows(W[0], lo, hi, W[1], offset[1], keep_out.half_box, inflate, _near_face(ctx))
     return PointMap(
         W.reshape(9 * k, 16 * n1),
         offset.reshape(9 * k),
@@ -88,7 +92,62 @@ def build_point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> PointMap:
         (inflate + EPS) ** 2,
         keep_out.axis,
         keep_out.channel_half - channel_r - EPS,
+        cols,
+        quick,
     )
+
+
+# The quick rows' own margin [m] on top of EPS: their product rounds differently from W's.
+_TINY = 1e-12
+
+
+def _near_face(ctx: SafetyContext) -> tuple[int, float]:
+    """(axis, side) in the box frame of the box face that looks toward the robot's base (the
+    world origin, P_0 = I): the plane that, in the task, has the arm on its outer side."""
+    T = ctx.scene.T_s_box
+    d = (-T[:3, 3]) @ T[:3, :3] / (0.5 * ctx.scene.box_size)
+    i = int(np.argmax(abs(d)))
+    return i, 1.0 if d[i] >= 0.0 else -1.0
+
+
+def _quick_rows(
+    world: Array,
+    lo: Array,
+    hi: Array,
+    box: Array,
+    box_offset: Array,
+    half_box: Array,
+    inflate: Array,
+    face: tuple[int, float],
+) -> tuple[NDArray[np.intp], Array]:
+    """Rows of one product with P.ravel()[cols] that are all > 0 only where the point map's test
+    passes: every bounded world coordinate farther than EPS inside its bound, and every point
+    beyond one face plane of the box by more than its inflation + EPS (one axis gap past
+    inflate + EPS is a squared gap past inflate2). P_0[0, 0] = 1 carries the constants.
+
+    Measured (callgrind): this product (~40 rows) and an argmin cost ~15 k instructions, the
+    full map (153 × 128, or 387 × 128 holding) with its reductions ~100–130 k; in the default
+    task all points are on the base's side of the box in 516 of 589 ticks."""
+    rows: list[Array] = []  # coefficients of P.ravel()
+    consts: list[float] = []  # row value = coefficients · P.ravel() − const
+    for p in range(len(lo)):
+        for a in range(3):
+            if np.isfinite(lo[p, a]):
+                rows.append(world[p, a])
+                consts.append(float(lo[p, a]) + EPS + _TINY)
+            if np.isfinite(hi[p, a]):
+                rows.append(-world[p, a])
+                consts.append(-float(hi[p, a]) + EPS + _TINY)
+    i, side = face
+    for p in range(len(lo)):
+        rows.append(side * box[p, i])
+        consts.append(side * float(box_offset[p, i]) + float(half_box[i] + inflate[p]) + EPS + _TINY)
+    A = np.array(rows)
+    A[:, 0] -= consts  # the constants ride on P_0[0, 0] = 1
+    used = np.any(A != 0.0, axis=0)
+    used[0] = True  # x[0] is the guard of check_geometry
+    cols = np.flatnonzero(used)
+    return cols, np.ascontiguousarray(A[:, cols])
 
 
 @dataclass(frozen=True, eq=False)

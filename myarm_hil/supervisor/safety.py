@@ -26,7 +26,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -89,7 +89,6 @@ class SafetyContext:
     cfg: SupervisorConfig
     tool_radius: float = 0.01
     cube_local: Array | None = None
-    _maps: dict[bytes | None, PointMap] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @staticmethod
     def build(model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> SafetyContext:
@@ -110,16 +109,22 @@ class SafetyContext:
         """The geometric check's constants (built on first use)."""
         return _limits(self)
 
+    @functools.cached_property
+    def _point_maps(self) -> dict[bytes | None, PointMap]:
+        """The maps :meth:`point_map` built, by grasp."""
+        return {}
+
     def point_map(self, T_ee_cube: Array | None) -> PointMap:
         """The quick geometric check's map for the arm alone or holding the cube at T_ee_cube
         (built once per grasp: the map of the last few grasps is kept)."""
         holding = T_ee_cube is not None and self.cube_local is not None
         key = np.asarray(T_ee_cube).tobytes() if holding else None
-        pm = self._maps.get(key)
+        maps = self._point_maps
+        pm = maps.get(key)
         if pm is None:
-            if len(self._maps) > 4:
-                self._maps.clear()
-            pm = self._maps[key] = build_point_map(self, T_ee_cube if holding else None)
+            if len(maps) > 4:
+                maps.clear()
+            pm = maps[key] = build_point_map(self, T_ee_cube if holding else None)
         return pm
 
 
@@ -272,6 +277,13 @@ def check_geometry(
     P = np.asarray(P)
     if P.shape[0] != pm.chain:
         P = P[: pm.chain]
+    # Almost every tick: all bounds and one face of the box clear, by one small product (~15 k
+    # instructions against ~100 k for the full map below). x[0] = P_0[0, 0] = 1 carries the
+    # constants; NaN fails the comparison.
+    x = P.reshape(-1)[pm.cols]
+    v = pm.quick.dot(x)
+    if v[v.argmin()] > 0.0 and x[0] == 1.0:
+        return None
     # World, box-frame and hole-frame coordinates of every point, (3, k, 3), in one product.
     xyz = (pm.W @ P.reshape(-1) - pm.offset).reshape(3, -1, 3)
     world = xyz[0]
