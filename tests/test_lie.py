@@ -22,6 +22,7 @@ from myarm_hil.kinematics.lie import (
     inv_T,
     log3,
     log6,
+    log6_error,
     make_T,
     orthonormalize,
     pose_error,
@@ -336,6 +337,39 @@ def test_log6_of_angles_beyond_pi_returns_the_principal_logarithm() -> None:
     out = log6(T)
     assert np.linalg.norm(out[:3]) == pytest.approx(2 * PI - 4.0, abs=1e-12)
     np.testing.assert_allclose(exp6(out), T, atol=1e-13)
+
+
+def test_log6_error_is_log6_of_td_t_inverse_on_random_poses() -> None:
+    rng = _rng()
+    for _ in range(50):
+        T_d, T = _random_T(rng), _random_T(rng)
+        np.testing.assert_allclose(log6_error(T_d, T), log6(T_d @ inv_T(T)), atol=1e-12)
+
+
+@pytest.mark.parametrize("theta", [*SMALL_ANGLES, 0.5, 2.0, *NEAR_PI_ANGLES])
+@pytest.mark.parametrize("axis", list(AXES), ids=str)
+def test_log6_error_near_zero_and_near_pi(theta: float, axis: str) -> None:
+    # T_d = e^[V] T: the error is V itself, through both branches of the logarithm.
+    T = _random_T(_rng())
+    V = np.concatenate([AXES[axis] * theta, [0.3, -0.2, 0.5]])
+    T_d = exp6(V) @ T
+    out = log6_error(T_d, T)
+    np.testing.assert_allclose(out, log6(T_d @ inv_T(T)), atol=1e-9 if theta > 3.0 else 1e-12)
+    np.testing.assert_allclose(out, V, atol=1e-8 if theta > 3.0 else 1e-12)
+
+
+@pytest.mark.parametrize("axis", list(AXES), ids=str)
+def test_log6_error_at_exactly_pi_is_a_logarithm(axis: str) -> None:
+    T = _random_T(_rng())
+    T_d = exp6(np.concatenate([AXES[axis] * PI, [0.3, -0.2, 0.5]])) @ T
+    out = log6_error(T_d, T)
+    assert np.linalg.norm(out[:3]) == pytest.approx(PI, abs=1e-12)
+    np.testing.assert_allclose(exp6(out) @ T, T_d, atol=1e-12)
+
+
+def test_log6_error_of_identical_poses_is_zero() -> None:
+    T = _random_T(_rng())
+    np.testing.assert_allclose(log6_error(T, T), np.zeros(6), atol=1e-15)
 
 
 # ------------------------------------------------------------------------------ adjoint

@@ -333,3 +333,57 @@ def check_finite(x: Array, what: str) -> None:
     """Raise KinematicsError when ``x`` holds NaN or inf."""
     if not all_finite(x):
         raise KinematicsError(f"{what} is not finite: {x!r}")
+
+
+def log6_error(T_d: Array, T: Array) -> Array:
+    """:func:`log6` of T_d T⁻¹ (the controller's pose error), fused on Python floats.
+
+    T_d T⁻¹ = [R_d Rᵀ, p_d − R_d Rᵀ p]: log6(T_d @ inv_T(T)) costs three numpy calls and two
+    4×4 arrays (~68 k instructions a tick under callgrind); this builds one 6-vector. The
+    rotation near π, whose axis comes from the symmetric part, goes through :func:`log3`.
+    """
+    (a00, a01, a02, px), (a10, a11, a12, py), (a20, a21, a22, pz) = T_d[:3].tolist()
+    (b00, b01, b02, x), (b10, b11, b12, y), (b20, b21, b22, z) = T[:3].tolist()
+    # E = R_d Rᵀ: E[i][j] = row i of R_d · row j of R
+    e00, e01, e02 = (
+        a00 * b00 + a01 * b01 + a02 * b02,
+        a00 * b10 + a01 * b11 + a02 * b12,
+        a00 * b20 + a01 * b21 + a02 * b22,
+    )
+    e10, e11, e12 = (
+        a10 * b00 + a11 * b01 + a12 * b02,
+        a10 * b10 + a11 * b11 + a12 * b12,
+        a10 * b20 + a11 * b21 + a12 * b22,
+    )
+    e20, e21, e22 = (
+        a20 * b00 + a21 * b01 + a22 * b02,
+        a20 * b10 + a21 * b11 + a22 * b12,
+        a20 * b20 + a21 * b21 + a22 * b22,
+    )
+    a, b, c = (
+        px - (e00 * x + e01 * y + e02 * z),
+        py - (e10 * x + e11 * y + e12 * z),
+        pz - (e20 * x + e21 * y + e22 * z),
+    )
+    # log3 of E, as in log3
+    sx, sy, sz = 0.5 * (e21 - e12), 0.5 * (e02 - e20), 0.5 * (e10 - e01)  # = sinθ ω
+    s = math.sqrt(sx * sx + sy * sy + sz * sz)
+    theta = math.atan2(s, max(-1.0, min(1.0, 0.5 * (e00 + e11 + e22 - 1.0))))
+    if theta < _SMALL:
+        k = 1.0 + theta * theta / 6.0
+        x, y, z = sx * k, sy * k, sz * k
+    elif theta < math.pi - _NEAR_PI:
+        k = theta / s
+        x, y, z = sx * k, sy * k, sz * k
+    else:
+        x, y, z = log3(np.array([[e00, e01, e02], [e10, e11, e12], [e20, e21, e22]])).tolist()
+    # then log6's translation part, as in log6
+    theta = math.sqrt(x * x + y * y + z * z)
+    if theta < 1e-4:
+        d = 1.0 / 12.0 + theta * theta / 720.0
+    else:
+        half = 0.5 * theta
+        d = (1.0 - half * math.cos(half) / math.sin(half)) / (theta * theta)
+    cx, cy, cz = y * c - z * b, z * a - x * c, x * b - y * a
+    ccx, ccy, ccz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
+    return np.array([x, y, z, a - 0.5 * cx + d * ccx, b - 0.5 * cy + d * ccy, c - 0.5 * cz + d * ccz])

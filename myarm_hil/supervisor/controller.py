@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from myarm_hil.config import SupervisorConfig
-from myarm_hil.kinematics.lie import Array, inv_T, log6
+from myarm_hil.kinematics.lie import Array, log6_error
 from myarm_hil.supervisor.trajectory import Reference
 
 
@@ -82,7 +82,7 @@ def control(
     predicts it by the command it sent last instead, and passes J at the midpoint with no
     ``jacobian``: one pass, one SVD per tick.)
     """
-    V_err = log6(ref.T_d @ inv_T(T))
+    V_err = log6_error(ref.T_d, T)  # log(T_d T⁻¹) on floats: ~12 k instructions instead of ~68 k
     V_cmd = (ref.V_d if feedforward is None else feedforward) + gains.K * V_err
     if jacobian is None or dt <= 0.0:
         return _solve(q, J, ref, V_cmd, V_err, gains)
@@ -93,8 +93,11 @@ def control(
 
 
 def _solve(q: Array, J: Array, ref: Reference, V_cmd: Array, V_err: Array, gains: Gains) -> ControlOutput:
+    # The SVD is most of the cost (~120 k instructions under callgrind); the rest works in the
+    # singular bases on Python floats, where each numpy call on a 7-vector costs 4-12 k.
     U, sig, Vt = np.linalg.svd(J)
-    s_max, s_min = float(sig[0]), float(sig[-1])
+    s = sig.tolist()
+    s_max, s_min = s[0], s[-1]
     cond = s_max / s_min if s_min > 1e-12 else math.inf
     lam2 = 0.0
     if s_min < gains.damping_sigma:
@@ -102,19 +105,23 @@ def _solve(q: Array, J: Array, ref: Reference, V_cmd: Array, V_err: Array, gains
     # θ̇ = θ̇_nom + J⁺_DLS (V − J θ̇_nom) + N k (θ_nom − θ). Undamped this is exactly
     # J⁺V + N θ̇_nom + N k (θ_nom − θ); damped, only the correction is throttled, so a
     # reference that follows a joint path out of a singularity (the start at q = 0) is not.
-    m = sig.size
-    # σ/(σ² + λ²): 1/σ undamped (the common case: one numpy call instead of three).
-    w = 1.0 / sig if lam2 == 0.0 and s_min > 1e-12 else sig / (sig * sig + lam2)
-    dq = ref.dq_nom + ((V_cmd - J @ ref.dq_nom) @ U * w) @ Vt[:m]
+    # In the basis of Vt's rows (Vt is 7×7 orthogonal): θ̇ = Σ coef_i v_i with
+    # coef_i = g_i + σ_i/(σ_i² + λ²) (u_i·V − σ_i g_i) for the six singular pairs, g = Vt θ̇_nom
+    # (u_iᵀ J θ̇_nom = σ_i g_i), plus k v_i·(θ_nom − θ) for the null directions.
+    c = (V_cmd @ U).tolist()
+    g = (Vt @ ref.dq_nom).tolist()
+    coef = g.copy()  # g has a 7th entry, the null direction's: no singular pair there
+    for i, (si, ci, gi) in enumerate(zip(s, c, g, strict=False)):
+        den = si * si + lam2  # σ/(σ² + λ²): 1/σ undamped
+        coef[i] = gi + (si / den if den > 0.0 else math.nan) * (ci - si * gi)
     # Exact projector onto the null space of J: right singular vectors with σ ≈ 0 or past rank.
-    rank = m
+    rank = len(s)
     tiny = 1e-9 * max(s_max, 1.0)
-    while rank and float(sig[rank - 1]) <= tiny:
+    while rank and s[rank - 1] <= tiny:
         rank -= 1
-    null = Vt[rank:]
-    if len(null) == 1 and gains.null_gain > 0.0:  # 7 joints, full rank: one null direction
-        v = null[0]
-        dq = dq + (gains.null_gain * float((ref.q_nom - q) @ v)) * v
-    elif len(null) and gains.null_gain > 0.0:
-        dq = dq + ((gains.null_gain * (ref.q_nom - q)) @ null.T) @ null
+    if gains.null_gain > 0.0:  # 7 joints: at least one null direction
+        d = (Vt[rank:] @ (ref.q_nom - q)).tolist()
+        for i, di in enumerate(d, rank):
+            coef[i] += gains.null_gain * di
+    dq = np.array(coef) @ Vt
     return ControlOutput(dq, V_err, V_cmd, s_min, cond, math.sqrt(lam2))
