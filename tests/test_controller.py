@@ -16,7 +16,7 @@ import pytest
 from myarm_hil.config import SupervisorConfig
 from myarm_hil.kinematics import ArmModel, fk, space_jacobian
 from myarm_hil.kinematics.lie import exp3, exp6, make_T, pose_error
-from myarm_hil.supervisor.controller import ControlOutput, Gains, control
+from myarm_hil.supervisor.controller import ControlOutput, Gains, _solve, _solve_svd, control
 from myarm_hil.supervisor.trajectory import Reference, Segment, time_scaling
 
 GAINS = Gains.of(SupervisorConfig())
@@ -383,3 +383,29 @@ def test_midpoint_maps_the_twist_through_the_midpoint_jacobian(model: ArmModel) 
     J_mid = space_jacobian(model, q + plain.dq * 0.5 * dt)
     np.testing.assert_allclose(J_mid @ mid.dq, V_ff, atol=1e-10)
     assert np.linalg.norm(J @ mid.dq - V_ff) > 1e-4
+
+
+# ------------------------------------------------------------------------- the two decompositions
+
+
+def test_eigh_path_agrees_with_the_svd_path(model: ArmModel) -> None:
+    # Away from singularities _solve works from eigh(JJᵀ); it must give the SVD's law and figures.
+    rng = np.random.default_rng(11)
+    used_eigh = 0
+    for _ in range(60):
+        q = model.home_q + rng.normal(0.0, 0.4, 7)
+        T, J = _at(model, q)
+        sig = np.linalg.svd(J, compute_uv=False)
+        used_eigh += bool(sig[-1] > GAINS.damping_sigma and sig[0] / sig[-1] < 40.0)
+        ref = _ref(
+            _offset(T, rng.normal(0.0, 0.01, 3)), q + rng.normal(0.0, 0.2, 7), None, rng.normal(0.0, 0.1, 7)
+        )
+        V = rng.normal(0.0, 0.1, 6)
+        a, b = _solve(q, J, ref, V, V, GAINS), _solve_svd(q, J, ref, V, V, GAINS)
+        np.testing.assert_allclose(a.dq, b.dq, rtol=0, atol=1e-12 * max(1.0, float(np.abs(b.dq).max())))
+        assert a.sigma_min == pytest.approx(b.sigma_min, rel=1e-12)
+        assert a.cond == pytest.approx(b.cond, rel=1e-12)
+        assert a.damping == b.damping
+        if a.damping == 0.0:
+            np.testing.assert_allclose(J @ a.dq, V, atol=1e-10)
+    assert used_eigh > 30

@@ -92,9 +92,29 @@ def control(
     return ControlOutput(mid.dq, V_err, V_cmd, first.sigma_min, first.cond, mid.damping)
 
 
+# The eigen-decomposition of JJᵀ gives σ² to eps·σ_max² absolute, σ_min to eps·κ² relative:
+# it is used where that is below ~1e-12 (κ ≤ 40; the task run's largest is 37) and the damping is
+# off with a margin; anywhere else (near a singularity, past it, or at the damping's edge) the SVD.
+_EIGH_MAX_COND2 = 40.0**2
+
+
 def _solve(q: Array, J: Array, ref: Reference, V_cmd: Array, V_err: Array, gains: Gains) -> ControlOutput:
-    # The SVD is most of the cost (~120 k instructions under callgrind); the rest works in the
-    # singular bases on Python floats, where each numpy call on a 7-vector costs 4-12 k.
+    # J Jᵀ = U S² Uᵀ: eigh and the product cost ~92 k instructions under callgrind, the SVD ~121 k;
+    # full row rank and undamped, the law then needs no right singular vectors:
+    # θ̇ = x + Jᵀ (JJᵀ)⁻¹ (V − J x) with x = θ̇_nom + k (θ_nom − θ), which is J⁺V + N x with
+    # N = I − Jᵀ(JJᵀ)⁻¹J = I − J⁺J, the exact projector. (ndarray.dot: ~3 k less than @ here.)
+    s2, U = np.linalg.eigh(J.dot(J.T))
+    lo, hi = float(s2[0]), float(s2[-1])
+    if lo >= gains.damping_sigma**2 * (1.0 + 1e-9) and hi <= _EIGH_MAX_COND2 * lo:
+        x = ref.dq_nom + gains.null_gain * (ref.q_nom - q) if gains.null_gain > 0.0 else ref.dq_nom
+        dq = x + (((V_cmd - J.dot(x)).dot(U) / s2).dot(U.T)).dot(J)
+        return ControlOutput(dq, V_err, V_cmd, math.sqrt(lo), math.sqrt(hi / lo), 0.0)
+    return _solve_svd(q, J, ref, V_cmd, V_err, gains)
+
+
+def _solve_svd(q: Array, J: Array, ref: Reference, V_cmd: Array, V_err: Array, gains: Gains) -> ControlOutput:
+    # The SVD (~121 k instructions under callgrind); the rest works in the singular bases on
+    # Python floats, where each numpy call on a 7-vector costs 4-12 k.
     U, sig, Vt = np.linalg.svd(J)
     s = sig.tolist()
     s_max, s_min = s[0], s[-1]
