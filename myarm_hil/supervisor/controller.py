@@ -93,9 +93,9 @@ def control(
 
 
 # The eigen-decomposition of JJᵀ gives σ² to eps·σ_max² absolute, σ_min to eps·κ² relative:
-# it is used where that is below ~1e-12 (κ ≤ 40; the task run's largest is 37) and the damping is
-# off with a margin; anywhere else (near a singularity, past it, or at the damping's edge) the SVD.
-_EIGH_MAX_COND2 = 40.0**2
+# it is used where that is below 1e-12 (κ ≤ 60: 8e-13) and the damping is off with a margin;
+# anywhere else (near a singularity, past it, or at the damping's edge) the SVD.
+_EIGH_MAX_COND2 = 60.0**2
 
 
 def _solve(q: Array, J: Array, ref: Reference, V_cmd: Array, V_err: Array, gains: Gains) -> ControlOutput:
