@@ -127,6 +127,11 @@ def log6(T: Array) -> Array:
     T = np.asarray(T, dtype=np.float64)
     x, y, z = log3(T[:3, :3]).tolist()
     a, b, c = T[:3, 3].tolist()
+    return _log6_of(x, y, z, a, b, c)
+
+
+def _log6_of(x: float, y: float, z: float, a: float, b: float, c: float) -> Array:
+    """[φ; v] from the rotation vector φ = (x, y, z) and the translation p = (a, b, c) of T."""
     theta = math.sqrt(x * x + y * y + z * z)
     if theta < 1e-4:
         d = 1.0 / 12.0 + theta * theta / 720.0
@@ -380,13 +385,4 @@ def log6_error(T_d: Array, T: Array) -> Array:
         x, y, z = sx * k, sy * k, sz * k
     else:
         x, y, z = log3(np.array([[e00, e01, e02], [e10, e11, e12], [e20, e21, e22]])).tolist()
-    # then log6's translation part, as in log6
-    theta = math.sqrt(x * x + y * y + z * z)
-    if theta < 1e-4:
-        d = 1.0 / 12.0 + theta * theta / 720.0
-    else:
-        half = 0.5 * theta
-        d = (1.0 - half * math.cos(half) / math.sin(half)) / (theta * theta)
-    cx, cy, cz = y * c - z * b, z * a - x * c, x * b - y * a
-    ccx, ccy, ccz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
-    return np.array([x, y, z, a - 0.5 * cx + d * ccx, b - 0.5 * cy + d * ccy, c - 0.5 * cz + d * ccz])
+    return _log6_of(x, y, z, a, b, c)  # then log6's translation part
