@@ -35,6 +35,11 @@ from myarm_hil.supervisor.trajectory import Hold, Segment, Trajectory
 
 K0 = 40
 pytestmark = pytest.mark.timeout(120)
+# Until its fault is injected, an emulator row waits this long for a reply and a tick [s]: the
+# emulator is a thread of this process in wall time, and a machine that stops it past the real
+# 0.1 s (a fresh-clone run saw it) faulted rows before their fault came. From the injection on,
+# the row runs with the real link timeout and overrun limit, which it measures.
+LOADED = 1.0
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +217,11 @@ def test_fault_matrix(
 ) -> None:
     run_cfg = dataclasses.replace(cfg, **row.cfg) if row.cfg else cfg
     the_plan = row.plan(plan, model, scene, run_cfg) if row.plan else plan
+    wall = kind == "emulator"
     rig = make_rig(kind, model, the_plan.q_start)
+    real_wait = rig.backend.link.timeout if wall else 0.0  # the real arm's: what the row measures
+    if wall:
+        rig.backend.link.timeout = LOADED
     try:
         injected: dict[str, float] = {}
         box: list[Supervisor] = []
@@ -223,9 +232,13 @@ def test_fault_matrix(
             if row.inject is not None and rec.k == row.at and "k" not in injected:
                 injected["k"] = rec.k
                 injected["t"] = rec.t
+                if wall:  # the real timing from here on
+                    box[0].cfg = run_cfg
+                    rig.backend.link.timeout = real_wait
                 row.inject(rig, box[0])
 
-        sup = Supervisor(rig.backend, model, scene, run_cfg, the_plan, clock=rig.clock, sinks=[inject_at])
+        sup_cfg = dataclasses.replace(run_cfg, overrun=LOADED) if wall else run_cfg
+        sup = Supervisor(rig.backend, model, scene, sup_cfg, the_plan, clock=rig.clock, sinks=[inject_at])
         box.append(sup)
         result: RunResult = sup.run()
         assert result.fault is not None, f"{row.name}: the run ended {result.result} without a fault"
