@@ -82,7 +82,7 @@ def control(
     predicts it by the command it sent last instead, and passes J at the midpoint with no
     ``jacobian``: one pass, one SVD per tick.)
     """
-    V_err = log6_error(ref.T_d, T)  # log(T_d T⁻¹) on floats: ~12 k instructions instead of ~68 k
+    V_err = log6_error(ref.T_d, T)  # log(T_d T⁻¹) on floats: ~31 k instructions instead of ~64 k
     V_cmd = (ref.V_d if feedforward is None else feedforward) + gains.K * V_err
     if jacobian is None or dt <= 0.0:
         return _solve(q, J, ref, V_cmd, V_err, gains)
