@@ -42,22 +42,25 @@ def time_scaling(kind: str, t: float, T: float) -> tuple[float, float, float]:
         raise PlanError("time scaling", f"unknown kind {kind!r}; allowed: {', '.join(SCALINGS)}")
     if not T > 0.0:
         raise PlanError("time scaling", f"duration must be positive, got {T}")
+    return _scaling(kind == "quintic", t, T)
+
+
+def _scaling(quintic: bool, t: float, T: float) -> tuple[float, float, float]:
+    """:func:`time_scaling` for a kind and a duration already checked (a segment's, at every
+    tick: the polynomials in Horner form, ~6 k instructions against ~16 k with powers)."""
     if t <= 0.0:
         return 0.0, 0.0, 0.0
     if t >= T:
         return 1.0, 0.0, 0.0
-    tau = t / T
-    if kind == "cubic":
+    x = t / T
+    if quintic:
+        x2 = x * x
         return (
-            3 * tau**2 - 2 * tau**3,
-            (6 * tau - 6 * tau**2) / T,
-            (6 - 12 * tau) / T**2,
+            x2 * x * (10.0 + x * (6.0 * x - 15.0)),
+            x2 * (30.0 + x * (30.0 * x - 60.0)) / T,
+            x * (60.0 + x * (120.0 * x - 180.0)) / (T * T),
         )
-    return (
-        10 * tau**3 - 15 * tau**4 + 6 * tau**5,
-        (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T,
-        (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2,
-    )
+    return x * x * (3.0 - 2.0 * x), 6.0 * x * (1.0 - x) / T, (6.0 - 12.0 * x) / (T * T)
 
 
 def peak_rate(kind: str) -> float:
@@ -189,7 +192,7 @@ class Segment:
 
     def _locate(self, t: float) -> tuple[float, float, float, int, float]:
         """(s, ṡ, s̈, piece j, position u ∈ [0, 1] along it) at local time t."""
-        s, sd, sdd = time_scaling(self.scaling, t, self.duration)
+        s, sd, sdd = _scaling(self.scaling == "quintic", t, self.duration)
         m = self.pieces
         x = s * m
         j = min(int(x), m - 1)
@@ -330,22 +333,33 @@ class JointSegment:
         out: Array = np.array((sd, (x - i) * sd)) @ W[i]
         return out
 
+    def _state(self, t: float) -> tuple[float, float, float, Array, Array]:
+        """(s, ṡ, s̈, q(s), q'(s)) at local time t; the last one is kept, for the tick that asks
+        :meth:`fk_q` and then :meth:`sample` at the same t (the loop's, every tick)."""
+        last: tuple[float, tuple[float, float, float, Array, Array]] | None = self.__dict__.get("_last")
+        if last is not None and last[0] == t:
+            return last[1]
+        s, sd, sdd = _scaling(self.scaling == "quintic", t, self.duration)
+        q, dq_ds = self.at(s)
+        state = (s, sd, sdd, q, dq_ds)
+        self.__dict__["_last"] = (t, state)  # one tuple: a reader sees the old or the new
+        return state
+
     def fk_q(self, t: float) -> Array:
         """q(s) at local time t: the configuration whose FK is the tool reference. The loop
         evaluates that FK in the batch of its own chains and passes it to :meth:`sample`."""
-        return self.at(time_scaling(self.scaling, t, self.duration)[0])[0]
+        return self._state(t)[3]
 
     def sample(self, t: float, T_d: Array | None = None) -> Reference:
         """The reference at local time t [s] (clamped to the segment); ``T_d``, when given, is
         FK of :meth:`fk_q` at the same t, computed by the caller."""
-        s, sd, sdd = time_scaling(self.scaling, t, self.duration)
-        q, dq_ds = self.at(s)
+        s, sd, sdd, q, dq_ds = self._state(t)
         T = fk(self.model, q) if T_d is None else T_d
         return Reference(T, self._twist(s, sd), q, dq_ds * sd, self.name, s, sd, sdd)
 
     def twist(self, t: float) -> Array:
         """V_d alone at local time t (the controller's midpoint feed-forward)."""
-        s, sd, _ = time_scaling(self.scaling, t, self.duration)
+        s, sd, _ = _scaling(self.scaling == "quintic", t, self.duration)
         return self._twist(s, sd)
 
     def with_duration(self, duration: float) -> JointSegment:
