@@ -12,12 +12,12 @@ import pytest
 from myarm_hil.backend import SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig, load_robot, load_scene, load_supervisor
 from myarm_hil.errors import PlanError
-from myarm_hil.kinematics.arm import ArmModel, joint_margin, joint_transforms
+from myarm_hil.kinematics.arm import ArmModel, joint_margin, joint_transforms, lever_arms
 from myarm_hil.kinematics.ik import ik
 from myarm_hil.kinematics.lie import make_T
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor import joint_paths
-from myarm_hil.supervisor.joint_paths import PathRules, joint_path, lever_arms, path_problem
+from myarm_hil.supervisor.joint_paths import PathRules, joint_path, path_problem
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.planner import make_move_plan, make_plan
 from myarm_hil.supervisor.safety import SafetyContext, body_points, check_geometry

@@ -16,7 +16,7 @@ import pytest
 
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics import ArmModel, condition_number, fk, ik, link_points, space_jacobian
-from myarm_hil.kinematics.arm import joint_transforms
+from myarm_hil.kinematics.arm import fk_jacobian_chain, joint_transforms
 from myarm_hil.kinematics.lie import make_T
 from myarm_hil.supervisor.points import EPS
 from myarm_hil.supervisor.safety import (
@@ -26,6 +26,7 @@ from myarm_hil.supervisor.safety import (
     body_clearance,
     body_points,
     check_geometry,
+    clear_for_step,
     first_violation,
     leaves_clearance,
     limit_command,
@@ -755,3 +756,101 @@ def test_quick_rows_pass_only_where_the_full_map_does(
         P_home = joint_transforms(model, model.home_q)
         assert pm.quick.dot(P_home.reshape(-1)[pm.cols]).min() > 0.0
     assert accepted > 50
+
+
+def test_a_point_travels_no_farther_than_the_lever_bound(
+    ctx: SafetyContext, model: ArmModel, place: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> None:
+    """Every point of the quick check's map (body samples and the held cube's) moves by at most
+    Σ lever_i |Δq_i| for a joint step Δq, from anywhere in the limits, for steps from a
+    thousandth of a radian to a few tenths; and the bound is not loose by orders of magnitude."""
+    _, _, T_ee_cube = place
+    rng = np.random.default_rng(11)
+    tightest = 0.0
+    for held in (None, T_ee_cube):
+        pm = ctx.point_map(held)
+        lever = np.array(pm.lever)
+        assert lever.shape == (model.n,) and np.isfinite(lever).all() and (lever > 0.0).all()
+        for scale in (1e-3, 0.02, 0.3):
+            for _ in range(100):
+                q = rng.uniform(model.q_min, model.q_max)
+                step = rng.normal(scale=scale, size=model.n)
+                a, b = (
+                    (pm.W @ joint_transforms(model, x).reshape(-1) - pm.offset)[: pm.W.shape[0] // 3]
+                    for x in (q, q + step)
+                )
+                moved = float(np.max(np.linalg.norm((b - a).reshape(-1, 3), axis=1)))
+                bound = float(lever @ np.abs(step))
+                assert moved <= bound * (1 + 1e-9) + 1e-15
+                tightest = max(tightest, moved / bound)
+    assert tightest > 0.3
+
+
+def test_the_lever_bound_of_a_screw_with_a_pitch_or_a_slide(model: ArmModel) -> None:
+    """A pitch adds its travel along the axis; a joint that is no rotation has no bound."""
+    from myarm_hil.kinematics.arm import lever_arms
+
+    base = lever_arms(model)
+    S = model.screw_axes.copy()
+    S[3:, 2] += 0.01 * S[:3, 2]  # pitch 1 cm per radian on joint 3
+    pitched = lever_arms(dataclasses.replace(model, screw_axes=S))
+    np.testing.assert_allclose(pitched - base, np.eye(model.n)[2] * 0.01, atol=1e-12)
+    S[:3, 4], S[3:, 4] = 0.0, (1.0, 0.0, 0.0)  # joint 5 a slide
+    assert lever_arms(dataclasses.replace(model, screw_axes=S))[4] == math.inf
+
+
+def test_a_small_step_passes_on_the_chain_at_q_with_the_same_command(
+    ctx: SafetyContext, model: ArmModel, place: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> None:
+    """Given the partial products at q (the loop's), limit_command sends exactly what it sends
+    without them, near the table, the box and the hole, holding the cube and not, in and out of
+    the channel, with every limit in play; the shortcut is taken in hundreds of the cases (then
+    the exact check passes too) and refused in hundreds where the pose has no room for the step."""
+    q_place, q_shift, T_ee_cube = place
+    rng = np.random.default_rng(12)
+    tp = task_poses(ctx.scene, 0.0, 0.0, 0.01)
+    seeds = [q_place, q_shift, model.home_q, _ik(model, tp.tool["grasp"]), _ik(model, tp.tool["semi_final"])]
+    taken = refused = held_taken = 0
+    for seed in seeds:
+        for scale in (0.01, 0.1, 1.0):
+            for _ in range(30):
+                q = np.clip(seed + rng.normal(scale=0.02, size=model.n), model.q_min, model.q_max)
+                dq = rng.normal(scale=scale, size=model.n)
+                dq_prev = dq * rng.uniform(0.5, 1.0)
+                C, J, _ = fk_jacobian_chain(model, q)
+                cond = condition_number(J)
+                for held in (None, T_ee_cube):
+                    for allow in (False, True):
+                        kw = {"cond_now": cond, "T_ee_cube": held, "allow_channel": allow}
+                        plain = limit_command(ctx, q, dq, dq_prev, DT, **kw)  # type: ignore[arg-type]
+                        fast = limit_command(ctx, q, dq, dq_prev, DT, P_now=C, **kw)  # type: ignore[arg-type]
+                        np.testing.assert_array_equal(fast.dq, plain.dq)
+                        np.testing.assert_array_equal(fast.q_target, plain.q_target)
+                        assert (fast.reasons, fast.violation, fast.scale) == (
+                            plain.reasons,
+                            plain.violation,
+                            plain.scale,
+                        )
+                        if clear_for_step(ctx, C, (plain.q_target - q).tolist(), held):
+                            taken += 1
+                            held_taken += held is not None
+                            assert (
+                                check_geometry(ctx, joint_transforms(model, plain.q_target), held, allow)
+                                is None
+                            )
+                        else:
+                            refused += 1
+    assert taken > 200 and refused > 200 and held_taken > 50
+
+
+def test_no_room_for_the_step_at_a_pose_that_fails_the_quick_check(
+    ctx: SafetyContext, model: ArmModel, q_tool_below_table: np.ndarray
+) -> None:
+    P = joint_transforms(model, q_tool_below_table)
+    assert not clear_for_step(ctx, P, [0.0] * model.n, None)
+    P_home = joint_transforms(model, model.home_q)
+    assert clear_for_step(ctx, P_home, [0.0] * model.n, None)
+    assert not clear_for_step(ctx, P_home, [10.0] * model.n, None)  # a step that could go anywhere
+    P_nan = P_home.copy()
+    P_nan[0, 0, 0] = math.nan
+    assert not clear_for_step(ctx, P_nan, [0.0] * model.n, None)

@@ -292,6 +292,23 @@ def fk_jacobian_fk(model: ArmModel, q: Array, q_jacobian: Array, q_fk: Array) ->
     return C[-1, 0], jacobian_from_transforms(model, C[:, 1]), C[-1, 2]
 
 
+def fk_jacobian_chain(
+    model: ArmModel, q: Array, q_jacobian: Array | None = None, q_fk: Array | None = None
+) -> tuple[Array, Array, Array | None]:
+    """(the chain at q: P_0 … P_n and T_s_ee(q) last, (n + 2, 4, 4); J_s at ``q_jacobian``, else
+    at q; T_s_ee(q_fk), else None) from one batched evaluation: the loop's tick, whose safety
+    layer checks the command against the partial products at q."""
+    rows = [q] if q_jacobian is None else [q, q_jacobian]
+    j = len(rows) - 1  # the row J is taken at
+    if q_fk is not None:
+        rows.append(q_fk)
+    if len(rows) == 1:
+        P = _chain(model, q)
+        return P, jacobian_from_transforms(model, P), None
+    C = _chains(model, _checked_rows(model, tuple(rows)))
+    return C[:, 0], jacobian_from_transforms(model, C[:, j]), None if q_fk is None else C[-1, -1]
+
+
 def _checked_rows(model: ArmModel, qs: tuple[Array, ...]) -> Array:
     """The configurations ``qs`` as the rows of one float array, checked as :func:`checked_q`
     checks each: one check of all rows costs a third of three (the loop's every tick)."""
@@ -349,6 +366,47 @@ def link_points(model: ArmModel, q: Array, *, samples_per_link: int = 4) -> Arra
         for k in range(1, samples_per_link + 1):
             out.append(a + (b - a) * (k / samples_per_link))
     return np.array(out)
+
+
+def lever_arms(model: ArmModel, tool_points: Array | None = None) -> Array:
+    """Per joint, a bound [m] on the distance of any body point (chain points, tool, and the
+    ``tool_points`` (k, 3), fixed in the tool's frame and given at q = 0: a held object) from that
+    joint's axis in every configuration: Σ r_i |Δq_i| bounds how far any of them travels for a
+    joint step Δq (a rotation by δ moves a point at distance d from its axis by 2d sin(δ/2) ≤ d|δ|;
+    taken one joint at a time, the steps add up).
+
+    A point p_i on axis i (at q = 0) and one on axis i + 1 are both fixed in the link between
+    the two joints, so their distance never changes; a chain point is fixed in the link after
+    the last joint it moves with. So the distance from axis i to a point is at most the sum of
+    those fixed distances from axis i out along the chain to it. A screw with a pitch adds its
+    |ω·v| (its travel along the axis per radian); a joint that is not a rotation (|ω| ≠ 1) has no
+    such bound: inf.
+    """
+    S = model.screw_axes
+    n = model.n
+    anchors = [(c.joints, c.p0) for c in model.chain] + [(n, model.M[:3, 3])]
+    if tool_points is not None:
+        anchors += [(n, np.asarray(p, dtype=np.float64)) for p in tool_points]
+    # On each axis, the point nearest the first anchor it moves (any point of the axis would do:
+    # this one keeps the sums short).
+    axis_pts = []
+    for i in range(n):
+        on_axis, w = np.cross(S[:3, i], S[3:, i]), S[:3, i]
+        ref = next(p0 for joints, p0 in anchors if joints > i)
+        axis_pts.append(on_axis + w * float(w @ (ref - on_axis)))
+    hops = [float(np.linalg.norm(axis_pts[i + 1] - axis_pts[i])) for i in range(n - 1)]
+    r = np.zeros(n)
+    for joints, p0 in anchors:
+        if joints == 0:
+            continue
+        reach = float(np.linalg.norm(p0 - axis_pts[joints - 1]))
+        for i in range(joints - 1, -1, -1):  # out along the chain, from the anchor's last axis
+            r[i] = max(r[i], reach)
+            if i > 0:
+                reach += hops[i - 1]
+    r += abs(np.einsum("ij,ij->j", S[:3], S[3:]))
+    r[abs(np.linalg.norm(S[:3], axis=0) - 1.0) > 1e-9] = math.inf
+    return r
 
 
 def joint_margin(model: ArmModel, q: Array) -> Array:

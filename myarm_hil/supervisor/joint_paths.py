@@ -50,6 +50,7 @@ from myarm_hil.kinematics.arm import (
     jacobian_from_transforms,
     joint_margin,
     joint_transforms,
+    lever_arms,
 )
 from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.safety import (
@@ -95,38 +96,6 @@ class JointPath:
 def have_ompl() -> bool:
     """True when OMPL's Python package can be imported."""
     return importlib.util.find_spec("ompl") is not None
-
-
-def lever_arms(model: ArmModel) -> Array:
-    """Per joint, a bound [m] on the distance of any body point (chain points, tool) from that
-    joint's axis in every configuration: Σ r_i |Δq_i| bounds how far any point travels.
-
-    A point p_i on axis i (at q = 0) and one on axis i + 1 are both fixed in the link between
-    the two joints, so their distance never changes; a chain point is fixed in the
-    link after the last joint it moves with. So the distance from axis i to a point is at most
-    the sum of those fixed distances from axis i out along the chain to it.
-    """
-    S = model.screw_axes
-    n = model.n
-    anchors = [(c.joints, c.p0) for c in model.chain] + [(n, model.M[:3, 3])]
-    # On each axis, the point nearest the first anchor it moves (any point of the axis would do:
-    # this one keeps the sums short).
-    axis_pts = []
-    for i in range(n):
-        on_axis, w = np.cross(S[:3, i], S[3:, i]), S[:3, i]
-        ref = next(p0 for joints, p0 in anchors if joints > i)
-        axis_pts.append(on_axis + w * float(w @ (ref - on_axis)))
-    hops = [float(np.linalg.norm(axis_pts[i + 1] - axis_pts[i])) for i in range(n - 1)]
-    r = np.zeros(n)
-    for joints, p0 in anchors:
-        if joints == 0:
-            continue
-        reach = float(np.linalg.norm(p0 - axis_pts[joints - 1]))
-        for i in range(joints - 1, -1, -1):  # out along the chain, from the anchor's last axis
-            r[i] = max(r[i], reach)
-            if i > 0:
-                reach += hops[i - 1]
-    return r
 
 
 @dataclass(frozen=True, eq=False)

@@ -28,7 +28,7 @@ import numpy as np
 from myarm_hil.backend import Backend, Clock, JointCommand, JointState
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
-from myarm_hil.kinematics.arm import ArmModel, fk_jacobian, fk_jacobian_fk, joint_margin
+from myarm_hil.kinematics.arm import ArmModel, fk_jacobian_chain, joint_margin
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import (
@@ -260,11 +260,9 @@ class Supervisor:
         tau, speed = self._tau, self._speed
         # A joint path's tool reference is its FK: the third chain of the same batch.
         q_ref = self._playing.fk_q(tau) if q_J is not None and self._playing is not None else None
-        T_ref: Array | None = None
-        if q_J is not None and q_ref is not None:
-            T, J, T_ref = fk_jacobian_fk(self.model, state.q, q_J, q_ref)
-        else:
-            T, J = fk_jacobian(self.model, state.q, q_J)
+        # The chain at q too: the safety layer checks a small step against it.
+        C, J, T_ref = fk_jacobian_chain(self.model, state.q, q_J, q_ref)
+        T = C[-1]
         if self.T_ee_cube is not None:
             self.T_s_cube = T @ self.T_ee_cube
         fsm_state = self.fsm.state
@@ -273,7 +271,7 @@ class Supervisor:
             self.backend.hold()
             raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref.segment!r}")
         ctrl = self._control(state.q, T, J, ref, tau, speed)
-        sent = self._limit(state.q, ctrl)
+        sent = self._limit(state.q, ctrl, C)
         # The tracking error: the rotation angle is |ω| of the controller's log(T_d T⁻¹) already.
         ep = math.hypot(*(ref.T_d[:3, 3] - T[:3, 3]).tolist())
         er = math.hypot(*ctrl.V_err[:3].tolist())
@@ -325,8 +323,9 @@ class Supervisor:
             return control(q, T, J, ref, self.gains, feedforward=ff)
         return control(q, T, J, ref, self.gains)
 
-    def _limit(self, q: Array, ctrl: ControlOutput) -> SafetyResult:
-        """The command the safety layer makes of the controller's request at the measured q."""
+    def _limit(self, q: Array, ctrl: ControlOutput, P: Array | None = None) -> SafetyResult:
+        """The command the safety layer makes of the controller's request at the measured q
+        (``P``: the partial products there, when the tick has them)."""
         return limit_command(
             self.safety,
             q,
@@ -336,6 +335,7 @@ class Supervisor:
             cond_now=ctrl.cond,
             T_ee_cube=self.T_ee_cube,
             allow_channel=self._in_channel,
+            P_now=P,
         )
 
     def _read(self) -> JointState:

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from myarm_hil.kinematics.arm import lever_arms
 from myarm_hil.kinematics.lie import Array
 
 if TYPE_CHECKING:
@@ -41,6 +42,10 @@ class PointMap:
     channel_free: Array  # (k,): a point is in the channel when it is this much off the axis, less the margin
     cols: NDArray[np.intp]  # (c,): the entries of P.ravel() that ``quick`` takes; cols[0] = 0, P_0[0, 0] = 1
     quick: Array  # (r, c): every row > 0 ⇒ the tests below pass (see :func:`_quick_rows`)
+    # Per joint [m], how far any point can travel per radian of it (:func:`lever_arms`, the cube
+    # included): a quick row moves by no more than its point, so rows all above Σ lever |Δq| at
+    # one pose are all > 0 at a pose Δq away.
+    lever: tuple[float, ...]
 
 
 def build_point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> PointMap:
@@ -94,6 +99,7 @@ def build_point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> PointMap:
         keep_out.channel_half - channel_r - EPS,
         cols,
         quick,
+        tuple(lever_arms(model, cube).tolist()),
     )
 
 

@@ -142,8 +142,11 @@ def limit_command(
     cond_now: float,
     T_ee_cube: Array | None = None,
     allow_channel: bool = False,
+    P_now: Array | None = None,
 ) -> SafetyResult:
-    """Turn a joint velocity request [rad/s] into the command actually sent."""
+    """Turn a joint velocity request [rad/s] into the command actually sent. ``P_now``, the
+    partial products at q (the loop has them), lets a step that moves no point as far as its
+    clearance pass the geometry without the predicted pose's chain (:func:`clear_for_step`)."""
     # Read top to bottom as the numbered steps of the module docstring; about 60 lines because it
     # runs every tick and its joint-band and geometry steps are already functions of their own.
     model, cfg = ctx.model, ctx.cfg
@@ -195,6 +198,8 @@ def limit_command(
 
     # 6. geometry of the predicted next pose
     if reasons or P_next is None:
+        if P_now is not None and clear_for_step(ctx, P_now, (q_next - q).tolist(), T_ee_cube):
+            return SafetyResult(dq, q_next, tuple(reasons), None, scale)
         P_next = joint_transforms(model, q_next)
     return _geometry(ctx, q, dq, q_next, P_next, reasons, scale, T_ee_cube, allow_channel)
 
@@ -254,6 +259,19 @@ def leaves_clearance(ctx: SafetyContext, P_now: Array, P_next: Array) -> bool:
 
 def _outside_workspace(lim: _Limits, tcp: list[float]) -> bool:
     return any(x < a or x > b for x, a, b in zip(tcp, lim.workspace_min, lim.workspace_max, strict=True))
+
+
+def clear_for_step(ctx: SafetyContext, P: Array, step: list[float], T_ee_cube: Array | None) -> bool:
+    """True when the quick check of :func:`check_geometry` passes at the pose with partial
+    products P (at least n + 1) with room to spare for the joint step ``step`` [rad]: then it
+    passes at the pose ``step`` away too, whose chain need not be computed (~130 k instructions
+    a tick). Each quick row is one coordinate of one point, which moves by no more than the point
+    does, and no point moves farther than Σ lever_i |step_i| (:func:`lever_arms`)."""
+    pm = ctx.point_map(T_ee_cube)
+    x = P[: pm.chain].reshape(-1)[pm.cols]
+    v = pm.quick.dot(x)
+    travel = sum(r * abs(d) for r, d in zip(pm.lever, step, strict=True))
+    return bool(v[v.argmin()] > travel and x[0] == 1.0)
 
 
 def check_geometry(
