@@ -593,7 +593,7 @@ def _deepen(
 ) -> float:
     """The automatic insertion depth [m] from ``depth0`` on: the place side's solutions in ``qs``
     are replaced by those at that depth, and a note says why it is not centred."""
-    depth, q_place = _deepest(pc, scene, gy, py, qs["place"], depth0, scene.insertion_margin)
+    depth, q_place, failed = _deepest(pc, scene, gy, py, qs["place"], depth0, scene.insertion_margin)
     qs["place"] = q_place
     # The rest of the place side again, from the deeper place (one branch for the insertion);
     # from a waypoint the quick search missed on, the thorough one before a refusal.
@@ -613,23 +613,26 @@ def _deepen(
         qs[name] = r.q
     centred = centred_depth(scene)
     if depth < centred - 1e-6:
+        # The search's first depth past the margin says what gives out there (no solve of its own).
+        at = (
+            ""
+            if failed is None
+            else f" ({_limit_text(pc.safety.model, failed[1])} at {failed[0] * 1000:.1f} mm)"
+        )
         notes.append(
             f"insertion depth {depth * 1000:.1f} mm (centred would be {centred * 1000:.1f} mm): "
-            f"deeper leaves less than {math.degrees(scene.insertion_margin):.1f}° of joint margin "
-            f"({_worst_joint_text(pc.safety.model, scene, gy, py, depth + 1e-3, q_place)} "
-            f"at {depth * 1000 + 1:.1f} mm)"
+            f"deeper leaves less than {math.degrees(scene.insertion_margin):.1f}° of joint margin{at}"
         )
     return depth
 
 
-def _worst_joint_text(
-    model: ArmModel, scene: SceneConfig, gy: float, py: float, depth: float, seed: Array
-) -> str:
-    r = ik(model, task_poses(scene, gy, py, depth).tool["place"], [seed], restarts=4)
-    if r.ok:
-        i = int(np.argmin(np.minimum(r.q - model.q_min, model.q_max - r.q)))
-        return f"J{i + 1} {math.degrees(r.margin):.1f}° from its limit"
-    return r.reason
+def _limit_text(model: ArmModel, r: IKResult) -> str:
+    """The joint nearest its limit in a solution short of the margin, or why there is none."""
+    if r.status is not IKStatus.MARGIN:
+        return r.reason
+    margins = np.minimum(r.q - model.q_min, model.q_max - r.q)
+    i = int(np.argmin(margins))
+    return f"J{i + 1} {math.degrees(float(margins[i])):.2f}° from its limit"
 
 
 # Depths per batch of the insertion-depth search: the 40 mm of the default scene to whole tenths
@@ -645,12 +648,13 @@ def _deepest(
     seed: Array,
     lo: float,
     margin: float,
-) -> tuple[float, Array]:
+) -> tuple[float, Array, tuple[float, IKResult] | None]:
     """The deepest place pose with ``margin`` of joint margin, from ``lo`` [m] (which must keep
     it) to the centred depth: ``_DEPTH_GRID`` depths in one batch, then as many inside the
     bracket where the margin was lost (:func:`_next_depths`), until it holds no whole tenth of a
     millimetre (as the notes print depths). Each grid is seeded from the solution at its shallow
-    end; the depth kept is the last before the first that fails.
+    end; the depth kept is the last before the first that fails. Returns that depth, its place
+    solution, and the shallowest depth that failed with its solve (None: none did).
 
     Each batch also solves the waypoints :func:`_deepen` solves next from the place (those
     seeded from it, at the plan's margin), at the bracket's shallow end from its solution: when
@@ -665,6 +669,7 @@ def _deepest(
     axis = insertion_axis(scene)
     depth, q, m_depth = lo, r_lo.q, r_lo.margin
     fail, m_fail = math.inf, math.nan  # the shallowest depth known to fail, and its margin
+    failed: tuple[float, IKResult] | None = None  # that depth and its solve
     grid = [*_tenths(lo, lo + (hi - lo) * (_DEPTH_GRID - 1) / _DEPTH_GRID, _DEPTH_GRID - 1), hi]
     after = [n for n in PLACE_SIDE if seed_of(n) == "place"]
     while grid:
@@ -680,12 +685,13 @@ def _deepest(
         for d, r in zip(grid, found, strict=True):
             if not r.ok:
                 fail, m_fail = d, r.margin if r.status is IKStatus.MARGIN else math.nan
+                failed = (d, r)
                 break
             depth, q, m_depth = d, r.q, r.margin
         if depth >= hi:
             break
         grid = _next_depths(depth, min(fail, hi), m_depth, m_fail, margin)
-    return depth, q
+    return depth, q, failed
 
 
 def _next_depths(lo: float, hi: float, m_lo: float, m_hi: float, margin: float) -> list[float]:
