@@ -17,6 +17,8 @@ from myarm_hil.kinematics.lie import (
     check_finite,
     exp3,
     exp6,
+    exp6_basis,
+    exp6_coefficients,
     hat3,
     hat6,
     inv_T,
@@ -610,3 +612,19 @@ def test_quaternion_to_R_is_a_rotation_and_matches_exp3() -> None:
         angle = 2.0 * math.atan2(float(np.linalg.norm(q[:3])), float(q[3]))
         axis = q[:3] / np.linalg.norm(q[:3])
         np.testing.assert_allclose(R, exp3(axis * angle), atol=1e-12)
+
+
+def test_the_exponential_of_one_screw_from_its_basis_at_every_u() -> None:
+    """Σ c_k(u) E_k is e^[X u] for rotations large and small, none at all, and pure rotations,
+    from u = 0 to past 1 (a segment samples its one screw this way every tick)."""
+    rng = np.random.default_rng(21)
+    screws = [rng.normal(size=6) for _ in range(20)]
+    screws += [np.r_[0.0, 0.0, 0.0, 0.1, -0.2, 0.05], np.r_[1e-9, -2e-9, 0.0, 0.1, 0.0, 0.0]]
+    screws += [np.r_[0.0, 0.0, 3.0, 0.0, 0.0, 0.0], np.r_[rng.normal(size=3) * 1e-5, rng.normal(size=3)]]
+    for X in screws:
+        E = exp6_basis(X)
+        rate = float(np.linalg.norm(X[:3]))
+        for u in (0.0, 1e-7, 0.013, 0.5, 0.97, 1.0, 1.3):
+            got = np.einsum("k,kij->ij", np.array(exp6_coefficients(rate, u)), E)
+            np.testing.assert_allclose(got, exp6(X * u), atol=1e-14)
+            np.testing.assert_array_equal(got[3], [0.0, 0.0, 0.0, 1.0])

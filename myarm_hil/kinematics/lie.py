@@ -122,6 +122,30 @@ def exp6(V: Array) -> Array:
     )
 
 
+def exp6_basis(X: Array) -> Array:
+    """Five matrices E_k (5, 4, 4) with e^[X u] = Σ_k c_k E_k for every u, c from
+    :func:`exp6_coefficients`: the exponential of one screw at many u, one small product each
+    (a screw segment's reference, every tick: ~8 k instructions against ~46 k for T_a e^[X u])."""
+    w, v = np.asarray(X[:3], dtype=np.float64), np.asarray(X[3:], dtype=np.float64)
+    W = hat3(w)
+    W2 = W @ W
+    E = np.zeros((5, 4, 4))
+    E[0] = np.eye(4)
+    E[1, :3, :3] = W
+    E[2, :3, :3], E[2, :3, 3] = W2, W @ v
+    E[3, :3, 3] = W2 @ v
+    E[4, :3, 3] = v
+    return E
+
+
+def exp6_coefficients(rate: float, u: float) -> tuple[float, float, float, float, float]:
+    """The c_k of :func:`exp6_basis` at u for a screw whose |ω| is ``rate``: with θ = rate·u,
+    e^[X u] = [I + uA[ω] + u²B[ω]², (uI + u²B[ω] + u³C[ω]²) v] (A, B, C as in :func:`exp6`)."""
+    A, B, C = _exp_coeffs(rate * u)
+    uu = u * u
+    return 1.0, u * A, uu * B, uu * u * C, u
+
+
 def log6(T: Array) -> Array:
     """Exponential coordinates V = [ω θ; v θ] with e^[V] = T (θ ∈ [0, π])."""
     T = np.asarray(T, dtype=np.float64)

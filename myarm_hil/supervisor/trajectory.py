@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import bisect
 import functools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.arm import ArmModel, chains, fk, jacobian_from_chains
-from myarm_hil.kinematics.lie import Array, adjoint, exp6, inv_T, log6
+from myarm_hil.kinematics.lie import Array, adjoint, exp6_basis, exp6_coefficients, inv_T, log6
 
 SCALINGS = ("cubic", "quintic")
 # Points of a joint-space segment's twist table (at least 16 a piece).
@@ -152,6 +153,8 @@ class Segment:
     line: bool = False
     _screws: tuple[Array, ...] = field(default=(), repr=False)
     _twists: tuple[Array, ...] = field(default=(), repr=False)  # Ad(T_a) X per piece
+    _exp_rows: tuple[Array, ...] = field(default=(), repr=False)  # T_a E_k (5, 16) per piece
+    _rates: tuple[float, ...] = field(default=(), repr=False)  # |ω| per piece
     _spline_data: Array = field(default_factory=lambda: np.zeros((0, 4, 0)), repr=False)
     _linear_data: Array = field(default_factory=lambda: np.zeros((0, 2, 0)), repr=False)
 
@@ -168,6 +171,10 @@ class Segment:
         object.__setattr__(self, "_screws", screws)
         twists = tuple(adjoint(a) @ X for a, X in zip(self.poses[:-1], screws, strict=True))
         object.__setattr__(self, "_twists", twists)
+        # T_d = T_a e^[X u] = Σ c_k(u) T_a E_k: the products with T_a once, not every tick.
+        rows = tuple((a @ exp6_basis(X)).reshape(5, 16) for a, X in zip(self.poses[:-1], screws, strict=True))
+        object.__setattr__(self, "_exp_rows", rows)
+        object.__setattr__(self, "_rates", tuple(math.sqrt(float(X[:3] @ X[:3])) for X in screws))
         # The nominal joints' pieces, once (a tick reads them): a spline's on a line, else linear.
         P = np.array(self.q_path, dtype=np.float64)
         object.__setattr__(self, "_linear_data", linear_pieces(P))
@@ -207,7 +214,7 @@ class Segment:
         screw path has no joint path to take it from)."""
         s, sd, sdd, j, u = self._locate(t)
         m = self.pieces
-        T_d = self.poses[j] @ exp6(self._screws[j] * u)
+        T_d = (np.array(exp6_coefficients(self._rates[j], u)) @ self._exp_rows[j]).reshape(4, 4)
         V_d = self._twists[j] * (sd * m)
         if self.line and m > 1:
             q_nom, dq_du = _hermite(self._spline_data, j, u)
