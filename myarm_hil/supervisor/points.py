@@ -42,6 +42,9 @@ class PointMap:
     channel_free: Array  # (k,): a point is in the channel when it is this much off the axis, less the margin
     cols: NDArray[np.intp]  # (c,): the entries of P.ravel() that ``quick`` takes; cols[0] = 0, P_0[0, 0] = 1
     quick: Array  # (r, c): every row > 0 ⇒ the tests below pass (see :func:`_quick_rows`)
+    # ``cols`` as indices of P (n + 1, 4, 4): P[at] takes them from a strided P without a copy
+    # (the loop's chain is a slice of its batch: ~4 k instructions against ~14 k).
+    at: tuple[NDArray[np.intp], ...]
     # Per joint [m], how far any point can travel per radian of it (:func:`lever_arms`, the cube
     # included): a quick row moves by no more than its point, so rows all above Σ lever |Δq| at
     # one pose are all > 0 at a pose Δq away.
@@ -99,6 +102,7 @@ def build_point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> PointMap:
         keep_out.channel_half - channel_r - EPS,
         cols,
         quick,
+        tuple(np.unravel_index(cols, (n1, 4, 4))),
         tuple(lever_arms(model, cube).tolist()),
     )
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -268,9 +269,9 @@ def clear_for_step(ctx: SafetyContext, P: Array, step: list[float], T_ee_cube: A
     a tick). Each quick row is one coordinate of one point, which moves by no more than the point
     does, and no point moves farther than Σ lever_i |step_i| (:func:`lever_arms`)."""
     pm = ctx.point_map(T_ee_cube)
-    x = P[: pm.chain].reshape(-1)[pm.cols]
+    x = P[pm.at]
     v = pm.quick.dot(x)
-    travel = sum(r * abs(d) for r, d in zip(pm.lever, step, strict=True))
+    travel = sum(map(operator.mul, pm.lever, map(abs, step)))  # 7 floats: C loops, no numpy
     return bool(v[v.argmin()] > travel and x[0] == 1.0)
 
 
@@ -298,7 +299,7 @@ def check_geometry(
     # Almost every tick: all bounds and one face of the box clear, by one small product (~15 k
     # instructions against ~100 k for the full map below). x[0] = P_0[0, 0] = 1 carries the
     # constants; NaN fails the comparison.
-    x = P.reshape(-1)[pm.cols]
+    x = P[pm.at]
     v = pm.quick.dot(x)
     if v[v.argmin()] > 0.0 and x[0] == 1.0:
         return None
