@@ -20,6 +20,7 @@ Run as a module, it is the child: ``python -m bench.instructions PLAN.pkl RUNS``
 from __future__ import annotations
 
 import dataclasses
+import os
 import pickle
 import re
 import shutil
@@ -40,6 +41,13 @@ from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
 
 _TOTALS = re.compile(r"^(?:summary|totals):\s+(\d+)", re.MULTILINE)
+
+# The child's environment: one OpenBLAS thread, and a fixed string hash. OpenBLAS's idle worker
+# threads spin while the main thread runs, and callgrind counts their spinning, which follows
+# the host's scheduling: with them the same task run counted 1.70–1.75 G from one run to the
+# next, without them 1 701 790 834 three times. (The products here are far too small to be split
+# across threads.) A hash seed changes dict and set orders, and with them a few instructions.
+CHILD_ENV = {"OPENBLAS_NUM_THREADS": "1", "PYTHONHASHSEED": "0"}
 
 IK_TARGETS = 40  # random reachable poses (FK of random q within the limits, rng seed 5)
 FAST_RATE_HZ = 500.0  # the plan counted again at this control rate (issue 17: ≤ 5× the plan's)
@@ -63,6 +71,7 @@ def _count(args: list[str], runs: tuple[int, int]) -> tuple[dict[int, int], str]
                 text=True,
                 timeout=3600,
                 check=False,
+                env={**os.environ, **CHILD_ENV},
             )
             if done.returncode != 0:
                 return f"valgrind run failed: {done.stderr.strip().splitlines()[-1:]}"
