@@ -409,10 +409,14 @@ def lever_arms(model: ArmModel, tool_points: Array | None = None) -> Array:
     return r
 
 
-def joint_margin(model: ArmModel, q: Array) -> Array:
-    """Per-joint distance [rad] to the nearest limit; negative outside the limits."""
-    q = checked_q(model, q)
-    return np.asarray(np.minimum(q - model.q_min, model.q_max - q), dtype=np.float64)
+def joint_margin(model: ArmModel, q: Array, *, check: bool = True) -> Array:
+    """Per-joint distance [rad] to the nearest limit; negative outside the limits. ``check=False``
+    skips the input check, for a float q of n entries the caller has checked (the loop's reading,
+    every tick)."""
+    if check:
+        q = checked_q(model, q)
+    out: Array = np.minimum(q - model.q_min, model.q_max - q)
+    return out
 
 
 def condition_number(J: Array) -> float:

@@ -14,6 +14,7 @@ logarithm of many transforms in one set of numpy calls (the batched IK's error t
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 
 import numpy as np
@@ -350,6 +351,12 @@ def pose_error(T_d: Array, T: Array) -> tuple[float, float]:
     dR = D[:, :3].ravel()
     half = min(1.0, math.sqrt(float(dR @ dR)) / (2.0 * math.sqrt(2.0)))
     return math.hypot(*dp), 2.0 * math.asin(half)
+
+
+def within(x: Sequence[float], lo: Sequence[float], hi: Sequence[float]) -> bool:
+    """True when lo_i ≤ x_i ≤ hi_i for every i (False for NaN): on a joint vector's floats, map
+    over operator's comparisons (~9 k instructions against ~13 k for a generator expression)."""
+    return all(map(operator.le, lo, x)) and all(map(operator.le, x, hi))
 
 
 def all_finite(x: Array) -> bool:

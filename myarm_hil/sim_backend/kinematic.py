@@ -31,7 +31,7 @@ import numpy as np
 from myarm_hil.backend import BackendBase, Clock, JointCommand, JointLimits, JointState, SimClock, UrlOptions
 from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout
 from myarm_hil.kinematics.arm import ArmModel
-from myarm_hil.kinematics.lie import Array
+from myarm_hil.kinematics.lie import Array, within
 
 FAULTS: dict[str, set[str]] = {
     "disconnect": set(),
@@ -223,7 +223,7 @@ class KinematicSim(BackendBase):
         self.targets.append((now, q_target.copy(), dq))
         # Seven floats: a Python pass costs less than four numpy calls (the dry run's every tick).
         lo, hi = self._lo_list, self._hi_list
-        if not all(a <= x <= b for x, a, b in zip(q_target.tolist(), lo, hi, strict=True)):
+        if not within(q_target.tolist(), lo, hi):
             self.out_of_limit_targets += 1
         self.commands_received += 1
         if "power_loss" in self._faults:
@@ -275,7 +275,7 @@ class KinematicSim(BackendBase):
             q = self._q + target * h
         # A joint that reaches its limit stops there (the common case, none does, in floats).
         lo, hi = self._q_min_list, self._q_max_list
-        if not all(a <= x <= b for x, a, b in zip(q.tolist(), lo, hi, strict=True)):
+        if not within(q.tolist(), lo, hi):
             clipped = np.minimum(np.maximum(q, self.model.q_min), self.model.q_max)
             dq_new = np.where(clipped != q, 0.0, dq_new)
             q = clipped

@@ -290,7 +290,7 @@ class Supervisor:
             er,
             self.T_s_cube.copy(),
             self.T_ee_cube is not None,
-            joint_margin(self.model, state.q),
+            joint_margin(self.model, state.q, check=False),  # finite (_read), n joints (the chains)
             speed,
             self._pause_requested,
         )

@@ -38,7 +38,7 @@ from myarm_hil.kinematics.arm import (
     jacobian_from_transforms,
     joint_transforms,
 )
-from myarm_hil.kinematics.lie import Array, all_finite
+from myarm_hil.kinematics.lie import Array, all_finite, within
 from myarm_hil.supervisor.points import EPS, BodyLayout, PointMap, build_body_layout, build_point_map
 from myarm_hil.supervisor.scene import KeepOut, Mask, box_distance, cube_points, off_axis
 
@@ -209,7 +209,7 @@ def _in_band(lim: _Limits, q: Array, q_next: Array) -> Array | None:
     """q_next [rad] with every joint kept inside its limits less the margin, where a joint already
     in the margin band may only move inward; None when no joint needs it."""
     # The common case, every joint inside the band, in plain floats (7 numbers).
-    if all(a <= x <= b for x, a, b in zip(q_next.tolist(), lim.q_lo_list, lim.q_hi_list, strict=True)):
+    if within(q_next.tolist(), lim.q_lo_list, lim.q_hi_list):
         return None
     allowed_lo = np.minimum(lim.q_lo, q)  # a joint already in the band may not go further out
     allowed_hi = np.maximum(lim.q_hi, q)
