@@ -429,7 +429,8 @@ def _newton_batch(
         J = jacobian_from_chains(model, C)
         dq = _dls_rows(J, V, 1e-8)  # λ only regularises: Newton needs the full step
         step = abs(dq).max(axis=1)
-        dq *= (0.5 / np.maximum(step, 0.5))[:, None]  # capped at 0.5 rad
+        if step.max() > 0.5:  # capped at 0.5 rad (a factor of exactly 1 for every other row)
+            dq *= (0.5 / np.maximum(step, 0.5))[:, None]
         q = np.minimum(np.maximum(q + dq, lo), hi)
     if rows.size:  # out of iterations: the last step's q, as the single-row run returns it
         C = _chains(model, q)
