@@ -215,8 +215,13 @@ def _clear_throughout(rules: PathRules, waypoints: Sequence[Array]) -> bool:
     tcp = C[-1, :, :3, 3]
     if float(np.minimum(tcp - cfg.workspace_min, np.asarray(cfg.workspace_max) - tcp).min()) <= _NEAR:
         return False
-    sig = np.linalg.svd(jacobian_from_chains(model, C), compute_uv=False)
-    return bool((sig[:, 0] < cfg.cond_slow * (1.0 - _NEAR) * sig[:, -1]).all())
+    # cond² from the eigenvalues of J Jᵀ (a third of the batched SVD's cost): the smallest comes
+    # to eps·cond² relative (below 1e-11 at cond_slow), far inside _NEAR; a row that rounds
+    # past the bound, or to a negative or NaN smallest eigenvalue, answers False.
+    J = jacobian_from_chains(model, C)
+    lam = np.linalg.eigvalsh(J @ J.transpose(0, 2, 1))
+    bound = (cfg.cond_slow * (1.0 - _NEAR)) ** 2
+    return bool((lam[:, -1] < bound * lam[:, 0]).all())
 
 
 # What "outright" means in _clear_throughout: this much [m, rad, or a relative cond] inside.
