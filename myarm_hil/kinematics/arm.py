@@ -391,7 +391,8 @@ def lever_arms(model: ArmModel, tool_points: Array | None = None) -> Array:
     # this one keeps the sums short).
     axis_pts = []
     for i in range(n):
-        on_axis, w = np.cross(S[:3, i], S[3:, i]), S[:3, i]
+        (x, y, z), (a, b, c) = S[:3, i].tolist(), S[3:, i].tolist()
+        on_axis, w = np.array((y * c - z * b, z * a - x * c, x * b - y * a)), S[:3, i]  # ω × v
         ref = next(p0 for joints, p0 in anchors if joints > i)
         axis_pts.append(on_axis + w * float(w @ (ref - on_axis)))
     hops = [float(np.linalg.norm(axis_pts[i + 1] - axis_pts[i])) for i in range(n - 1)]

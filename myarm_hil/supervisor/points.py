@@ -63,14 +63,16 @@ def build_point_map(ctx: SafetyContext, T_ee_cube: Array | None) -> PointMap:
     k_body = len(layout.blend)
     k = k_body + len(cube)
     Wp: Array = np.zeros((k, 3, n1, 4, 4))  # world coordinates
-    for i, row in enumerate(layout.blend):
-        for a, (j, w) in enumerate(zip(layout.joints.tolist(), row.tolist(), strict=True)):
-            if w != 0.0:
-                for r in range(3):
-                    Wp[i, r, j, r, :] += w * locals_[a]
-    for i, c in enumerate(cube):
-        for r in range(3):
-            Wp[k_body + i, r, model.n, r, :] = [*c, 1.0]
+    # Sample i's coordinate r is Σ_a blend[i, a] · (row r of P_joints[a]) · anchor a; the pairs in
+    # row-major order, added one after the other as a loop over them would.
+    ii, aa = np.nonzero(layout.blend)
+    jj = np.asarray(layout.joints[aa], dtype=np.intp)
+    terms = layout.blend[ii, aa][:, None] * locals_[aa]
+    for r in range(3):
+        rr = np.full_like(ii, r)
+        np.add.at(Wp, (ii, rr, jj, rr), terms)
+        Wp[k_body:, r, model.n, r, :3] = cube
+        Wp[k_body:, r, model.n, r, 3] = 1.0
     Wp = Wp.reshape(k, 3, 16 * n1)
     frames = [
         (np.eye(3), np.zeros(3)),
@@ -138,21 +140,14 @@ def _quick_rows(
     Measured (callgrind): this product (~40 rows) and an argmin cost ~15 k instructions, the
     full map (153 × 128, or 387 × 128 holding) with its reductions ~100–130 k; in the default
     task all points are on the base's side of the box in 516 of 589 ticks."""
-    rows: list[Array] = []  # coefficients of P.ravel()
-    consts: list[float] = []  # row value = coefficients · P.ravel() − const
-    for p in range(len(lo)):
-        for a in range(3):
-            if np.isfinite(lo[p, a]):
-                rows.append(world[p, a])
-                consts.append(float(lo[p, a]) + EPS + _TINY)
-            if np.isfinite(hi[p, a]):
-                rows.append(-world[p, a])
-                consts.append(-float(hi[p, a]) + EPS + _TINY)
+    # The bound rows in the order point, axis, lower then upper (where the bound is finite), then
+    # one box-face row per point: coefficients of P.ravel(), and the constant each row takes off.
+    rows = np.stack((world, -world), axis=2)[np.isfinite(np.stack((lo, hi), axis=2))]
+    consts = np.stack((lo + EPS + _TINY, -hi + EPS + _TINY), axis=2)[np.isfinite(np.stack((lo, hi), axis=2))]
     i, side = face
-    for p in range(len(lo)):
-        rows.append(side * box[p, i])
-        consts.append(side * float(box_offset[p, i]) + float(half_box[i] + inflate[p]) + EPS + _TINY)
-    A = np.array(rows)
+    box_consts = side * box_offset[:, i] + (half_box[i] + inflate) + EPS + _TINY
+    A = np.concatenate((rows, side * box[:, i]))
+    consts = np.concatenate((consts, box_consts))
     A[:, 0] -= consts  # the constants ride on P_0[0, 0] = 1
     used = np.any(A != 0.0, axis=0)
     used[0] = True  # x[0] is the guard of check_geometry

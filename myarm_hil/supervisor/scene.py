@@ -93,22 +93,23 @@ def grasp_pose(scene: SceneConfig, yaw: float) -> Array:
     return np.asarray(scene.T_s_cube @ T_cube_tool)
 
 
-def clear_depth(scene: SceneConfig, place_yaw: float, gap: float) -> float:
+def clear_depth(scene: SceneConfig, place_yaw: float, gap: float, ch: Channel | None = None) -> float:
     """The depth [m] (negative) at which the cube, turned by ``place_yaw`` [rad], is ``gap`` [m]
     in front of the entry face's plane at its nearest corner. For a channel square to the face
     that is ``-gap``; for an angled one the cube's leading face is not parallel to the box face,
     and one corner of it leads."""
-    ch = channel(scene)
-    R = cube_in_hole(scene, 0.0, place_yaw)[:3, :3]
+    ch = channel(scene) if ch is None else ch
+    R = cube_in_hole(scene, 0.0, place_yaw, ch)[:3, :3]
     lead = float((cube_points(scene.cube_size, per_edge=2) @ R.T @ ch.normal).max())
     # Corner k at depth D is at (D − size/2)·(a·n) + (R x_k)·n past the face plane; solve for −gap.
     return (-gap - lead) / float(ch.axis @ ch.normal) + 0.5 * scene.cube_size
 
 
-def cube_in_hole(scene: SceneConfig, depth: float, place_yaw: float) -> Array:
+def cube_in_hole(scene: SceneConfig, depth: float, place_yaw: float, ch: Channel | None = None) -> Array:
     """Cube pose with its leading face ``depth`` [m] past the entry face, turned by ``place_yaw``
-    [rad] about the insertion axis (one of the cube's 90° symmetries in a square hole)."""
-    ch = channel(scene)
+    [rad] about the insertion axis (one of the cube's 90° symmetries in a square hole); ``ch``:
+    the scene's :func:`channel`, when the caller has it."""
+    ch = channel(scene) if ch is None else ch
     a = ch.axis
     centre = ch.entry + a * (depth - 0.5 * scene.cube_size)
     R = exp3(a * place_yaw) @ scene.T_s_hole[:3, :3] @ scene.R_hole_cube
@@ -141,8 +142,10 @@ def task_poses(scene: SceneConfig, grasp_yaw: float, place_yaw: float, depth: fl
         out[:3, 3] += d
         return out
 
-    T_cube_goal = cube_in_hole(scene, depth, place_yaw)
-    T_cube_semi = cube_in_hole(scene, clear_depth(scene, place_yaw, scene.semi_final_standoff), place_yaw)
+    ch = channel(scene)  # once: the three poses below all need it
+    T_cube_goal = cube_in_hole(scene, depth, place_yaw, ch)
+    semi = clear_depth(scene, place_yaw, scene.semi_final_standoff, ch)
+    T_cube_semi = cube_in_hole(scene, semi, place_yaw, ch)
     T_semi = T_cube_semi @ T_cube_ee
     T_place = T_cube_goal @ T_cube_ee
     tool = {
@@ -164,8 +167,9 @@ def task_poses(scene: SceneConfig, grasp_yaw: float, place_yaw: float, depth: fl
 def cube_points(size: float, per_edge: int = 3) -> Array:
     """Points on the surface of a cube of edge ``size`` centred at the origin (its frame)."""
     g = np.linspace(-0.5, 0.5, per_edge) * size
-    pts = [p for p in itertools.product(g, g, g) if np.max(np.abs(p)) >= 0.5 * size - 1e-12]
-    return np.array(pts)
+    grid = np.array(list(itertools.product(g, g, g)))
+    out: Array = grid[np.max(np.abs(grid), axis=1) >= 0.5 * size - 1e-12]
+    return out
 
 
 def _gap(local: Array, half: Array) -> Array:
