@@ -28,6 +28,7 @@ from myarm_hil.kinematics import (
 )
 from myarm_hil.kinematics.arm import (
     dls_solve,
+    fk_jacobian_chain,
     fk_jacobian_fk,
     fk_plain,
     joint_transforms,
@@ -230,6 +231,35 @@ def test_fk_jacobian_fk_is_the_pair_and_a_third_pose_in_one_pass(model: ArmModel
         np.testing.assert_allclose(T_f, fk_plain(model, q_f), atol=1e-14)
     with pytest.raises(KinematicsError, match="finite"):
         fk_jacobian_fk(model, model.home_q, model.home_q, np.full(7, np.inf))
+
+
+def test_fk_jacobian_chain_gives_the_chain_at_q_with_the_jacobian_and_the_reference(
+    model: ArmModel,
+) -> None:
+    """The loop's tick: the partial products and T at q, J at the midpoint (else at q) and the
+    joint path's FK when asked, in every combination of the optional rows."""
+    qs = [*_random_qs(model, 6), model.home_q, np.zeros(7)]
+    for q, q_J, q_f in zip(qs, qs[1:] + qs[:1], qs[2:] + qs[:2], strict=True):
+        for qj in (None, q_J):
+            for qf in (None, q_f):
+                C, J, T_f = fk_jacobian_chain(model, q, qj, qf)
+                plain = joint_transforms_plain(model, q)
+                assert C.shape == (model.n + 2, 4, 4)
+                np.testing.assert_allclose(C[:-1], plain, atol=1e-14)
+                np.testing.assert_allclose(C[-1], fk_plain(model, q), atol=1e-14)
+                at = q if qj is None else qj
+                np.testing.assert_allclose(
+                    J, space_jacobian_plain(model, joint_transforms_plain(model, at)), atol=1e-14
+                )
+                if qf is None:
+                    assert T_f is None
+                else:
+                    assert T_f is not None
+                    np.testing.assert_allclose(T_f, fk_plain(model, qf), atol=1e-14)
+    with pytest.raises(KinematicsError, match="shape"):
+        fk_jacobian_chain(model, model.home_q, np.zeros(6))
+    with pytest.raises(KinematicsError, match="finite"):
+        fk_jacobian_chain(model, np.full(7, np.nan))
 
 
 def test_condition_number(report: ArmModel) -> None:

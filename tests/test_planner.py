@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,11 @@ def test_auto_depth_is_the_deepest_with_the_margin_and_says_why_not_centred(plan
     assert plan.waypoint("place").margin >= SCENE.insertion_margin - 1e-9
     note = " ".join(plan.notes)
     assert "centred would be 50.0 mm" in note
+    # It names the joint that gives out at the first depth the search found past the margin.
+    past = re.search(r"\(J(\d) (\d+\.\d\d)° from its limit at (\d+\.\d) mm\)", note)
+    assert past is not None, note
+    assert math.radians(float(past.group(2))) < SCENE.insertion_margin
+    assert depth * 1000 < float(past.group(3)) <= depth * 1000 + 0.2
     # 2 mm deeper is not reachable with the required margin.
     deeper = dataclasses.replace(
         SCENE, insertion_depth=depth + 0.002, grasp_yaw=plan.poses.grasp_yaw, place_yaw=plan.poses.place_yaw
