@@ -71,10 +71,12 @@ def monitor_command(args: argparse.Namespace) -> int:
     recording, painter = _monitor_view(args)
     with open_session(conf) as session:
         monitor = Monitor(
-            session, args.robot_id, lost_after=args.lost_after, out=lambda line: print(line, flush=True)
+            session,
+            args.robot_id,
+            lost_after=args.lost_after,
+            out=lambda line: print(line, flush=True),
+            listeners=[] if painter is None else [painter.listener],
         )
-        if painter is not None:
-            monitor.listeners.append(painter.listener)
         try:
             # A peer that cannot reach its endpoints still opens: ask Zenoh whom it reached.
             if targets and not wait_for_peer(session, CONNECT_TIMEOUT, lambda: stop.seen):

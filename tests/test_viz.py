@@ -279,7 +279,13 @@ def test_monitor_and_serve_turn_a_served_run_into_recordings(tmp_path: Path) -> 
                 assert time.monotonic() < deadline, status
                 time.sleep(0.2)
         assert status["last_result"]["result"] == "done"
-        time.sleep(0.5)  # the last idle states reach the monitor
+        # "done" on the monitor's status line (a line a second; every listener, the recording's
+        # too, has seen a state before the line shows it): then the recording has them all.
+        after = len(lines)
+        deadline = time.monotonic() + 30
+        while not any(line.startswith("r7 mode=done") for line in lines[after:]):
+            assert time.monotonic() < deadline, lines[-5:]
+            time.sleep(0.05)
         monitor.send_signal(signal.SIGTERM)
         assert monitor.wait(timeout=20) == 0
         serve.send_signal(signal.SIGTERM)

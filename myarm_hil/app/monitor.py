@@ -25,7 +25,7 @@ import statistics
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -102,6 +102,7 @@ class Monitor:
         stale_min: float = STALE_MIN_S,
         out: Callable[[str], None] = lambda _line: None,
         clock: Callable[[], float] = time.monotonic,
+        listeners: Sequence[Callable[[str, str, dict[str, Any]], None]] = (),
     ) -> None:
         self.session = session
         self.robot_id = robot_id
@@ -111,7 +112,9 @@ class Monitor:
         self.clock = clock  # arrivals and poll() share it (tests drive it by hand)
         self.robots: dict[str, RobotView] = {}
         # Called from Zenoh's threads with (robot id, "state" | "event", message): the Rerun view.
-        self.listeners: list[Callable[[str, str, dict[str, Any]], None]] = []
+        # Given here, they see the first message: one appended after this returns can miss those
+        # that arrive before (a recording that never saw the state the status line printed).
+        self.listeners: list[Callable[[str, str, dict[str, Any]], None]] = list(listeners)
         self._lock = threading.Lock()
         self._lines: list[str] = []
         who = robot_id or "*"
@@ -149,10 +152,14 @@ class Monitor:
         if msg is not None:
             why = _state_problem(msg)
         now = self.clock()
-        with self._lock:
-            if msg is None or why:
+        if msg is None or why:
+            with self._lock:
                 self._reject(rid, f"state: {why}")
-                return
+            return
+        # The listeners first: a state the status line shows has been seen by every listener.
+        for listener in self.listeners:
+            listener(rid, "state", msg)
+        with self._lock:
             view = self._view(rid)
             seq = msg["seq"]
             if view.last_seq is not None and seq < view.last_seq:
@@ -170,8 +177,6 @@ class Monitor:
             view.arrivals.append(now)
             if math.isnan(view.first_state):
                 view.first_state = now
-        for listener in self.listeners:
-            listener(rid, "state", msg)
 
     def _on_event(self, sample: Any) -> None:
         rid = self._robot_of(sample.key_expr)
