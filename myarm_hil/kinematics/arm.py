@@ -286,10 +286,10 @@ def fk_jacobian(model: ArmModel, q: Array, q_jacobian: Array | None = None) -> t
 
 def fk_jacobian_fk(model: ArmModel, q: Array, q_jacobian: Array, q_fk: Array) -> tuple[Array, Array, Array]:
     """(T_s_ee(q), J_s(q_jacobian), T_s_ee(q_fk)) from one batched evaluation of the three
-    chains: the loop's tick when its reference is the FK of a joint path (a chain costs about
-    the same numpy calls for one row as for three)."""
-    C = _chains(model, _checked_rows(model, (q, q_jacobian, q_fk)))
-    return C[-1, 0], jacobian_from_transforms(model, C[:, 1]), C[-1, 2]
+    chains: :func:`fk_jacobian_chain` without the chain."""
+    C, J, T_fk = fk_jacobian_chain(model, q, q_jacobian, q_fk)
+    assert T_fk is not None  # q_fk was given
+    return C[-1], J, T_fk
 
 
 def fk_jacobian_chain(

@@ -151,7 +151,6 @@ class Segment:
     duration: float
     scaling: str = "quintic"
     line: bool = False
-    _screws: tuple[Array, ...] = field(default=(), repr=False)
     _twists: tuple[Array, ...] = field(default=(), repr=False)  # Ad(T_a) X per piece
     _exp_rows: tuple[Array, ...] = field(default=(), repr=False)  # T_a E_k (5, 16) per piece
     _rates: tuple[float, ...] = field(default=(), repr=False)  # |ω| per piece
@@ -168,7 +167,6 @@ class Segment:
                 self.name, f"unknown time scaling {self.scaling!r}; allowed: {', '.join(SCALINGS)}"
             )
         screws = tuple(log6(inv_T(a) @ b) for a, b in zip(self.poses[:-1], self.poses[1:], strict=True))
-        object.__setattr__(self, "_screws", screws)
         twists = tuple(adjoint(a) @ X for a, X in zip(self.poses[:-1], screws, strict=True))
         object.__setattr__(self, "_twists", twists)
         # T_d = T_a e^[X u] = Σ c_k(u) T_a E_k: the products with T_a once, not every tick.
