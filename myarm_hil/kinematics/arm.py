@@ -274,9 +274,10 @@ def space_jacobian(model: ArmModel, q: Array) -> Array:
 
 
 def fk_jacobian(model: ArmModel, q: Array, q_jacobian: Array | None = None) -> tuple[Array, Array]:
-    """(T_s_ee(q), J_s) in one pass: the control loop needs both every tick. J_s is taken at
-    ``q_jacobian`` when given (the loop's midpoint law: the pose measured, J half a step ahead);
-    both chains then come out of one batched evaluation."""
+    """(T_s_ee(q), J_s) in one pass (the single-row IK's every step). J_s is taken at
+    ``q_jacobian`` when given (the pose measured, J half a step ahead); both chains then come out
+    of one batched evaluation. The loop's tick takes :func:`fk_jacobian_chain`, which keeps the
+    chain at q."""
     if q_jacobian is None:
         P = _chain(model, q)
         return P[-1], jacobian_from_transforms(model, P)

@@ -142,8 +142,9 @@ def _quick_rows(
     task all points are on the base's side of the box in 516 of 589 ticks."""
     # The bound rows in the order point, axis, lower then upper (where the bound is finite), then
     # one box-face row per point: coefficients of P.ravel(), and the constant each row takes off.
-    rows = np.stack((world, -world), axis=2)[np.isfinite(np.stack((lo, hi), axis=2))]
-    consts = np.stack((lo + EPS + _TINY, -hi + EPS + _TINY), axis=2)[np.isfinite(np.stack((lo, hi), axis=2))]
+    bounded = np.isfinite(np.stack((lo, hi), axis=2))
+    rows = np.stack((world, -world), axis=2)[bounded]
+    consts = np.stack((lo + EPS + _TINY, -hi + EPS + _TINY), axis=2)[bounded]
     i, side = face
     box_consts = side * box_offset[:, i] + (half_box[i] + inflate) + EPS + _TINY
     A = np.concatenate((rows, side * box[:, i]))
