@@ -106,6 +106,67 @@ class JointLimits:
         return np.clip(q, self.q_min, self.q_max)
 
 
+SERVO_KINDS = ("velocity", "position")
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """How the arm behind a backend answers its commands, as the supervisor sees it.
+
+    read_delay: how long a read takes [s]; the position it returns was sampled when the read
+    began (``JointState.t``), so the write that follows it goes out this much later.
+    latency: from a write until the joints start to follow it [s].
+    lag: the first-order time constant of the joints' velocity following the command [s]
+    (0: at once).
+    servo: ``velocity`` (the joints follow the commanded velocity) or ``position`` (each command
+    becomes a streamed position target, which a servo reaches on a trapezoid at most
+    ``max_accel`` [rad/s²]).
+    model_url: an in-process backend URL that plays these dynamics in simulated time (the
+    planner's dry run opens it); ``""`` for the ideal simulator.
+    source: where the figures come from (the URL's options, a default, a measurement), said
+    in the plan's notes and by ``check``.
+    """
+
+    read_delay: float = 0.0
+    latency: float = 0.0
+    lag: float = 0.0
+    servo: str = "velocity"
+    max_accel: float = math.inf
+    model_url: str = ""
+    source: str = "ideal: the joints follow every command at once"
+
+    def __post_init__(self) -> None:
+        for name in ("read_delay", "latency", "lag"):
+            x = getattr(self, name)
+            if not (math.isfinite(x) and x >= 0.0):
+                raise ValueError(f"dynamics: {name} must be finite and ≥ 0 s, got {x}")
+        if self.servo not in SERVO_KINDS:
+            raise ValueError(f"dynamics: servo must be one of {', '.join(SERVO_KINDS)}, got {self.servo!r}")
+        if not self.max_accel > 0.0:
+            raise ValueError(f"dynamics: max_accel must be > 0 rad/s², got {self.max_accel}")
+
+    @property
+    def ideal(self) -> bool:
+        """True when the joints follow every command at once and a read takes no time."""
+        return (
+            self.read_delay == 0.0 and self.latency == 0.0 and self.lag == 0.0 and math.isinf(self.max_accel)
+        )
+
+    def describe(self) -> str:
+        """One line for the plan's notes and ``check``."""
+        parts = [f"read {self.read_delay * 1000:.0f} ms", f"latency {self.latency * 1000:.0f} ms"]
+        if self.lag > 0.0:
+            parts.append(f"velocity lag {self.lag * 1000:.0f} ms")
+        if math.isfinite(self.max_accel):
+            parts.append(f"{self.servo} servo at ≤ {math.degrees(self.max_accel):.0f}°/s²")
+        else:
+            parts.append(f"{self.servo} servo")
+        return f"{', '.join(parts)} ({self.source})"
+
+
+IDEAL = Dynamics()
+
+
 @runtime_checkable
 class Backend(Protocol):
     """What the supervisor needs from a backend.
@@ -130,6 +191,12 @@ class Backend(Protocol):
     def simulated(self) -> bool:
         """True when no real arm is behind it (a simulator or an emulator in this process):
         ``truth()`` then gives the arm's own state."""
+        ...
+
+    @property
+    def dynamics(self) -> Dynamics:
+        """How the arm answers commands (:class:`Dynamics`): what the loop predicts over and
+        what the planner's dry run plays."""
         ...
 
     def connect(self) -> None:
@@ -207,6 +274,10 @@ class BackendBase:
     @property
     def simulated(self) -> bool:
         return False
+
+    @property
+    def dynamics(self) -> Dynamics:
+        return IDEAL
 
     # -- the public methods: the checks, then the backend's part
     def connect(self) -> None:
@@ -480,6 +551,8 @@ def in_process(url: str) -> bool:
     scheme, target, options = parse_url(url)
     if scheme == "sim":
         return True
+    if scheme == "emulator":  # pty=0: the driver calls the emulator directly
+        return "pty" in options and not _flag("pty", options["pty"])
     emulated = _flag("emulator", options["emulator"]) if "emulator" in options else True
     return scheme == "can" and target.startswith("virtual/") and emulated
 

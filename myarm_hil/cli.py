@@ -36,6 +36,7 @@ from myarm_hil.config import (
 from myarm_hil.errors import ArmError, PlanError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import log3, pose_error
+from myarm_hil.supervisor.dry_run import model_backend
 from myarm_hil.supervisor.fsm import State, Transition
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
@@ -364,7 +365,17 @@ def _plan_and_run(
     """Plan from the measured position and run the task, telling ``out`` of each transition."""
     q_start = backend.read().q
     print(f"planning on {model.name} from q = {np.round(np.degrees(q_start), 1).tolist()} deg", file=out)
-    plan = make_plan(model, scene, cfg, q_start, progress=lambda m: print(f"  {m}", file=out))
+    dynamics = backend.dynamics
+    if not dynamics.ideal:
+        print(f"  dry run on the backend's model: {dynamics.describe()}", file=out)
+    plan = make_plan(
+        model,
+        scene,
+        cfg,
+        q_start,
+        progress=lambda m: print(f"  {m}", file=out),
+        backend_factory=model_backend(dynamics),
+    )
     sinks: list[Callable[[TickRecord], None]] = []
     listeners = [_transition_printer(out)]
     records: list[TickRecord] = []

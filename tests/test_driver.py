@@ -20,14 +20,14 @@ import numpy as np
 import pytest
 import serial
 
-from myarm_hil.backend import Backend, JointCommand, WallClock, open_backend
+from myarm_hil.backend import Backend, JointCommand, SimClock, WallClock, open_backend
 from myarm_hil.config import load_robot
 from myarm_hil.driver import protocol as p
-from myarm_hil.driver.backend import LEAD_PERIODS, MyArmBackend, speed_percent
+from myarm_hil.driver.backend import LEAD_PERIODS, MyArmBackend, lead_seconds, speed_percent
 from myarm_hil.driver.bringup import bring_up_report
 from myarm_hil.driver.link import SerialLink
 from myarm_hil.driver.myarm import MyArm
-from myarm_hil.driver.protocol import Command
+from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, SERVO_ACCEL, Command
 from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout, NotConnected
 from myarm_hil.rigs import EmulatedArmBackend
 from myarm_hil.sim_backend.emulator import FirmwareEmulator
@@ -382,19 +382,29 @@ def test_backend_never_sends_a_target_outside_the_limits() -> None:
     assert em.out_of_limit_targets == []
 
 
-def test_the_lead_is_lead_periods_of_the_commands_period() -> None:
-    backend = open_backend("emulator://?query_delay=0.002", model=MODEL, clock=WallClock())
+def test_the_lead_is_lead_periods_of_the_commands_period_or_the_braking_distance() -> None:
+    # The driver and the firmware by direct calls, in simulated time: each write is handled at once.
+    clock = SimClock()
+    backend = open_backend("emulator://?pty=0&query_delay=0.002", model=MODEL, clock=clock)
     assert isinstance(backend, EmulatedArmBackend)
     dq = np.zeros(7)
     dq[6] = 0.4
     with backend:
         q = backend.read().q
-        for period in (0.05, 0.1):  # 20 Hz: 0.05 s of lead, as it always was; 10 Hz: 0.1 s
+        backend.lead_periods = 1.0
+        for period in (0.05, 0.1):  # 20 Hz: 0.05 s of lead; 10 Hz: 0.1 s
             backend.write(JointCommand(q, dq, 0.1, 0.0, period=period))
-            time.sleep(0.05)
             sent = backend.emulator.targets[-1].q
-            # the wire carries hundredths of a degree
-            assert sent[6] == pytest.approx(q[6] + 0.4 * LEAD_PERIODS * period, abs=math.radians(0.011))
+            # the wire carries the nearest hundredth of a degree
+            assert sent[6] == pytest.approx(q[6] + 0.4 * period, abs=math.radians(0.0051))
+        # auto: the braking distance at the speed byte's speed (0.4 rad/s → 13 % of 180°/s)
+        backend.lead_periods = None
+        speed = 0.13 * math.radians(180.0)
+        for period in (0.05, 0.1):  # the same lead at any rate
+            backend.write(JointCommand(q, dq, 0.1, 0.0, period=period))
+            sent = backend.emulator.targets[-1].q
+            expected = q[6] + 0.4 * speed / (2.0 * backend.emulator.max_accel)
+            assert sent[6] == pytest.approx(expected, abs=math.radians(0.0051))
         with pytest.raises(BackendError, match="period"):
             backend.write(JointCommand(q, dq, 0.1, 0.0, period=0.0))
 
@@ -463,8 +473,8 @@ def test_pymycobot_backend_on_the_emulator(emulator: FirmwareEmulator) -> None:
             target[6] += 0.1
             backend.write(JointCommand(target, np.full(7, 0.5), 0.1, 0.0, period=0.05))
             time.sleep(0.5)
-            # It streams the same led target as our driver: one more period of 0.5 rad/s.
-            lead = LEAD_PERIODS * 0.05  # [s] at the command's period
+            # It streams the same led target as our driver: the braking distance at 0.5 rad/s.
+            lead = lead_seconds(np.full(7, 0.5), 0.05, LEAD_PERIODS, DEFAULT_FULL_SPEED, SERVO_ACCEL)
             assert emulator.q[6] == pytest.approx(target[6] + 0.5 * lead, abs=math.radians(0.05))
             emulator.inject("drop", count=3)
             with pytest.raises(LinkTimeout):

@@ -272,7 +272,11 @@ def test_fault_matrix(
             # The backend halted by itself during the stall: at most one command's worth of motion.
             moved = float(np.max(np.abs(q_now - rig.stall_q)))  # type: ignore[attr-defined]
             fastest = max(float(np.max(np.abs(r.sent.dq))) for r in records[-3:])
-            lead = cfg.command_timeout if kind == "sim" else rig.backend.lead_periods * cfg.dt + 0.1
+            lead = (
+                cfg.command_timeout
+                if kind == "sim"
+                else rig.backend.lead_seconds(np.full(model.n, fastest), cfg.dt) + 0.1
+            )
             assert moved <= fastest * lead + 0.01, (moved, fastest)
         # Nothing unsafe ever reached the arm.
         assert rig.out_of_limit() == 0

@@ -59,6 +59,7 @@ from myarm_hil.backend import Backend, Clock, JointState, SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, InvalidTransition
 from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin
+from myarm_hil.supervisor.dry_run import model_backend
 from myarm_hil.supervisor.fsm import Transition
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
@@ -392,10 +393,16 @@ class Service:
             return
         self._fire(ServiceEvent.PLAN)
         model, scene, cfg = self.model, self.scene, self.cfg
+        # The dry run plays the backend's model: a plan that passes holds on this arm.
+        factory = model_backend(self.backend.dynamics)
         if job.motion == "home":
-            job.start(lambda: make_move_plan(model, scene, cfg, q_start, model.home_q, name="home"))
+            job.start(
+                lambda: make_move_plan(
+                    model, scene, cfg, q_start, model.home_q, name="home", backend_factory=factory
+                )
+            )
         else:
-            job.start(lambda: make_plan(model, scene, cfg, q_start))
+            job.start(lambda: make_plan(model, scene, cfg, q_start, backend_factory=factory))
 
     def _run_task(self, plan: Plan) -> None:
         def between_ticks(rec: TickRecord) -> None:

@@ -3,8 +3,9 @@
 Start-up probe: versions, power (switched on if off), fresh mode 1 set and read back, the
 firmware's joint limits intersected with the configured ones (the narrower wins). Each
 ``write`` becomes one streamed position target — the supervisor's, led on by the commanded
-velocity for ``lead_periods`` control periods, clipped to the limits — at a speed percentage
-derived from that velocity; nothing outside the limits ever reaches the wire. A position
+velocity for ``lead_periods`` control periods (by default as far as the fastest joint needs to
+brake at its speed), clipped to the limits and sent as the nearest hundredth of a degree — at a
+speed percentage derived from that velocity; nothing outside the limits ever reaches the wire. A position
 target cannot run away: if the supervisor stops talking, the arm stops at most that lead's
 motion beyond the supervisor's last target, which is this backend's watchdog. ``read``
 queries the angles every time (a missing reply is a ``LinkTimeout``, never the last value)
@@ -12,11 +13,18 @@ and estimates velocity from successive readings; every ``power_check_every`` rea
 asks whether the controller is powered (a powered-off controller still answers GET_ANGLES:
 the reading then carries the fault ``power_off``). The gripper's opening is read at connect
 (a restarted supervisor may find it closed on a cube) and again while a gripper command plays
-out; in between it is the last reading.
+out; in between it is the last reading. A reading is stamped with the time its query went out:
+the controller samples the joints when the query arrives and answers some 20 ms later.
 
-URL: ``serial:///dev/ttyAMA0?baud=115200&timeout=0.1&retries=2&full_speed_deg_s=180&lead_periods=1``
+:attr:`MyArmBackend.dynamics` is the arm's model for the loop's prediction and the planner's
+dry run: each query takes ``query_time``, the servos accelerate at ``servo_accel_deg_s2``, both
+assumed (``protocol.QUERY_TIME``, ``protocol.SERVO_ACCEL``) until measured on the arm
+(``myarm-hil check --dynamics`` prints the URL options that set them).
+
+URL: ``serial:///dev/ttyAMA0?baud=115200&timeout=0.1&retries=2&full_speed_deg_s=180&lead_periods=auto&query_time=0.02&servo_accel_deg_s2=600``
 (any pyserial URL after ``serial://``, e.g. ``serial://socket://127.0.0.1:5000``; ``lead_periods``:
-how many control periods of motion beyond the supervisor's target to aim, see ``LEAD_PERIODS``).
+how many control periods of motion beyond the supervisor's target to aim, ``auto`` by default,
+see :func:`streamed_target`).
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import numpy as np
 from myarm_hil.backend import (
     BackendBase,
     Clock,
+    Dynamics,
     JointCommand,
     JointLimits,
     JointState,
@@ -38,7 +47,14 @@ from myarm_hil.backend import (
 )
 from myarm_hil.driver.link import SerialLink
 from myarm_hil.driver.myarm import MyArm
-from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, speed_percent
+from myarm_hil.driver.protocol import (
+    DEFAULT_FULL_SPEED,
+    QUERY_TIME,
+    SERVO_ACCEL,
+    nearest_on_wire,
+    speed_of_percent,
+    speed_percent,
+)
 from myarm_hil.errors import BackendError, ConfigError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array
@@ -49,10 +65,14 @@ log = logging.getLogger(__name__)
 # lead is this times the command's period: 0.05 s at 20 Hz): a servo that plans a rest-to-rest
 # move to each target slows down before it, so a target only one period ahead makes it stop
 # and start every tick (measured on the emulator at 20 Hz: 10° of lag on a 0.8 rad/s joint
-# with no extra lead, 1.3° with one more period). Bounded: if the stream stops, the arm stops
-# at most this much motion further on.
-LEAD_PERIODS = 1.0
+# with no extra lead, 1.3° with one more period). None: the braking distance of the fastest
+# joint at its speed (``auto``; on the emulator's default task, peak tracking 0.85 mm /
+# 7.6 mrad against 0.97 mm / 12.8 mrad with one period). Bounded: if the stream stops, the arm
+# stops at most this much motion further on (3 periods at full speed with ``auto``).
+LEAD_PERIODS: float | None = None
 _MAX_LEAD_PERIODS = 20.0  # the most a URL may ask for (1 s at 20 Hz)
+_QUERY_TIME = (0.0, 1.0)  # [s] what a URL may set
+_SERVO_ACCEL_DEG_S2 = (10.0, 100_000.0)
 POWER_CHECK_EVERY = 10
 # The gripper is read back for this long after its stroke time following a command [s].
 _GRIPPER_WATCH = 3.0
@@ -91,6 +111,59 @@ def _serial_link(options: UrlOptions) -> SerialLink:
     return link
 
 
+def lead_option(options: UrlOptions) -> float | None:
+    """The ``lead_periods`` option: ``auto`` (None, the default) or a number of periods."""
+    if options.text("lead_periods", "auto") == "auto":
+        return None
+    return options.number("lead_periods", 1.0, 0.0, _MAX_LEAD_PERIODS, "periods (or auto)")
+
+
+def emulator_dynamics(query_time: float, full_speed: float, servo_accel: float, source: str) -> Dynamics:
+    """The :class:`Dynamics` of a myArm whose queries take ``query_time`` [s] and whose servos
+    run at up to ``full_speed`` [rad/s] and ``servo_accel`` [rad/s²]: the firmware emulator with
+    those settings, driven by this driver by direct calls, is its model."""
+    query = (
+        f"pty=0&query_delay={query_time:g}&full_speed_deg_s={math.degrees(full_speed):g}"
+        f"&max_accel_deg_s2={math.degrees(servo_accel):g}"
+    )
+    return Dynamics(
+        read_delay=query_time,
+        servo="position",
+        max_accel=servo_accel,
+        model_url=f"emulator://?{query}",
+        source=source,
+    )
+
+
+def lead_seconds(
+    dq: Array, period: float, lead_periods: float | None, full_speed: float, servo_accel: float
+) -> float:
+    """How far past its one-period target a command ``dq`` [rad/s] is aimed, in seconds of its
+    motion: ``lead_periods`` periods of ``period`` [s], or (None) as far as the fastest joint
+    needs to brake from the speed byte's speed at ``servo_accel`` [rad/s²]. The servo then
+    cruises to the target and starts braking there, where the next target takes over: a fixed
+    lead overshoots slow moves (a servo speed cannot go below 1 %) and makes fast ones brake
+    early. Either way, if the stream stops the arm stops within this much motion."""
+    if lead_periods is not None:
+        return lead_periods * period
+    return speed_of_percent(speed_percent(dq, full_speed), full_speed) / (2.0 * servo_accel)
+
+
+def streamed_target(
+    command: JointCommand,
+    lead_periods: float | None,
+    full_speed: float,
+    servo_accel: float,
+    limits: JointLimits,
+) -> tuple[Array, int]:
+    """(position target [rad], speed byte) that stream ``command`` to a myArm: its one-period
+    target led on by the commanded velocity (:func:`lead_seconds`), clipped to ``limits``, at
+    the nearest hundredth of a degree on the wire."""
+    lead = lead_seconds(command.dq, command.period, lead_periods, full_speed, servo_accel)
+    target = limits.clip(command.q + command.dq * lead)
+    return np.array(nearest_on_wire(target.tolist())), speed_percent(command.dq, full_speed)
+
+
 def full_speed_option(options: UrlOptions) -> float:
     """The ``full_speed_deg_s`` option [rad/s]: the joint speed at speed byte 100."""
     deg_s = options.number("full_speed_deg_s", math.degrees(DEFAULT_FULL_SPEED), *_FULL_SPEED_DEG_S, "°/s")
@@ -101,7 +174,9 @@ class MyArmBackend(BackendBase):
     """The real arm (or anything speaking its protocol) behind the Backend seam.
 
     ``full_speed``: the joint speed at speed byte 100 [rad/s] (the fastest a joint moves, so
-    ``limits.dq_max``); ``lead_periods``: see :data:`LEAD_PERIODS`.
+    ``limits.dq_max``); ``lead_periods``: see :data:`LEAD_PERIODS`; ``query_time`` [s] and
+    ``servo_accel`` [rad/s²]: the arm's model (:attr:`dynamics`); ``measured``: where they come
+    from, when not the assumed defaults.
     """
 
     leads_by_period = True
@@ -113,13 +188,19 @@ class MyArmBackend(BackendBase):
         *,
         clock: Clock | None = None,
         full_speed: float = DEFAULT_FULL_SPEED,
-        lead_periods: float = LEAD_PERIODS,
+        lead_periods: float | None = LEAD_PERIODS,
+        query_time: float = QUERY_TIME,
+        servo_accel: float = SERVO_ACCEL,
+        measured: str = "",
         url: str = "",
     ) -> None:
         # The configured limits until the start-up probe narrows them to the firmware's.
         limits = JointLimits(model.q_min, model.q_max, np.full(model.n, full_speed))
         super().__init__(url or f"serial://{link.url}", model.n, limits)
         self.lead_periods = lead_periods
+        self.query_time = query_time
+        self._servo_accel = servo_accel
+        self._measured = measured
         self.link = link
         self.arm = MyArm(link)
         self.model = model
@@ -141,17 +222,48 @@ class MyArmBackend(BackendBase):
 
     @classmethod
     def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> MyArmBackend:
-        """``serial://<pyserial URL>?baud=&timeout=&retries=&full_speed_deg_s=&lead_periods=``;
-        ConfigError for a URL without a device, an unknown option or a bad value."""
-        options = UrlOptions(url, ("baud", "timeout", "retries", "full_speed_deg_s", "lead_periods"))
+        """``serial://<pyserial URL>?baud=&timeout=&retries=&full_speed_deg_s=&lead_periods=`` and the
+        model's ``query_time=&servo_accel_deg_s2=``; ConfigError for a URL without a device, an
+        unknown option or a bad value."""
+        options = UrlOptions(
+            url,
+            (
+                "baud",
+                "timeout",
+                "retries",
+                "full_speed_deg_s",
+                "lead_periods",
+                "query_time",
+                "servo_accel_deg_s2",
+            ),
+        )
+        accel = options.number("servo_accel_deg_s2", math.degrees(SERVO_ACCEL), *_SERVO_ACCEL_DEG_S2, "°/s²")
+        given = [k for k in ("query_time", "servo_accel_deg_s2") if k in options]
         return cls(
             _serial_link(options),
             model,
             clock=clock,
             full_speed=full_speed_option(options),
-            lead_periods=options.number("lead_periods", LEAD_PERIODS, 0.0, _MAX_LEAD_PERIODS, "periods"),
+            lead_periods=lead_option(options),
+            query_time=options.number("query_time", QUERY_TIME, *_QUERY_TIME, "s"),
+            servo_accel=math.radians(accel),
+            measured=f"the URL's {' and '.join(given)}" if given else "",
             url=url,
         )
+
+    def lead_seconds(self, dq: Array, period: float) -> float:
+        """How far past its one-period target a command ``dq`` is aimed [s of its motion]."""
+        return lead_seconds(dq, period, self.lead_periods, self.full_speed, self._servo_accel)
+
+    @property
+    def dynamics(self) -> Dynamics:
+        """The arm's model: queries of ``query_time``, position servos at ``servo_accel``;
+        played by the emulator with those settings (the same driver, by direct calls)."""
+        source = self._measured or (
+            "assumed: the reported 20 ms query, 600°/s² servos; "
+            "measure them with `myarm-hil check --dynamics`"
+        )
+        return emulator_dynamics(self.query_time, self.full_speed, self._servo_accel, f"serial://: {source}")
 
     # -- lifecycle
     def _connect(self) -> None:
@@ -226,8 +338,10 @@ class MyArmBackend(BackendBase):
     def _read(self) -> JointState:
         # No retry in the loop: a missing reading is the supervisor's fault to handle this
         # period, not a half-second stall waiting for a second try.
-        q = self.arm.angles(retries=0)
+        # The controller samples the joints when the query arrives and answers some 20 ms
+        # later: the reading is of the time the query went out.
         t = self.clock.now()
+        q = self.arm.angles(retries=0)
         self._reads += 1
         faults: tuple[str, ...] = ()
         if (
@@ -252,8 +366,10 @@ class MyArmBackend(BackendBase):
 
     def _write(self, command: JointCommand) -> None:
         # The last line of defence: the wire never carries a target outside the limits.
-        target = self.limits.clip(command.q + command.dq * (self.lead_periods * command.period))
-        self.arm.send_angles(target, speed_percent(command.dq, self.full_speed))
+        target, speed = streamed_target(
+            command, self.lead_periods, self.full_speed, self._servo_accel, self.limits
+        )
+        self.arm.send_angles(target, speed)
 
     def _hold(self) -> None:
         self.arm.stop()

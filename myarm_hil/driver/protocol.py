@@ -148,6 +148,24 @@ def _centideg(deg: float, what: str) -> bytes:
 # Full-scale joint speed at speed byte 100 [rad/s]: unpublished for the myArm 300 (the maker's
 # FAQ says 180°/s); a configuration value until measured on the arm (`myarm-hil check --move`).
 DEFAULT_FULL_SPEED = math.radians(180.0)
+# The controller's time per query [s] (reported at about 20 ms) and its servos' acceleration
+# [rad/s²] (unpublished; assumed): the emulator's defaults, and the serial driver's model of the
+# arm until `myarm-hil check --dynamics` has measured them.
+QUERY_TIME = 0.02
+SERVO_ACCEL = math.radians(600.0)
+
+
+def nearest_on_wire(q: Iterable[float]) -> list[float]:
+    """Joint positions [rad] moved to the middle of the hundredth of a degree nearest to each,
+    so that the wire's truncation (``int(deg * 100)``) carries the nearest hundredth instead
+    of the one toward zero: a target that truncates falls short by up to 0.01° a joint, a
+    dead band the feedback cannot close (measured on the emulator: the cube 0.22 mm from its
+    goal at the release, 0.02 mm with this)."""
+    out = []
+    for x in q:
+        n = round(math.degrees(x) * 100.0)
+        out.append(math.radians((n + (0.5 if n > 0 else -0.5 if n < 0 else 0.0)) / 100.0))
+    return out
 
 
 def speed_percent(dq: Iterable[float], full_speed: float) -> int:

@@ -23,8 +23,8 @@ from myarm_hil.backend import (
     UrlOptions,
     WallClock,
 )
-from myarm_hil.driver.backend import LEAD_PERIODS, VelocityEstimate
-from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, speed_percent
+from myarm_hil.driver.backend import LEAD_PERIODS, VelocityEstimate, streamed_target
+from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, SERVO_ACCEL
 from myarm_hil.errors import BackendError, BackendNotFound, ConfigError, ConnectionFailed, LinkTimeout
 from myarm_hil.kinematics.arm import ArmModel
 
@@ -103,17 +103,17 @@ class PymycobotBackend(BackendBase):
                 arm._serial_port.close()
 
     def _read(self) -> JointState:
+        t = self.clock.now()  # the joints are sampled when the query arrives, as for our driver
         angles = _value(self._arm.get_angles(), "get_angles")
         if not isinstance(angles, list) or len(angles) != self.n_joints:
             raise BackendError(f"{self.url}: get_angles returned {angles!r}, not {self.n_joints} angles")
         q = np.radians(np.asarray(angles, dtype=np.float64))
-        t = self.clock.now()
         return JointState(q, self._velocity.update(t, q), self._gripper, t)
 
     def _write(self, command: JointCommand) -> None:
         # The same target as our driver streams (led on as far), clipped to the limits.
-        target = self.limits.clip(command.q + command.dq * (LEAD_PERIODS * command.period))
-        self._arm.send_radians([float(x) for x in target], speed_percent(command.dq, DEFAULT_FULL_SPEED))
+        target, speed = streamed_target(command, LEAD_PERIODS, DEFAULT_FULL_SPEED, SERVO_ACCEL, self.limits)
+        self._arm.send_radians([float(x) for x in target], speed)
 
     def _hold(self) -> None:
         self._arm.stop()

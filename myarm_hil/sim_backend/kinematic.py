@@ -5,9 +5,11 @@ what real servos add when asked: a first-order velocity lag, a command latency, 
 (a command expires after its ``valid_for``; then the joints stop). Time comes from a
 :class:`~myarm_hil.backend.Clock`, so the same simulator runs in simulated or in real time.
 
-URL: ``sim://?q0=home|zero|d1,d2,...(deg)&lag=S&latency=S&gripper_time=S&inject=KIND@S``
-(``inject``: the fault KIND, default parameters, S seconds after connecting; for demos and
-end-to-end tests of ``serve``).
+URL: ``sim://?q0=home|zero|d1,d2,...(deg)&lag=S&latency=S&read_delay=S&gripper_time=S&inject=KIND@S``
+(``read_delay``: a read takes this long, its position sampled when it began, as a serial
+query's; ``inject``: the fault KIND, default parameters, S seconds after connecting; for demos
+and end-to-end tests of ``serve``). :attr:`KinematicSim.dynamics` states the lag, latency and
+read delay, and the URL that plays them again (the planner's dry run opens it).
 
 Fault injection (:meth:`KinematicSim.inject`), for tests and the fault matrix, mirrors the
 firmware emulator's: ``disconnect`` (every call raises ConnectionFailed until a reconnect),
@@ -28,7 +30,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from myarm_hil.backend import BackendBase, Clock, JointCommand, JointLimits, JointState, SimClock, UrlOptions
+from myarm_hil.backend import (
+    BackendBase,
+    Clock,
+    Dynamics,
+    JointCommand,
+    JointLimits,
+    JointState,
+    SimClock,
+    UrlOptions,
+)
 from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array, within
@@ -42,9 +53,11 @@ FAULTS: dict[str, set[str]] = {
     "power_loss": set(),
     "gripper_stuck": set(),
 }
-# The simulated servos' defaults [s]: no velocity lag, no command latency, a 0.5 s gripper stroke.
+# The simulated servos' defaults [s]: no velocity lag, no command latency, reads that take no
+# time, a 0.5 s gripper stroke.
 LAG = 0.0
 LATENCY = 0.0
+READ_DELAY = 0.0
 GRIPPER_TIME = 0.5
 _MAX_TIME_OPTION = 10.0  # [s] the most lag, latency or gripper_time a URL may ask for
 
@@ -67,6 +80,7 @@ class KinematicSim(BackendBase):
         q0: Array | None = None,
         lag: float = LAG,
         latency: float = LATENCY,
+        read_delay: float = READ_DELAY,
         gripper_time: float = GRIPPER_TIME,
         url: str = "sim://",
     ) -> None:
@@ -86,6 +100,7 @@ class KinematicSim(BackendBase):
         self._q_min_list, self._q_max_list = model.q_min.tolist(), model.q_max.tolist()
         self.lag = lag
         self.latency = latency
+        self.read_delay = read_delay
         self.gripper_time = gripper_time
         self._gripper = 1.0
         self._gripper_target = 1.0
@@ -105,16 +120,17 @@ class KinematicSim(BackendBase):
     def from_url(
         cls, url: str, *, model: ArmModel, clock: Clock | None = None, q0: Array | None = None
     ) -> KinematicSim:
-        """``sim://?q0=...&lag=S&latency=S&gripper_time=S&inject=KIND@S`` (module docstring);
+        """``sim://?q0=...&lag=S&latency=S&read_delay=S&gripper_time=S&inject=KIND@S`` (module docstring);
         ``q0`` [rad], when given, is the start instead of the URL's (a dry run starts where the
         arm is). ConfigError for an unknown option or a bad value."""
-        options = UrlOptions(url, ("q0", "lag", "latency", "gripper_time", "inject"))
+        options = UrlOptions(url, ("q0", "lag", "latency", "read_delay", "gripper_time", "inject"))
         sim = cls(
             model,
             clock=clock,
             q0=_q0(options.text("q0", "home"), model) if q0 is None else np.asarray(q0, dtype=np.float64),
             lag=options.number("lag", LAG, 0.0, _MAX_TIME_OPTION, "s"),
             latency=options.number("latency", LATENCY, 0.0, _MAX_TIME_OPTION, "s"),
+            read_delay=options.number("read_delay", READ_DELAY, 0.0, _MAX_TIME_OPTION, "s"),
             gripper_time=options.number("gripper_time", GRIPPER_TIME, 0.0, _MAX_TIME_OPTION, "s"),
             url=url,
         )
@@ -161,6 +177,22 @@ class KinematicSim(BackendBase):
     def simulated(self) -> bool:
         return True
 
+    @property
+    def dynamics(self) -> Dynamics:
+        """The lag, latency and read delay this simulator was given; its model is itself with
+        those options (no start pose, no injected faults)."""
+        if self.lag == 0.0 and self.latency == 0.0 and self.read_delay == 0.0:
+            return Dynamics(source="sim://: ideal")
+        options = {"lag": self.lag, "latency": self.latency, "read_delay": self.read_delay}
+        query = "&".join(f"{k}={v:g}" for k, v in options.items() if v > 0.0)
+        return Dynamics(
+            read_delay=self.read_delay,
+            latency=self.latency,
+            lag=self.lag,
+            model_url=f"sim://?{query}",
+            source="sim://: the URL's options",
+        )
+
     # -- lifecycle
     def _connect(self) -> None:
         self._t = self._t_connect = self.clock.now()
@@ -194,8 +226,11 @@ class KinematicSim(BackendBase):
     # -- the Backend protocol
     def _read(self) -> JointState:
         self._due()
-        self._advance(self.clock.now())
+        t = self.clock.now()
+        self._advance(t)
         q = self._q.copy()
+        if self.read_delay > 0.0:  # sampled now, answered read_delay later
+            self.clock.sleep_until(t + self.read_delay)
         faults: tuple[str, ...] = ()
         if self._faults:  # injected faults, in the order a real link would show them
             if self._take("drop") is not None:
@@ -210,7 +245,7 @@ class KinematicSim(BackendBase):
             if nan is not None:
                 q[int(nan["joint"])] = math.nan
             faults = ("power_off",) if "power_loss" in self._faults else ()
-        state = JointState(q, self._dq.copy(), self._gripper, self._t, faults)
+        state = JointState(q, self._dq.copy(), self._gripper, t, faults)
         self._last_state = state
         return state
 

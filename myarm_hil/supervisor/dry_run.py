@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from myarm_hil.backend import Backend, Clock, SimClock, open_backend
+from myarm_hil.backend import Backend, Clock, Dynamics, SimClock, open_backend
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError
 from myarm_hil.kinematics.arm import ArmModel
@@ -65,6 +65,20 @@ _IN_CHANNEL = frozenset(s.name for s in STEPS if s.in_channel)
 def sim_backend(model: ArmModel, clock: Clock, q0: Array) -> Backend:
     """The default dry-run backend: the ideal simulator, ``sim://``, starting at ``q0`` [rad]."""
     return open_backend("sim://", model=model, clock=clock, q0=q0)
+
+
+def model_backend(dynamics: Dynamics) -> BackendFactory:
+    """The dry-run backend that plays ``dynamics`` (a backend's :attr:`~myarm_hil.backend.Backend.dynamics`):
+    its ``model_url`` in simulated time, or the ideal simulator when it has none. A plan that
+    passes on it promises what that backend's arm will do."""
+    if not dynamics.model_url:
+        return sim_backend
+    url = dynamics.model_url
+
+    def factory(model: ArmModel, clock: Clock, q0: Array) -> Backend:
+        return open_backend(url, model=model, clock=clock, q0=q0)
+
+    return factory
 
 
 @dataclass

@@ -28,7 +28,7 @@ import numpy as np
 from myarm_hil.backend import Backend, Clock, JointCommand, JointState
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import ArmError, BackendError, SafetyViolation
-from myarm_hil.kinematics.arm import ArmModel, fk_jacobian_chain, joint_margin
+from myarm_hil.kinematics.arm import ArmModel, fk, fk_jacobian_chain, joint_margin
 from myarm_hil.kinematics.lie import Array, all_finite, inv_T, pose_error
 from myarm_hil.supervisor.controller import ControlOutput, Gains, control
 from myarm_hil.supervisor.fsm import (
@@ -43,6 +43,7 @@ from myarm_hil.supervisor.fsm import (
     Transition,
 )
 from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.predict import Predictor, lag_command
 from myarm_hil.supervisor.records import FAULT_LOG_TICKS, Fault, RunResult, RunStats, Sink, TickRecord
 from myarm_hil.supervisor.safety import Limit, SafetyContext, SafetyResult, limit_command
 from myarm_hil.supervisor.scene import insertion_shortfall, measure_insertion
@@ -120,6 +121,10 @@ class Supervisor:
         self._dq_floor = float(model.dq_max.min())  # the slowest joint's speed limit
         self._last_reasons: tuple[Limit, ...] = ()
         self._midpoint = cfg.discretization == "midpoint"
+        # Backends that answer late (a read that takes time, a latency, a lag): the controller
+        # works on the reading carried forward to when its command acts (supervisor/predict.py).
+        dyn = backend.dynamics
+        self._predictor = None if dyn.ideal else Predictor(dyn, model.n)
 
     # Requests are flags read once per tick: safe from another thread or a signal handler.
     def request_stop(self, *, immediate: bool = False) -> None:
@@ -249,32 +254,50 @@ class Supervisor:
     def _tick(self, k: int, t: float) -> TickRecord:
         """read → update → limit → write; raises SafetyViolation / BackendError for a check that
         fails before the command (the run latches it)."""
-        # One function, 60 lines, on purpose: the tick is the hot path (its instruction count is
-        # a tracked figure), and each step it calls out to is already its own method.
+        # One function, on purpose: the tick is the hot path (its instruction count is a
+        # tracked figure), and each step it calls out to is already its own method.
         dt = self.cfg.dt
         state = self._read()
+        tau, speed = self._tau, self._speed
+        predictor = self._predictor
+        if predictor is None:
+            q, tau_c = state.q, tau
+        else:
+            # The command acts after the read and the latency: the controller tracks the
+            # reference at that time from where the arm will be then.
+            t_act = self.clock.now() + predictor.latency
+            q, v_act = predictor.predict(state.q, state.t, t_act)
+            tau_c = tau + speed * (t_act - t)
         # The law at the step's midpoint: J there, V_d there. The arm moves at the command sent
         # last, which predicts the midpoint (one SVD per tick; cond and σ_min are then those of
-        # the midpoint, half a period ahead of the measured pose). Both chains in one pass.
-        q_J = state.q + self._dq_prev * (0.5 * dt) if self._midpoint else None
-        tau, speed = self._tau, self._speed
+        # the midpoint, half a period ahead). Both chains in one pass.
+        q_J = q + self._dq_prev * (0.5 * dt) if self._midpoint else None
         # A joint path's tool reference is its FK: the third chain of the same batch.
-        q_ref = self._playing.fk_q(tau) if q_J is not None and self._playing is not None else None
+        q_ref = self._playing.fk_q(tau_c) if q_J is not None and self._playing is not None else None
         # The chain at q too: the safety layer checks a small step against it.
-        C, J, T_ref = fk_jacobian_chain(self.model, state.q, q_J, q_ref)
-        T = C[-1]
+        C, J, T_ref = fk_jacobian_chain(self.model, q, q_J, q_ref)
+        ref_c = self._reference(tau_c, speed, T_ref)
+        finished = self._finished(tau)
+        if not (all_finite(ref_c.T_d) and all_finite(ref_c.V_d) and all_finite(ref_c.q_nom)):
+            self.backend.hold()
+            raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref_c.segment!r}")
+        ctrl = self._control(q, C[-1], J, ref_c, tau_c, speed)
+        if predictor is None:
+            T, ref = C[-1], ref_c
+            dq_request = ctrl.dq
+            # The tracking error: the rotation angle is |ω| of the controller's log(T_d T⁻¹).
+            er = math.hypot(*ctrl.V_err[:3].tolist())
+        else:
+            # The tracking error is the reading's against the reference at its own time.
+            T = fk(self.model, state.q)
+            ref = self._reference(tau + speed * (state.t - t), speed)
+            er = pose_error(ref.T_d, T)[1]
+            dq_request = lag_command(ctrl.dq, v_act, dt, predictor.dynamics.lag)
         if self.T_ee_cube is not None:
             self.T_s_cube = T @ self.T_ee_cube
         fsm_state = self.fsm.state
-        ref, finished = self._reference(tau, speed, T_ref)
-        if not (all_finite(ref.T_d) and all_finite(ref.V_d) and all_finite(ref.q_nom)):
-            self.backend.hold()
-            raise SafetyViolation("non_finite", f"the reference is not finite in segment {ref.segment!r}")
-        ctrl = self._control(state.q, T, J, ref, tau, speed)
-        sent = self._limit(state.q, ctrl, C)
-        # The tracking error: the rotation angle is |ω| of the controller's log(T_d T⁻¹) already.
+        sent = self._limit(q, ctrl, dq_request, C)
         ep = math.hypot(*(ref.T_d[:3, 3] - T[:3, 3]).tolist())
-        er = math.hypot(*ctrl.V_err[:3].tolist())
         if ep > self.cfg.max_tracking_position or er > self.cfg.max_tracking_rotation:
             raise self._not_following(ep, er, ctrl.cond, fsm_state)
         rec = TickRecord(
@@ -303,6 +326,8 @@ class Supervisor:
         self.backend.write(
             JointCommand(sent.q_target, sent.dq, self.cfg.command_timeout, t, period=self.cfg.dt)
         )
+        if predictor is not None:
+            predictor.written(self.clock.now(), sent.dq)
         self._dq_prev = sent.dq
         self._last_reasons = sent.reasons
         self._tau = tau + speed * dt
@@ -323,13 +348,13 @@ class Supervisor:
             return control(q, T, J, ref, self.gains, feedforward=ff)
         return control(q, T, J, ref, self.gains)
 
-    def _limit(self, q: Array, ctrl: ControlOutput, P: Array | None = None) -> SafetyResult:
-        """The command the safety layer makes of the controller's request at the measured q
-        (``P``: the partial products there, when the tick has them)."""
+    def _limit(self, q: Array, ctrl: ControlOutput, dq: Array, P: Array | None = None) -> SafetyResult:
+        """The command the safety layer makes of the request ``dq`` [rad/s] at q, the reading or
+        its prediction (``P``: the partial products there, when the tick has them)."""
         return limit_command(
             self.safety,
             q,
-            ctrl.dq,
+            dq,
             self._dq_prev,
             self.cfg.dt,
             cond_now=ctrl.cond,
@@ -390,19 +415,23 @@ class Supervisor:
             f"{self.cfg.max_tracking_rotation * 1000:.0f} mrad) in {state.value}{why}",
         )
 
-    def _reference(self, tau: float, speed: float, T_d: Array | None = None) -> tuple[Reference, bool]:
+    def _reference(self, tau: float, speed: float, T_d: Array | None = None) -> Reference:
         """The reference at state time ``tau`` played at ``speed`` (``T_d``: FK of the playing
-        trajectory's ``fk_q(tau)``, when computed); and whether the state's motion is over (a
-        grip holds: never)."""
+        trajectory's ``fk_q(tau)``, when computed)."""
         traj = self._playing
         if traj is not None:
             ref = traj.sample(tau, T_d)
             if speed != 1.0:
                 ref = replace(ref, V_d=ref.V_d * speed, dq_nom=ref.dq_nom * speed, sd=ref.sd * speed)
-            return ref, tau >= traj.duration - 1e-9
+            return ref
         if self._hold is None:
             raise AssertionError(f"no reference in state {self.fsm.state}")
-        return self._hold.sample(0.0), False
+        return self._hold.sample(0.0)
+
+    def _finished(self, tau: float) -> bool:
+        """Whether the state's motion is over at state time ``tau`` (a grip holds: never)."""
+        traj = self._playing
+        return traj is not None and tau >= traj.duration - 1e-9
 
     def _feedforward(self, tau: float, speed: float) -> Array:
         """V_d alone at state time ``tau`` (what the midpoint law needs of the next half step)."""

@@ -13,14 +13,14 @@ import math
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from types import TracebackType
 from typing import Any, Self
 
 import numpy as np
 
 from myarm_hil.driver import protocol as p
-from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, N_JOINTS, Command, Frame
+from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, N_JOINTS, QUERY_TIME, SERVO_ACCEL, Command, Frame
 from myarm_hil.errors import BackendError, ConfigError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array
@@ -48,6 +48,8 @@ class FirmwareEmulator:
         fresh_mode: 1 = the newest target replaces the current one, 0 = targets queue.
         power_on: start powered, servos holding.
         q0: (n,) initial joint positions [rad]; default ``model.home_q``.
+        clock: its time source [s], ``time.monotonic`` by default; with another one (a
+            simulated clock) it answers only :meth:`exchange`, not a pty or a socket.
 
     Raises ConfigError for any argument out of its range.
     """
@@ -56,13 +58,14 @@ class FirmwareEmulator:
         self,
         model: ArmModel,
         *,
-        query_delay: float = 0.02,
+        query_delay: float = QUERY_TIME,
         motion_ack: bool = False,
         full_speed: float = DEFAULT_FULL_SPEED,
-        max_accel: float = math.radians(600),
+        max_accel: float = SERVO_ACCEL,
         fresh_mode: int = 1,
         power_on: bool = True,
         q0: Array | Sequence[float] | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if model.n != N_JOINTS:
             raise _bad("model.n", model.n, f"the myArm protocol carries {N_JOINTS} joints")
@@ -78,6 +81,7 @@ class FirmwareEmulator:
         if q_init.shape != (model.n,) or not np.all(np.isfinite(q_init)):
             raise _bad("q0", q0, f"must be {model.n} finite joint positions [rad]")
         self.model = model
+        self._clock = clock
         self.query_delay = float(query_delay)
         self.full_speed = float(full_speed)
         self.max_accel = float(max_accel)
@@ -92,12 +96,13 @@ class FirmwareEmulator:
         )
         self._lock = threading.RLock()
         self._fw = Firmware(
-            model, servos, full_speed=self.full_speed, motion_ack=bool(motion_ack), now=time.monotonic()
+            model, servos, full_speed=self.full_speed, motion_ack=bool(motion_ack), now=clock()
         )
         self._faults: deque[Fault] = deque()
-        # Every reply an injected fault changed: (time.monotonic(), kind, command byte).
+        # Every reply an injected fault changed: (its time on the clock, kind, command byte).
         self.fault_log: deque[tuple[float, str, int]] = deque(maxlen=RECORD_LIMIT)
         self._loop = LinkLoop(self._answer, self._emit)
+        self._parser = p.FrameParser()  # exchange()'s: frames split across writes
         self._closed = False
 
     # ------------------------------------------------------------------ lifecycle / transports
@@ -108,6 +113,7 @@ class FirmwareEmulator:
         Raises BackendError when closed or when no pty can be opened.
         """
         self._need_open()
+        self._need_wall_clock()
         try:
             path = self._loop.add_pty()
         except OSError as exc:
@@ -121,6 +127,7 @@ class FirmwareEmulator:
         Raises ConfigError for a bad port, BackendError when closed or when it cannot listen.
         """
         self._need_open()
+        self._need_wall_clock()
         if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
             raise _bad("port", port, "must be a whole number in [0, 65535]")
         try:
@@ -146,6 +153,25 @@ class FirmwareEmulator:
     def _need_open(self) -> None:
         if self._closed:
             raise BackendError("emulator: already closed")
+
+    def _need_wall_clock(self) -> None:
+        if self._clock is not time.monotonic:
+            raise BackendError("emulator: on a clock of its own it answers exchange() only, not a link")
+
+    def exchange(self, data: bytes) -> list[tuple[float, bytes]]:
+        """The bytes of one write to the controller, handled at once on the emulator's clock:
+        each reply as (when it is due [s], its bytes), faults applied as on a link (a dropped
+        reply is missing). A pty or a socket does the same from a thread in wall time; this is
+        for a driver that runs in this process on a simulated clock."""
+        self._need_open()
+        out: list[tuple[float, bytes]] = []
+        for fr in self._parser.feed(data):
+            reply = self._answer(fr, self._clock())
+            if reply is not None:
+                emitted = self._reply_bytes(reply)
+                if emitted is not None:
+                    out.append((reply.due, emitted))
+        return out
 
     # ------------------------------------------------------------------ faults
 
@@ -175,12 +201,12 @@ class FirmwareEmulator:
         fault = make_fault(kind, count, params, self.model.n)
         with self._lock:
             if kind == "power_loss":
-                self._fw.advance(time.monotonic())
+                self._fw.advance(self._clock())
                 self._fw.servos.cut_power()
                 log.info("emulator: injected power loss")
                 return
             if kind == "gripper_stuck":
-                self._fw.advance(time.monotonic())
+                self._fw.advance(self._clock())
                 self._fw.gripper.stuck = True
                 return
             self._faults.extend([fault] * count)
@@ -209,26 +235,31 @@ class FirmwareEmulator:
         return Reply(now + delay, fr.cmd, payload, fault)
 
     def _emit(self, link: Link, reply: Reply) -> None:
+        data = self._reply_bytes(reply)
+        if data is not None:
+            self._loop.write(link, data)
+        elif reply.fault is not None and reply.fault.kind == "close":
+            self._loop.drop(link, "closed by an injected fault")
+
+    def _reply_bytes(self, reply: Reply) -> bytes | None:
+        """The bytes a reply puts on the line, its fault applied (None: nothing is sent)."""
         fault = reply.fault
         if fault is None:
-            data = p.frame(reply.cmd, reply.data)
-        else:
-            log.info("emulator: fault %r on the 0x%02X reply", fault.kind, reply.cmd)
-            if fault.kind in ("drop", "close"):
-                self.fault_log.append((time.monotonic(), fault.kind, reply.cmd))
-                if fault.kind == "close":
-                    self._loop.drop(link, "closed by an injected fault")
-                return
-            data, changed = damage(fault, reply.cmd, reply.data)
-            if changed:
-                self.fault_log.append((time.monotonic(), fault.kind, reply.cmd))
-        self._loop.write(link, data)
+            return p.frame(reply.cmd, reply.data)
+        log.info("emulator: fault %r on the 0x%02X reply", fault.kind, reply.cmd)
+        if fault.kind in ("drop", "close"):
+            self.fault_log.append((self._clock(), fault.kind, reply.cmd))
+            return None
+        data, changed = damage(fault, reply.cmd, reply.data)
+        if changed:
+            self.fault_log.append((self._clock(), fault.kind, reply.cmd))
+        return data
 
     # ------------------------------------------------------------------ observation
 
     def _now(self) -> Firmware:
         """The firmware brought up to date (call with the lock held)."""
-        self._fw.advance(time.monotonic())
+        self._fw.advance(self._clock())
         return self._fw
 
     @property
