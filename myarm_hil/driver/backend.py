@@ -74,8 +74,11 @@ _MAX_LEAD_PERIODS = 20.0  # the most a URL may ask for (1 s at 20 Hz)
 _QUERY_TIME = (0.0, 1.0)  # [s] what a URL may set
 _SERVO_ACCEL_DEG_S2 = (10.0, 100_000.0)
 POWER_CHECK_EVERY = 10
-# The gripper is read back for this long after its stroke time following a command [s].
+# The gripper is read back for at most this long after its stroke time following a command
+# [s], and only until it reads its commanded opening (within _GRIPPER_THERE, 0…1): each read is
+# one more query (20 ms), which delays the tick's command and the next reading.
 _GRIPPER_WATCH = 3.0
+_GRIPPER_THERE = 0.02
 # The link's settings a URL may change, with their bounds: baud, timeout [s], retries.
 _BAUD = (1200, 4_000_000)
 _TIMEOUT = (0.005, 5.0)
@@ -219,6 +222,8 @@ class MyArmBackend(BackendBase):
         # that lost its power still answers GET_ANGLES, and its servos ignore every target.
         self.power_check_every = POWER_CHECK_EVERY
         self._reads = 0
+        self._side_due = False  # a reading's side queries are still to be made
+        self._power_off = False  # what the last power check found
 
     @classmethod
     def from_url(cls, url: str, *, model: ArmModel, clock: Clock | None = None) -> MyArmBackend:
@@ -296,6 +301,8 @@ class MyArmBackend(BackendBase):
             raise BackendError(f"{self.url}: the gripper reads {opening}, outside 0-100")
         self._gripper_from = self._gripper_to = opening / 100.0
         self._gripper_measured = opening / 100.0
+        self._side_due = False
+        self._power_off = False
         self._gripper_t = -math.inf
 
     def _take_firmware_limits(self) -> None:
@@ -338,27 +345,35 @@ class MyArmBackend(BackendBase):
     def _read(self) -> JointState:
         # No retry in the loop: a missing reading is the supervisor's fault to handle this
         # period, not a half-second stall waiting for a second try.
+        if self._side_due:  # no write came after the last reading: its side queries now
+            self._side_queries()
         # The controller samples the joints when the query arrives and answers some 20 ms
         # later: the reading is of the time the query went out.
         t = self.clock.now()
         q = self.arm.angles(retries=0)
         self._reads += 1
-        faults: tuple[str, ...] = ()
-        if (
-            self.power_check_every
-            and self._reads % self.power_check_every == 0
-            and not self.arm.is_powered(retries=0)
-        ):
-            faults = ("power_off",)
-        gripper = self._gripper_estimate(t)
-        if t - self._gripper_t < self.gripper_time + _GRIPPER_WATCH:
-            # While a gripper command is playing out, read the opening back (one more query):
-            # a gripper that does not move must not pass for one that did.
-            gripper = self.arm.gripper_value(retries=0) / 100.0
-            self._gripper_measured = gripper
-        elif self._gripper_measured is not None:
-            gripper = self._gripper_measured
+        self._side_due = True
+        faults: tuple[str, ...] = ("power_off",) if self._power_off else ()
+        gripper = self._gripper_measured if self._gripper_measured is not None else self._gripper_estimate(t)
         return JointState(q, self._velocity.update(t, q), gripper, t, faults)
+
+    def _side_queries(self) -> None:
+        """The queries besides the angles, after the command a reading led to, so that every
+        reading takes one query and the command follows it by the same time (measured on the
+        emulator's default task: a 40–60 ms read on one tick in ten, and on every tick while the
+        gripper was watched, put 3 mrad more of tracking error in the return). Every
+        ``power_check_every`` reads: is the controller powered (a powered-off one still answers
+        GET_ANGLES; the next reading carries the fault ``power_off``). While a gripper command
+        plays out: the opening, read back (a gripper that does not move must not pass for one
+        that did) until it is there."""
+        self._side_due = False
+        if self.power_check_every and self._reads % self.power_check_every == 0:
+            self._power_off = not self.arm.is_powered(retries=0)
+        if self.clock.now() - self._gripper_t < self.gripper_time + _GRIPPER_WATCH:
+            opening = self.arm.gripper_value(retries=0) / 100.0
+            self._gripper_measured = opening
+            if abs(opening - self._gripper_to) <= _GRIPPER_THERE:
+                self._gripper_t = -math.inf  # there: the watch is over
 
     def _gripper_estimate(self, t: float) -> float:
         a = min(1.0, max(0.0, (t - self._gripper_t) / self.gripper_time))
@@ -370,6 +385,8 @@ class MyArmBackend(BackendBase):
             command, self.lead_periods, self.full_speed, self._servo_accel, self.limits
         )
         self.arm.send_angles(target, speed)
+        if self._side_due:
+            self._side_queries()
 
     def _hold(self) -> None:
         self.arm.stop()
@@ -380,3 +397,4 @@ class MyArmBackend(BackendBase):
         self._gripper_from = self._gripper_estimate(t)
         self._gripper_to = opening
         self._gripper_t = t
+        self._side_due = True  # read it back before the next reading
