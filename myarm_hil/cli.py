@@ -500,7 +500,9 @@ def _print_summary(result: RunResult, plan: Plan) -> None:
     )
     print(
         f"  joints     closest to a limit {math.degrees(result.min_joint_margin):.2f} deg, "
-        f"fastest {result.max_joint_speed:.2f} rad/s"
+        f"fastest {result.max_joint_speed:.2f} rad/s, "
+        f"commanded acceleration ≤ {result.max_joint_acceleration:.2f} rad/s², "
+        f"jerk ≤ {result.max_joint_jerk:.1f} rad/s³"
     )
     if result.safety_interventions:
         print(f"  safety     {result.safety_interventions}")

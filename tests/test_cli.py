@@ -138,6 +138,8 @@ def test_run_json_exits_0_with_one_json_object_last(slow: dict[str, Done], run_j
         "peak_orientation_error_rad",
         "min_joint_margin_rad",
         "max_joint_speed_rad_s",
+        "max_joint_acceleration_rad_s2",
+        "max_joint_jerk_rad_s3",
         "states",
     ):
         assert key in run_json, key
@@ -166,6 +168,8 @@ def test_run_json_reports_a_done_task_within_bounds(run_json: dict[str, Any]) ->
     assert 0.0 < s["peak_orientation_error_rad"] <= 1e-2
     assert 0.0 < s["min_joint_margin_rad"] < math.pi
     assert 0.0 < s["max_joint_speed_rad_s"] <= 1.5
+    assert 0.0 < s["max_joint_acceleration_rad_s2"] <= 2.0
+    assert 0.0 < s["max_joint_jerk_rad_s3"] <= 50.0
     assert s["states"] == TASK_STATES
 
 
@@ -189,6 +193,10 @@ def test_run_without_json_prints_a_readable_summary(slow: dict[str, Done], run_j
     assert "idle -> approach" in d.stdout
     assert " -> ".join(TASK_STATES) in d.stdout
     assert f"{run_json['ticks']} ticks" in d.stdout
+    joints = next(line for line in d.stdout.splitlines() if line.strip().startswith("joints"))
+    assert f"fastest {run_json['max_joint_speed_rad_s']:.2f} rad/s" in joints, joints
+    assert f"commanded acceleration ≤ {run_json['max_joint_acceleration_rad_s2']:.2f} rad/s²" in joints
+    assert f"jerk ≤ {run_json['max_joint_jerk_rad_s3']:.1f} rad/s³" in joints
     with pytest.raises(json.JSONDecodeError):
         json.loads(d.stdout.splitlines()[-1])
 
@@ -201,6 +209,8 @@ def test_run_at_100_hz_tracks_closer(slow: dict[str, Done], run_json: dict[str, 
     assert s["result"] == "done"
     assert s["rate_hz"] == 100.0
     assert s["peak_position_error_m"] <= 3e-4
+    assert 0.0 < s["max_joint_acceleration_rad_s2"] <= 2.0
+    assert 0.0 < s["max_joint_jerk_rad_s3"] <= 50.0
     assert s["peak_position_error_m"] < run_json["peak_position_error_m"]
     assert s["cube_position_error_m"] <= 1e-4
     assert s["states"] == TASK_STATES

@@ -29,7 +29,7 @@ from myarm_hil.supervisor.fsm import Event, State, Transition
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
-from myarm_hil.supervisor.records import RunResult, TickRecord
+from myarm_hil.supervisor.records import RunResult, RunStats, TickRecord
 
 TASK_STATES = [
     "idle",
@@ -309,6 +309,90 @@ def test_commands_respect_speed_and_acceleration_limits(
     assert 0.0 < nominal.result.max_joint_speed <= float(np.max(model.dq_max))
 
 
+def _commanded(template: TickRecord, t: float, dq: list[float]) -> TickRecord:
+    """A tick record of a real run with its time and commanded velocity replaced (the first
+    joints ``dq``, the others 0)."""
+    full = np.zeros(template.sent.dq.shape)
+    full[: len(dq)] = dq
+    return dataclasses.replace(template, t=t, sent=dataclasses.replace(template.sent, dq=full))
+
+
+def _stats_of(model: ArmModel, records: list[TickRecord]) -> RunStats:
+    stats = RunStats(model)
+    for rec in records:
+        stats.add(rec)
+    return stats
+
+
+def _derivatives(records: list[TickRecord]) -> tuple[float, float]:
+    """The largest commanded acceleration and jerk by the same rule as RunStats, from whole
+    arrays: from rest one tick spacing before the first command; the jerk over the spacing of
+    the steps' midpoints."""
+    dq = np.array([rec.sent.dq for rec in records])
+    t = np.array([rec.t for rec in records])
+    h = np.diff(t)
+    h = np.concatenate(([h[0]], h))
+    acc = np.diff(dq, axis=0, prepend=np.zeros((1, dq.shape[1]))) / h[:, None]
+    jerk = np.diff(acc, axis=0) / (0.5 * (h[1:] + h[:-1]))[:, None]
+    return float(np.max(np.abs(acc))), float(np.max(np.abs(jerk)))
+
+
+def test_run_stats_give_the_commanded_acceleration_and_jerk(nominal: Run, model: ArmModel) -> None:
+    rec = nominal.records[0]
+    # Spacings and velocities in powers of two: every difference is exact.
+    h = 0.125
+    recs = [
+        _commanded(rec, 1.0, [0.125]),  # from rest: 1 rad/s²
+        _commanded(rec, 1.0 + h, [0.375, 0.0, -0.0625]),  # a = (2, 0, -0.5), jerk (8, 0, -4)
+        _commanded(rec, 1.0 + 2 * h, [0.375, 0.0, -0.4375]),  # a = (0, 0, -3), jerk (-16, 0, -20)
+        _commanded(rec, 1.0 + 3 * h, [0.375, 0.0, -0.4375]),  # a = 0, jerk (0, 0, 24)
+    ]
+    # The first step's spacing is the first two ticks': nothing is counted before the second.
+    one = _stats_of(model, recs[:1])
+    assert (one.max_acceleration, one.max_jerk) == (0.0, 0.0)
+    two = _stats_of(model, recs[:2])
+    assert (two.max_acceleration, two.max_jerk) == (2.0, 8.0)
+    four = _stats_of(model, recs)
+    assert (four.max_acceleration, four.max_jerk) == (3.0, 24.0)
+    assert _derivatives(recs) == (3.0, 24.0)
+    # The run starts from rest: a first command of 0.5 rad/s held is 4 rad/s² out of rest, and
+    # the jerk of rest, 0.5, 0.5 is (0 - 4) / h.
+    start = _stats_of(model, [_commanded(rec, 0.0, [0.5]), _commanded(rec, h, [0.5])])
+    assert (start.max_acceleration, start.max_jerk) == (4.0, 32.0)
+    # Uneven spacing (0.125 s, then 0.25 s): a = 0.5, then -2; the jerk divides by the spacing
+    # of the steps' midpoints, 0.1875 s (not by the last spacing, which would give 10).
+    uneven = _stats_of(
+        model,
+        [_commanded(rec, 0.0, [0.0]), _commanded(rec, 0.125, [0.0625]), _commanded(rec, 0.375, [-0.4375])],
+    )
+    assert uneven.max_acceleration == 2.0
+    assert uneven.max_jerk == pytest.approx(2.5 / 0.1875, rel=1e-15)
+    # The summary carries them.
+    res = dataclasses.replace(nominal.result, max_joint_acceleration=3.0, max_joint_jerk=24.0)
+    s = json.loads(json.dumps(res.summary()))
+    assert (s["max_joint_acceleration_rad_s2"], s["max_joint_jerk_rad_s3"]) == (3.0, 24.0)
+
+
+@pytest.mark.timeout(120)
+def test_commanded_acceleration_and_jerk_at_20_and_100_hz(
+    nominal: Run, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig
+) -> None:
+    fast_cfg = dataclasses.replace(cfg, rate_hz=100.0)
+    fast = _run(model, scene, fast_cfg, make_plan(model, scene, fast_cfg))
+    assert fast.result.result == "done", fast.result.fault
+    for run in (nominal, fast):
+        r = run.result
+        # The loop's figures are those of the whole arrays (the 2-norm shortcut skips no maximum).
+        assert (r.max_joint_acceleration, r.max_joint_jerk) == pytest.approx(
+            _derivatives(run.records), rel=1e-9
+        )
+        # Measured: 1.33 rad/s² at both rates; jerk 6.6 rad/s³ at 20 Hz, 8.0 at 100 Hz.
+        assert 0.0 < r.max_joint_acceleration <= 2.0, r.rate_hz
+        assert 0.0 < r.max_joint_jerk <= 50.0, r.rate_hz
+    # At 20 Hz the tracking stays within a millimetre (measured 0.04 mm).
+    assert nominal.result.peak_position_error <= 1e-3
+
+
 @pytest.mark.timeout(120)
 def test_the_arm_comes_back_home_with_the_gripper_open(nominal: Run, model: ArmModel) -> None:
     last = nominal.records[-1]
@@ -329,7 +413,14 @@ def test_summary_is_json_and_agrees_with_the_result(nominal: Run) -> None:
     assert s["states"] == TASK_STATES
     assert s["peak_position_error_m"] == r.peak_position_error
     assert len(s["cube_final_position_m"]) == 3
-    for key in ("sim_time_s", "wall_time_s", "min_joint_margin_rad", "max_joint_speed_rad_s"):
+    for key in (
+        "sim_time_s",
+        "wall_time_s",
+        "min_joint_margin_rad",
+        "max_joint_speed_rad_s",
+        "max_joint_acceleration_rad_s2",
+        "max_joint_jerk_rad_s3",
+    ):
         assert isinstance(s[key], float) and s[key] >= 0.0, key
 
 

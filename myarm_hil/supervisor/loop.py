@@ -229,6 +229,8 @@ class Supervisor:
             safety_interventions=stats.interventions,
             segment_stats=stats.segments,
             insertion=None if self.plan.poses is None else measure_insertion(self.scene, self.T_s_cube),
+            max_joint_acceleration=stats.max_acceleration,
+            max_joint_jerk=stats.max_jerk,
         )
 
     @property

@@ -21,6 +21,9 @@ from myarm_hil.supervisor.trajectory import Reference
 
 # Tick records a latched fault keeps.
 FAULT_LOG_TICKS = 20
+# RunStats skips a step whose 2-norm is below this share of the largest so far: a margin far
+# above the norm's rounding, so the skipped step's largest component is below the largest too.
+_BELOW = 1.0 - 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,6 +98,9 @@ class RunResult:
     segment_stats: dict[str, SegmentStats] = field(default_factory=dict)
     # Measured from the cube's final pose and the box's entry face; None for a move (no task).
     insertion: Insertion | None = None
+    # The commanded joint acceleration and jerk, largest over the joints and the run (RunStats).
+    max_joint_acceleration: float = 0.0  # [rad/s²]
+    max_joint_jerk: float = 0.0  # [rad/s³]
 
     @property
     def states(self) -> list[str]:
@@ -123,6 +129,8 @@ class RunResult:
             "peak_orientation_error_rad": self.peak_rotation_error,
             "min_joint_margin_rad": self.min_joint_margin,
             "max_joint_speed_rad_s": self.max_joint_speed,
+            "max_joint_acceleration_rad_s2": self.max_joint_acceleration,
+            "max_joint_jerk_rad_s3": self.max_joint_jerk,
             "states": self.states,
             "events": [
                 {
@@ -140,13 +148,30 @@ class RunResult:
 
 @dataclass
 class RunStats:
-    """Run-wide and per-segment figures, accumulated tick by tick."""
+    """Run-wide and per-segment figures, accumulated tick by tick.
+
+    ``max_acceleration`` [rad/s²] and ``max_jerk`` [rad/s³] are the largest, over the joints and
+    the run, of the commanded velocities' (``rec.sent.dq``) first and second differences over
+    the ticks' times (``rec.t``): a_k = (dq_k − dq_{k−1}) / (t_k − t_{k−1}), and the jerk
+    (a_k − a_{k−1}) over the spacing of the two steps' midpoints, (t_k − t_{k−2}) / 2 (the tick
+    spacing itself when the ticks are evenly spaced, as the loop's are).
+
+    The run starts from rest: the command before the first is zero, one tick spacing before it
+    (the loop's previous command starts at zero and the safety layer bounds the first step from
+    it). So the first command's step from rest is an acceleration, and the first jerk is that of
+    the three commands rest, dq_0, dq_1; nothing before the rest is assumed (no jerk of the step
+    from rest alone). The spacing is the first two ticks', so both are counted at the second tick:
+    a run of one tick has neither. A hold (the violation's record) commands zero, and its step
+    counts like any other.
+    """
 
     model: ArmModel
     peak_position: float = 0.0
     peak_rotation: float = 0.0
     min_margin: float = math.inf
     max_speed: float = 0.0
+    max_acceleration: float = 0.0
+    max_jerk: float = 0.0
     interventions: dict[str, int] = field(default_factory=dict)
     segments: dict[str, SegmentStats] = field(default_factory=dict)
 
@@ -154,6 +179,11 @@ class RunStats:
         self._q_min = self.model.q_min.tolist()
         self._q_max = self.model.q_max.tolist()
         self._dq_max = self.model.dq_max.tolist()
+        # The last command [rad/s] and its tick's time [s]; the last step Δdq and its Δt.
+        self._dq_last: list[float] = []
+        self._t_last: float | None = None
+        self._step_last: tuple[float, ...] | None = None
+        self._h_last = 0.0
 
     def add(self, rec: TickRecord) -> None:
         # Python's min/max over tolist() with map and operator's C functions: for 7 numbers,
@@ -179,3 +209,37 @@ class RunStats:
         share = max(map(operator.truediv, map(abs, rec.control.dq.tolist()), self._dq_max))
         st.speed_share = max(st.speed_share, share)
         st.interventions += bool(rec.sent.reasons)
+        self._commanded(rec.sent.dq.tolist(), rec.t)
+
+    def _commanded(self, dq: list[float], t: float) -> None:
+        """Acceleration and jerk of the command ``dq`` [rad/s] sent at ``t`` [s] (see the class),
+        kept as steps Δdq over spacings Δt.
+
+        A map over the joints costs ~5 k instructions, a 2-norm (``math.hypot``, ``math.dist``:
+        one C call) ~1 k. The largest |component| is at most the 2-norm, so a step whose 2-norm
+        is below the largest so far cannot raise it and its map is skipped (most ticks): the
+        maxima are those of the plain maps, for ~12 k instructions a tick instead of ~23 k."""
+        t_last, dq_last = self._t_last, self._dq_last
+        self._t_last, self._dq_last = t, dq
+        if t_last is None:
+            return  # the first command: its step from rest is counted at the next tick
+        h = t - t_last
+        step = tuple(map(operator.sub, dq, dq_last))  # a tuple: math.dist takes it as it is
+        step_last, h_last = self._step_last, self._h_last
+        self._step_last, self._h_last = step, h
+        if step_last is None:
+            # The second tick: the first command's step from rest, over this tick spacing.
+            step_last, h_last = tuple(dq_last), h
+            self.max_acceleration = max(self.max_acceleration, max(map(abs, dq_last)) / h)
+        if math.hypot(*step) > _BELOW * h * self.max_acceleration:
+            self.max_acceleration = max(self.max_acceleration, max(map(abs, step)) / h)
+        if abs(h - h_last) <= 1e-9 * h:
+            # Evenly spaced (the loop's ticks, to rounding): the change of the step over h².
+            if math.dist(step, step_last) > _BELOW * h * h * self.max_jerk:
+                jerk = max(map(abs, map(operator.sub, step, step_last))) / (h * h)
+                self.max_jerk = max(self.max_jerk, jerk)
+        else:
+            acc = map((1.0 / h).__mul__, step)
+            acc_last = map((1.0 / h_last).__mul__, step_last)
+            jerk = max(map(abs, map(operator.sub, acc, acc_last))) / (0.5 * (h + h_last))
+            self.max_jerk = max(self.max_jerk, jerk)
