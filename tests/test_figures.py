@@ -19,7 +19,7 @@ from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.text import Annotation
 
-from myarm_hil.app.figures import FIGURES, draw_figures, write_figures
+from myarm_hil.app.figures import FIGURES, command_derivatives, draw_figures, write_figures
 from myarm_hil.backend import SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics.arm import ArmModel
@@ -28,7 +28,7 @@ from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.planner import make_plan
-from myarm_hil.supervisor.records import TickRecord
+from myarm_hil.supervisor.records import RunStats, TickRecord
 from myarm_hil.supervisor.scene import channel, insertion_axis
 
 pytestmark = pytest.mark.timeout(180)
@@ -39,6 +39,7 @@ BACKEND = "sim://?gripper_time=0.4"
 TIME_FIGURES = (
     "joint_velocities",
     "joint_positions",
+    "joint_accelerations",
     "tracking_error",
     "effort",
     "condition_number",
@@ -190,6 +191,42 @@ def test_joint_velocities_show_measured_beside_commanded(
     assert "commanded" in texts and "measured" in texts
 
 
+def test_joint_accelerations_show_the_commanded_acceleration_and_jerk(
+    figs: dict[str, Figure], run: Run, model: ArmModel, cfg: SupervisorConfig
+) -> None:
+    fig = figs["joint_accelerations"]
+    dq = np.array([r.sent.dq for r in run.records])
+    h = cfg.dt
+    # From rest before the first command; the jerk's first row is that of rest, dq_0, dq_1.
+    acc = np.diff(dq, axis=0, prepend=np.zeros((1, model.n))) / h
+    jerk = np.vstack([np.zeros((1, model.n)), np.diff(acc, axis=0) / h])
+    got_acc, got_jerk = command_derivatives(run.records)
+    np.testing.assert_allclose(got_acc, acc, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(got_jerk, jerk, rtol=1e-9, atol=1e-6)
+    a_lines, j_lines = lines(fig, "acceleration"), lines(fig, "jerk")
+    assert len(a_lines) == len(j_lines) == model.n
+    for i in range(model.n):
+        np.testing.assert_allclose(a_lines[i].get_ydata(), got_acc[:, i])
+        np.testing.assert_allclose(j_lines[i].get_ydata(), got_jerk[:, i])
+        assert a_lines[i].axes is not j_lines[i].axes  # a panel each, side by side
+        levels = sorted(
+            float(ln.get_ydata()[0])
+            for ln in a_lines[i].axes.get_lines()
+            if ln.get_label() in ("bound", "_bound")
+        )
+        assert levels == pytest.approx([-cfg.ddq_max, cfg.ddq_max])
+    # The title's maxima are the run summary's (RunStats over the same ticks).
+    stats = RunStats(model)
+    for r in run.records:
+        stats.add(r)
+    title = fig.get_suptitle()
+    assert f"largest {stats.max_acceleration:.2f} rad/s²" in title, title
+    assert f"largest {stats.max_jerk:.1f} rad/s³" in title, title
+    assert float(np.max(np.abs(got_acc))) == pytest.approx(stats.max_acceleration, rel=1e-9)
+    assert float(np.max(np.abs(got_jerk))) == pytest.approx(stats.max_jerk, rel=1e-9)
+    assert {"acceleration", "jerk"} <= set(legend_texts(fig))
+
+
 def test_joint_positions_say_which_they_are(figs: dict[str, Figure], run: Run, model: ArmModel) -> None:
     fig = figs["joint_positions"]
     assert "measured" in fig.get_suptitle()
@@ -309,9 +346,18 @@ def test_a_stopped_run_has_every_figure_and_says_how_it_ended(
 
     r = _run(model, scene, cfg, plan, stop_at=40)
     assert r.final_state is State.STOPPED and phases_of(r.records) == ["approach"]
-    out = draw_figures(
-        r.records, r.plan, model, cfg, scene=scene, backend=r.backend, date=DATE, final_state=r.final_state
-    )
+    # The module's figures are still open beside these: more than pyplot's 20 by default.
+    with plt.rc_context({"figure.max_open_warning": 2 * len(FIGURES)}):
+        out = draw_figures(
+            r.records,
+            r.plan,
+            model,
+            cfg,
+            scene=scene,
+            backend=r.backend,
+            date=DATE,
+            final_state=r.final_state,
+        )
     try:
         assert list(out) == list(FIGURES)
         for name, fig in out.items():

@@ -1,13 +1,14 @@
 """The run's figures as PNG files (``run --plots DIR``), from the ticks of one run.
 
-One file per figure: joint velocities (commanded and measured)
-with the saturation bound, joint positions (measured and commanded) with their limits,
-tracking error, controller effort, condition number, the safety layer's scale beside the
-playback speed, the FSM timeline, the time-scaling profiles, the 3D path in the scene (table,
-box, hole, cube) with the waypoints, and the gripper opening. Time plots are shaded by task
-phase, with a key; every figure is stamped with the backend, the control rate, the date and how
-the run ended. matplotlib is imported only here and in :mod:`myarm_hil.app.figures_3d` (the 3D
-path; ``pip install 'myarm-hil[plots]'``) and drawn off-screen (Agg).
+One file per figure: joint velocities (commanded and measured) with the saturation bound, joint
+positions (measured and commanded) with their limits, the commanded joint accelerations (with
+the safety layer's bound) beside the jerks, tracking error, controller effort, condition number,
+the safety layer's scale beside the playback speed, the FSM timeline, the time-scaling profiles,
+the 3D path in the scene (table, box, hole, cube) with the waypoints, and the gripper opening.
+Time plots are shaded by task phase, with a key; every figure is stamped with the backend, the
+control rate, the date and how the run ended. matplotlib is imported only here and in
+:mod:`myarm_hil.app.figures_3d` (the 3D path; ``pip install 'myarm-hil[plots]'``) and drawn
+off-screen (Agg).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ if TYPE_CHECKING:
 FIGURES = (
     "joint_velocities",
     "joint_positions",
+    "joint_accelerations",
     "tracking_error",
     "effort",
     "condition_number",
@@ -248,6 +250,7 @@ def _draw(
 ) -> None:
     """Draw every figure into ``cv.figs``, in the order of FIGURES."""
     _joints(cv, records, model, cfg)
+    _joint_accelerations(cv, records, model, cfg)
     _tracking_error(cv, records)
     _effort(cv, records)
     _condition_number(cv, records, cfg)
@@ -288,6 +291,60 @@ def _joints(cv: _Canvas, records: Sequence[TickRecord], model: ArmModel, cfg: Su
         (np.degrees(model.q_min), np.degrees(model.q_max), "joint limit"),
         "θ [°]",
     )
+
+
+def command_derivatives(records: Sequence[TickRecord]) -> tuple[Array, Array]:
+    """The commanded joint accelerations [rad/s²] and jerks [rad/s³], (ticks, joints) each, by
+    the rule of :class:`~myarm_hil.supervisor.records.RunStats` (whose maxima the summary
+    reports). Row k is that of tick k's command: the first acceleration is the step from rest
+    (zero, one tick spacing before the first command), the first jerk 0 (nothing is assumed
+    before the rest); a run of one tick has none (zeros)."""
+    dq = np.array([r.sent.dq for r in records])
+    t = np.array([r.t for r in records])
+    acc = np.zeros_like(dq)
+    jerk = np.zeros_like(dq)
+    if len(records) < 2:
+        return acc, jerk
+    h = np.diff(t)
+    h = np.concatenate(([h[0]], h))  # the rest, one spacing before the first command
+    acc = np.diff(dq, axis=0, prepend=np.zeros((1, dq.shape[1]))) / h[:, None]
+    jerk[1:] = np.diff(acc, axis=0) / (0.5 * (h[1:] + h[:-1]))[:, None]
+    return acc, jerk
+
+
+def _joint_accelerations(
+    cv: _Canvas, records: Sequence[TickRecord], model: ArmModel, cfg: SupervisorConfig
+) -> None:
+    """The commanded acceleration (with the safety layer's bound) and jerk, one row per joint:
+    each step's value at the tick whose command made it."""
+    t = cv.t
+    acc, jerk = command_derivatives(records)
+    a_max, j_max = float(np.max(np.abs(acc))), float(np.max(np.abs(jerk)))
+    fig = cv.figure(
+        "joint_accelerations",
+        f"Commanded joint acceleration (largest {a_max:.2f} rad/s², bound ±{cfg.ddq_max:g}) "
+        f"and jerk (largest {j_max:.1f} rad/s³)",
+        (12, 1.15 * model.n + 1.6),
+    )
+    axes = fig.subplots(model.n, 2, sharex=True)
+    # The bound is far above a nominal run's accelerations: each row's scale is set by its
+    # lines, the bound drawn only where it falls inside.
+    for i, (ax, ax_j) in enumerate(axes):
+        ax.plot(t, acc[:, i], color="tab:blue", lw=1.2, label="acceleration")
+        ax.axhline(cfg.ddq_max, color="r", ls=":", lw=1.2, label="bound")
+        ax.axhline(-cfg.ddq_max, color="r", ls=":", lw=1.2, label="_bound")
+        ax_j.plot(t, jerk[:, i], color="tab:purple", lw=1.0, label="jerk")
+        for a, values in ((ax, acc[:, i]), (ax_j, jerk[:, i])):
+            top = max(float(np.max(np.abs(values))), 1e-6)
+            a.set_ylim(-1.15 * top, 1.15 * top)
+            cv.shade(a)
+        ax.set_ylabel(f"J{i + 1}", rotation=0, ha="right", va="center")
+    axes[0][0].set_title("acceleration θ̈ [rad/s²]", fontsize=10)
+    axes[0][1].set_title("jerk [rad/s³]", fontsize=10)
+    axes[-1][0].set_xlabel("t [s]")
+    axes[-1][1].set_xlabel("t [s]")
+    handles = [axes[0][0].get_lines()[0], axes[0][0].get_lines()[1], axes[0][1].get_lines()[0]]
+    cv.keys(fig, handles, ["acceleration", f"bound ±θ̈_max = ±{cfg.ddq_max:g} rad/s²", "jerk"])
 
 
 def _tracking_error(cv: _Canvas, records: Sequence[TickRecord]) -> None:
