@@ -164,9 +164,6 @@ class Dynamics:
         return f"{', '.join(parts)} ({self.source})"
 
 
-IDEAL = Dynamics()
-
-
 @runtime_checkable
 class Backend(Protocol):
     """What the supervisor needs from a backend.
@@ -277,7 +274,8 @@ class BackendBase:
 
     @property
     def dynamics(self) -> Dynamics:
-        return IDEAL
+        """Ideal, unless the backend says otherwise (every backend here does)."""
+        return Dynamics(source="not stated by this backend: taken as ideal")
 
     # -- the public methods: the checks, then the backend's part
     def connect(self) -> None:

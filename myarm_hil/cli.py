@@ -33,7 +33,7 @@ from myarm_hil.config import (
     load_supervisor,
     shipped_files,
 )
-from myarm_hil.errors import ArmError, PlanError
+from myarm_hil.errors import ArmError, ConfigError, PlanError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import log3, pose_error
 from myarm_hil.supervisor.dry_run import model_backend
@@ -123,13 +123,21 @@ def _files(copy_to: Path | None) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from myarm_hil.driver.bringup import bring_up
+    from myarm_hil.driver.bringup import bring_up, write_dynamics
 
+    if args.out is not None and not args.dynamics:
+        raise ConfigError(
+            "check", "--out", str(args.out), "goes with --dynamics (it writes the measured model)"
+        )
     model = load_robot(args.robot)
-    report = bring_up(open_backend(args.backend, model=model, clock=WallClock()), move=args.move)
+    clock: Clock = SimClock() if in_process(args.backend) else WallClock()
+    backend = open_backend(args.backend, model=model, clock=clock)
+    report = bring_up(backend, move=args.move, dynamics=args.dynamics)
+    if args.out is not None and "error" not in report["dynamics"]:
+        write_dynamics(args.out, report["dynamics"], args.backend)
     if args.json:
         print(json.dumps(report))
-        return 0
+        return 0 if "error" not in report.get("dynamics", {}) else 1
     print(f"backend       {report['backend']}")
     print(
         f"firmware      {report['system_version']}, powered {report['powered']}, "
@@ -159,6 +167,26 @@ def _check(args: argparse.Namespace) -> int:
                 f"              {w['samples_used']} of {w['samples']} readings, {w['sweeps']} sweeps: "
                 f"{w['method']}"
             )
+    if "dynamics" in report:
+        d = report["dynamics"]
+        if "error" in d:
+            print(f"dynamics      {d['error']}")
+            return 1
+        ms = 1000.0
+        print(
+            f"dynamics      query {d['query_time_s'] * ms:.1f} "
+            f"± {d['query_time_uncertainty_s'] * ms:.1f} ms, "
+            f"full speed {d['full_speed_deg_s']:.1f} ± {d['full_speed_uncertainty_deg_s']:.1f} °/s"
+        )
+        print(
+            f"              servo acceleration {d['servo_accel_deg_s2']:.0f} "
+            f"± {d['servo_accel_uncertainty_deg_s2']:.0f} °/s², command to motion "
+            f"{d['command_delay_s'] * ms:.1f} ± {d['command_delay_uncertainty_s'] * ms:.1f} ms"
+        )
+        print(f"              {d['method']}")
+        where = f"dynamics={args.out}" if args.out is not None else d["url_options"]
+        device = args.backend.split("?")[0] if args.backend.startswith("serial://") else "serial://DEVICE"
+        print(f"              the run's model: {device}?{where}")
     return 0
 
 

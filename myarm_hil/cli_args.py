@@ -74,6 +74,17 @@ def _add_check(sub: Any) -> None:
     check.add_argument("--backend", required=True, metavar="URL", help="serial:///dev/ttyAMA0 or emulator://")
     check.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
     check.add_argument("--move", action="store_true", help="also wiggle the wrist joint ±2° at low speed")
+    check.add_argument(
+        "--dynamics",
+        action="store_true",
+        help="measure the arm's model (query time, full speed, servo acceleration; wiggles the wrist ±2°)",
+    )
+    check.add_argument(
+        "--out",
+        type=Path,
+        metavar="FILE",
+        help="with --dynamics: write the model as TOML, for serial://...?dynamics=FILE",
+    )
     check.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
 

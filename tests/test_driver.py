@@ -499,8 +499,13 @@ def test_task_runs_over_the_emulator() -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["result"] == "done"
-    assert summary["cube_position_error_m"] <= 1e-3
-    assert summary["min_joint_margin_rad"] > 0
+    # The plan's bounds, on the pty and the emulator's thread in wall time (the same task in
+    # simulated time is tests/test_dynamics.py's): tracking ≤ 1 mm / 10 mrad, the cube within
+    # 0.1 mm of its goal, 2° of joint margin.
+    assert summary["peak_position_error_m"] <= 1e-3
+    assert summary["peak_orientation_error_rad"] <= 10e-3
+    assert summary["cube_position_error_m"] <= 0.1e-3
+    assert summary["min_joint_margin_rad"] >= math.radians(2.0) - 1e-6
     report = summary["backend_report"]
     assert report["emulator_out_of_limit_targets"] == 0
     assert report["emulator_targets"] > 100

@@ -3,6 +3,7 @@ emulator played by direct calls in simulated time, and the task's bounds on thos
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from myarm_hil.backend import Dynamics, JointCommand, SimClock, in_process, open_backend
 from myarm_hil.config import load_robot, load_scene, load_supervisor
-from myarm_hil.errors import LinkTimeout
+from myarm_hil.errors import LinkTimeout, PlanError
 from myarm_hil.rigs import EmulatedArmBackend
 from myarm_hil.sim_backend.kinematic import KinematicSim
 from myarm_hil.supervisor.dry_run import model_backend, sim_backend
@@ -159,3 +160,23 @@ def test_the_dry_run_plays_the_backends_model() -> None:
         built = factory(MODEL, SimClock(), MODEL.home_q)
         assert isinstance(built, EmulatedArmBackend) and built.direct
         assert built.dynamics == backend.dynamics
+
+
+def test_a_plan_the_backends_model_cannot_track_is_refused_before_motion_with_the_figure() -> None:
+    # Bounds tighter than the emulated servos can keep: the dry run on their model slows and
+    # mends, then refuses, saying what it predicted.
+    cfg = dataclasses.replace(CFG, plan_max_position_error=0.0003)
+    backend = open_backend("emulator://?pty=0", model=MODEL, clock=SimClock())
+    with pytest.raises(PlanError, match=r"dry run: tracking error \d+\.\d\d mm / \d+\.\d mrad") as info:
+        make_plan(MODEL, SCENE, cfg, MODEL.home_q, backend_factory=model_backend(backend.dynamics))
+    assert "every yaw candidate failed" in str(info.value)
+
+
+def test_a_slow_backend_gets_a_slower_plan() -> None:
+    # A lag and a latency ten times the default test's: the plan is stretched until its dry run
+    # on that model keeps the bounds, and then the run does.
+    summary, said = _run_on("sim://?lag=0.2&latency=0.1")
+    assert summary["result"] == "done"
+    assert summary["peak_position_error_m"] <= 1e-3  # type: ignore[operator]
+    assert summary["peak_orientation_error_rad"] <= 10e-3  # type: ignore[operator]
+    assert any("slower" in m for m in said), said

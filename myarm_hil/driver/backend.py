@@ -45,6 +45,7 @@ from myarm_hil.backend import (
     UrlOptions,
     WallClock,
 )
+from myarm_hil.config.reader import read_toml
 from myarm_hil.driver.link import SerialLink
 from myarm_hil.driver.myarm import MyArm
 from myarm_hil.driver.protocol import (
@@ -167,6 +168,33 @@ def streamed_target(
     return np.array(nearest_on_wire(target.tolist())), speed_percent(command.dq, full_speed)
 
 
+def read_dynamics(path: str) -> dict[str, float | str]:
+    """The figures a ``check --dynamics --out`` file holds: ``query_time`` [s], ``full_speed``
+    [rad/s], ``servo_accel`` [rad/s²] and ``measured`` (where and when). ConfigError naming the
+    file and the key for anything missing, out of range or unknown."""
+    name, top = read_toml(path, "dynamics")
+    t = top.table("dynamics")
+    speed = t.number("full_speed_deg_s", lo=_FULL_SPEED_DEG_S[0], hi=_FULL_SPEED_DEG_S[1], unit="°/s")
+    accel = t.number("servo_accel_deg_s2", lo=_SERVO_ACCEL_DEG_S2[0], hi=_SERVO_ACCEL_DEG_S2[1], unit="°/s²")
+    out: dict[str, float | str] = {
+        "query_time": t.number("query_time_s", lo=_QUERY_TIME[0], hi=_QUERY_TIME[1], unit="s"),
+        "full_speed": math.radians(speed),
+        "servo_accel": math.radians(accel),
+        "measured": str(t.raw("measured", f"the file {name}")),
+    }
+    for key in (
+        "query_time_uncertainty_s",
+        "full_speed_uncertainty_deg_s",
+        "servo_accel_uncertainty_deg_s2",
+        "command_delay_s",
+        "command_delay_uncertainty_s",
+    ):
+        t.number(key, 0.0, lo=0.0)  # read and checked; the model does not use them
+    t.finish()
+    top.finish()
+    return out
+
+
 def full_speed_option(options: UrlOptions) -> float:
     """The ``full_speed_deg_s`` option [rad/s]: the joint speed at speed byte 100."""
     deg_s = options.number("full_speed_deg_s", math.degrees(DEFAULT_FULL_SPEED), *_FULL_SPEED_DEG_S, "°/s")
@@ -240,19 +268,31 @@ class MyArmBackend(BackendBase):
                 "lead_periods",
                 "query_time",
                 "servo_accel_deg_s2",
+                "dynamics",
             ),
         )
-        accel = options.number("servo_accel_deg_s2", math.degrees(SERVO_ACCEL), *_SERVO_ACCEL_DEG_S2, "°/s²")
+        # The model: a measured file (check --dynamics --out), then the URL's own options.
+        measured = read_dynamics(options.text("dynamics", "")) if "dynamics" in options else {}
+        query = float(measured.get("query_time", QUERY_TIME))
+        accel = float(measured.get("servo_accel", SERVO_ACCEL))
         given = [k for k in ("query_time", "servo_accel_deg_s2") if k in options]
+        source = f"measured: {measured['measured']}" if measured else ""
+        if given:
+            source = (f"{source}; " if source else "") + f"the URL's {' and '.join(given)}"
+        full_speed = full_speed_option(options)
+        if measured and "full_speed_deg_s" not in options:
+            full_speed = float(measured["full_speed"])
         return cls(
             _serial_link(options),
             model,
             clock=clock,
-            full_speed=full_speed_option(options),
+            full_speed=full_speed,
             lead_periods=lead_option(options),
-            query_time=options.number("query_time", QUERY_TIME, *_QUERY_TIME, "s"),
-            servo_accel=math.radians(accel),
-            measured=f"the URL's {' and '.join(given)}" if given else "",
+            query_time=options.number("query_time", query, *_QUERY_TIME, "s"),
+            servo_accel=math.radians(
+                options.number("servo_accel_deg_s2", math.degrees(accel), *_SERVO_ACCEL_DEG_S2, "°/s²")
+            ),
+            measured=source,
             url=url,
         )
 

@@ -11,10 +11,11 @@ to 180).
 
 from __future__ import annotations
 
+import datetime
 import math
 import statistics
-import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,7 @@ _ENOUGH = 30  # readings on the constant-speed parts
 # The part of each move the speed is fitted on (fraction of the way from start to target):
 # the servo's acceleration and braking stay outside it.
 _CRUISE = (0.25, 0.75)
+_CRUISE_FAST = (0.35, 0.65)  # at 20 %: the ramp takes up to a quarter of the sweep
 _ARRIVED = math.radians(0.05)  # [rad] a move is done within this of its target ...
 _STILL = math.radians(0.02)  # [rad] ... with two successive readings this close
 _MOVE_TIMEOUT = 5.0  # [s]
@@ -46,16 +48,43 @@ _OUTLIER = 3.5  # residuals beyond this many robust standard deviations are drop
 _WIRE_STEP = math.radians(0.01)  # [rad] the wire's angle resolution
 
 
-def bring_up(backend: Backend, *, move: bool = False) -> dict[str, Any]:
-    """Connect, take :func:`bring_up_report`, close. Raises BackendError, before connecting, for
-    a backend that is not our serial driver (``serial://``, ``emulator://``): the report asks
-    the firmware itself."""
+def bring_up(backend: Backend, *, move: bool = False, dynamics: bool = False) -> dict[str, Any]:
+    """Connect, take :func:`bring_up_report` (and with ``dynamics`` :func:`measure_dynamics`),
+    close. Raises BackendError, before connecting, for a backend that is not our serial driver
+    (``serial://``, ``emulator://``): the report asks the firmware itself."""
     if not isinstance(backend, MyArmBackend):
         raise BackendError(
             f"check talks to an arm through our driver (serial:// or emulator://), not {backend.url}"
         )
     with backend:
-        return bring_up_report(backend, move=move)
+        report = bring_up_report(backend, move=move)
+        if dynamics:
+            report["dynamics"] = measure_dynamics(backend)
+        return report
+
+
+# The measured figures a dynamics file carries, each with its uncertainty's key.
+DYNAMICS_KEYS = {
+    "query_time_s": "query_time_uncertainty_s",
+    "full_speed_deg_s": "full_speed_uncertainty_deg_s",
+    "servo_accel_deg_s2": "servo_accel_uncertainty_deg_s2",
+    "command_delay_s": "command_delay_uncertainty_s",
+}
+
+
+def write_dynamics(path: Path, measured: dict[str, Any], backend: str) -> None:
+    """Write the model :func:`measure_dynamics` measured as TOML, for
+    ``serial://...?dynamics=FILE`` (:func:`myarm_hil.driver.backend.read_dynamics`)."""
+    stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    lines = [
+        f"# The arm's model, measured by `myarm-hil check --dynamics` on {backend} at {stamp}.",
+        "[dynamics]",
+    ]
+    for key, uncertainty in DYNAMICS_KEYS.items():
+        lines.append(f"{key} = {measured[key]:.6g}")
+        lines.append(f"{uncertainty} = {measured[uncertainty]:.3g}")
+    lines.append(f'measured = "{backend} at {stamp}"')
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
 def bring_up_report(backend: MyArmBackend, *, move: bool = False, samples: int = 30) -> dict[str, Any]:
@@ -81,12 +110,13 @@ def bring_up_report(backend: MyArmBackend, *, move: bool = False, samples: int =
         for j in range(backend.n_joints)
     ]
     rtts = []
-    t0 = time.monotonic()
+    clock = backend.clock
+    t0 = clock.now()
     for _ in range(samples):
-        t = time.monotonic()
+        t = clock.now()
         arm.angles()
-        rtts.append(time.monotonic() - t)
-    elapsed = time.monotonic() - t0
+        rtts.append(clock.now() - t)
+    elapsed = clock.now() - t0
     report["read_rate_hz"] = samples / elapsed
     report["round_trip_ms"] = {
         "median": 1000 * statistics.median(rtts),
@@ -107,42 +137,102 @@ def bring_up_report(backend: MyArmBackend, *, move: bool = False, samples: int =
     return report
 
 
+def measure_dynamics(backend: MyArmBackend, *, samples: int = 20) -> dict[str, Any]:
+    """The arm's model (:attr:`MyArmBackend.dynamics`) measured on a connected backend, each
+    figure with its uncertainty: the query time (median round trip of ``samples`` readings),
+    the full speed (the wiggle at 10 %), and the servos' acceleration with the delay from a
+    command to motion, from where the cruise line of each move starts at two speeds (10 % and
+    20 %): a servo that waits d and ramps at a reaches speed v on a line that starts
+    d + v/(2a) after the command, so two speeds give both. Moves the last joint ±2°."""
+    clock = backend.clock
+    rtts = []
+    for _ in range(samples):
+        t = clock.now()
+        backend.arm.angles()
+        rtts.append(clock.now() - t)
+    rtts.sort()
+    query = statistics.median(rtts)
+    out: dict[str, Any] = {
+        "query_time_s": query,
+        # half the spread of the middle half of the round trips
+        "query_time_uncertainty_s": 0.5 * (rtts[(3 * samples) // 4] - rtts[samples // 4]),
+    }
+    slow = _wiggle(backend, WIGGLE_SPEED, _CRUISE)
+    fast = _wiggle(backend, 2 * WIGGLE_SPEED, _CRUISE_FAST)
+    for name, w in (("slow", slow), ("fast", fast)):
+        if "error" in w:
+            out["error"] = f"the {name} wiggle: {w['error']}"
+            return out
+    out["full_speed_deg_s"] = slow["implied_full_speed_deg_s"]
+    out["full_speed_uncertainty_deg_s"] = slow["implied_full_speed_uncertainty_deg_s"]
+    v1, v2 = math.radians(slow["speed_deg_s"]), math.radians(fast["speed_deg_s"])
+    (l1, e1), (l2, e2) = slow["start_lag_s"], fast["start_lag_s"]
+    if not (l2 > l1 and v2 > v1):
+        out["error"] = (
+            f"the faster move's cruise did not start later ({l1 * 1000:.1f} ms at 10 %, {l2 * 1000:.1f} ms "
+            "at 20 %): the acceleration is too high to measure this way"
+        )
+        return out
+    accel = (v2 - v1) / (2.0 * (l2 - l1))
+    out["servo_accel_deg_s2"] = math.degrees(accel)
+    out["servo_accel_uncertainty_deg_s2"] = math.degrees(accel) * math.hypot(e1, e2) / (l2 - l1)
+    out["command_delay_s"] = max(0.0, l1 - v1 / (2.0 * accel))
+    out["command_delay_uncertainty_s"] = e1 + v1 / (2.0 * accel) * math.hypot(e1, e2) / (l2 - l1)
+    out["url_options"] = (
+        f"query_time={query:.4f}&full_speed_deg_s={out['full_speed_deg_s']:.1f}"
+        f"&servo_accel_deg_s2={out['servo_accel_deg_s2']:.0f}"
+    )
+    out["method"] = (
+        f"query time: median round trip of {samples} readings; full speed: "
+        f"{slow['method']}; acceleration and delay: where each move's cruise line starts after "
+        "its command (readings stamped when their query went out), at 10 % and 20 %"
+    )
+    return out
+
+
 @dataclass
 class _Move:
     """The readings taken during one move: times [s], joint angle [rad], round trips [s]."""
 
     start: float
     target: float
+    t_cmd: float  # when the target was sent [s]
     t: list[float] = field(default_factory=list)
+    t_sent: list[float] = field(default_factory=list)  # when each reading's query went out [s]
     q: list[float] = field(default_factory=list)
     rtt: list[float] = field(default_factory=list)
 
 
-def _wiggle(backend: MyArmBackend) -> dict[str, Any]:
-    """Sweep the last joint between ±WIGGLE and fit its speed on the constant-speed parts."""
+def _wiggle(
+    backend: MyArmBackend, speed: int = WIGGLE_SPEED, cruise: tuple[float, float] = _CRUISE
+) -> dict[str, Any]:
+    """Sweep the last joint between ±WIGGLE at ``speed`` % and fit its speed on the
+    constant-speed parts (the ``cruise`` fractions of each move), on the backend's clock."""
     arm = backend.arm
+    clock = backend.clock
     q0 = arm.angles()
     j = backend.n_joints - 1
     out: dict[str, Any] = {
         "joint": j + 1,
         "amplitude_deg": math.degrees(WIGGLE),
-        "speed_percent": WIGGLE_SPEED,
+        "speed_percent": speed,
     }
     moves: list[_Move] = []
 
     def move_to(offset: float) -> bool:
         target = q0.copy()
         target[j] = float(np.clip(q0[j] + offset * WIGGLE, backend.limits.q_min[j], backend.limits.q_max[j]))
-        move = _Move(moves[-1].target if moves else float(q0[j]), float(target[j]))
+        arm.send_angles(target, speed)
+        move = _Move(moves[-1].target if moves else float(q0[j]), float(target[j]), clock.now())
         moves.append(move)
-        arm.send_angles(target, WIGGLE_SPEED)
-        deadline = time.monotonic() + _MOVE_TIMEOUT
+        deadline = clock.now() + _MOVE_TIMEOUT
         while True:
-            t_sent = time.monotonic()
+            t_sent = clock.now()
             q = float(arm.angles()[j])
-            t_got = time.monotonic()
+            t_got = clock.now()
             # The controller sampled the joint somewhere within the round trip.
             move.t.append(0.5 * (t_sent + t_got))
+            move.t_sent.append(t_sent)
             move.q.append(q)
             move.rtt.append(t_got - t_sent)
             if abs(q - move.target) < _ARRIVED and len(move.q) > 1 and abs(q - move.q[-2]) <= _STILL:
@@ -157,7 +247,7 @@ def _wiggle(backend: MyArmBackend) -> dict[str, Any]:
         return out
     sweeps = 0
     while sweeps < _MAX_SWEEPS and (
-        sweeps < _MIN_SWEEPS or sum(t.size for t, _ in _cruise_readings(moves)) < _ENOUGH
+        sweeps < _MIN_SWEEPS or sum(t.size for t, _ in _cruise_readings(moves, cruise)) < _ENOUGH
     ):
         if not move_to(-1.0 if sweeps % 2 == 0 else 1.0):
             return out
@@ -167,8 +257,29 @@ def _wiggle(backend: MyArmBackend) -> dict[str, Any]:
     span = [m.target - float(q0[j]) for m in moves]
     out["range_deg"] = [round(math.degrees(min(span)), 3), round(math.degrees(max(span)), 3)]
     out["sweeps"] = sweeps
-    out.update(_fit_speed(moves))
+    out.update(_fit_speed(moves, cruise, speed))
+    if "speed_deg_s" in out:
+        out["start_lag_s"] = _start_lag(moves, cruise, math.radians(out["speed_deg_s"]))
     return out
+
+
+def _start_lag(moves: list[_Move], cruise: tuple[float, float], speed: float) -> tuple[float, float]:
+    """(median, its uncertainty) [s] of how long after its command each move's cruise line (at
+    ``speed`` [rad/s], through its readings stamped when their query went out) leaves the start."""
+    lags = []
+    for m, (t, y) in zip(
+        [m for m in moves if abs(m.target - m.start) >= 0.5 * WIGGLE],
+        _cruise_readings(moves, cruise, stamps="sent"),
+        strict=True,
+    ):
+        if t.size >= 2:
+            y0 = m.start * math.copysign(1.0, m.target - m.start)
+            lags.append(float(t.mean()) - (float(y.mean()) - y0) / speed - m.t_cmd)
+    if not lags:
+        return math.nan, math.inf
+    spread = 1.4826 * statistics.median([abs(x - statistics.median(lags)) for x in lags])
+    # the spread of the lags over √n, and a wire step's worth of time
+    return statistics.median(lags), spread / math.sqrt(len(lags)) + _WIRE_STEP / speed
 
 
 def _rtt_bound(moves: list[_Move]) -> float:
@@ -176,28 +287,33 @@ def _rtt_bound(moves: list[_Move]) -> float:
     return min(min(m.rtt) for m in moves) + _LATE
 
 
-def _cruise_readings(moves: list[_Move]) -> list[tuple[Array, Array]]:
+def _cruise_readings(
+    moves: list[_Move], cruise: tuple[float, float] = _CRUISE, stamps: str = "mid"
+) -> list[tuple[Array, Array]]:
     """Per move long enough: the times [s] and angles [rad] of its readings on the constant-speed
-    part, the angle signed so that every move runs upward; late readings left out."""
+    part (the ``cruise`` fractions of the way), the angle signed so that every move runs upward;
+    late readings left out. ``stamps``: each reading's time is the midpoint of its round trip
+    (``mid``) or when its query went out (``sent``)."""
     bound = _rtt_bound(moves)
     out = []
     for m in moves:
         d = m.target - m.start
         if abs(d) < 0.5 * WIGGLE:  # clipped at a joint limit: too short to cruise
             continue
-        t, q, rtt = np.array(m.t), np.array(m.q), np.array(m.rtt)
+        t = np.array(m.t if stamps == "mid" else m.t_sent)
+        q, rtt = np.array(m.q), np.array(m.rtt)
         progress = (q - m.start) / d
-        keep = (progress >= _CRUISE[0]) & (progress <= _CRUISE[1]) & (rtt <= bound)
+        keep = (progress >= cruise[0]) & (progress <= cruise[1]) & (rtt <= bound)
         out.append((t[keep], q[keep] * math.copysign(1.0, d)))
     return out
 
 
-def _fit_speed(moves: list[_Move]) -> dict[str, Any]:
+def _fit_speed(moves: list[_Move], cruise: tuple[float, float], percent: int) -> dict[str, Any]:
     """The speed of the constant-speed parts: one slope for every move, one offset each."""
     result: dict[str, Any] = {
         "method": (
             "least-squares slope of the joint angle against each reading's time (the midpoint "
-            f"of its request and reply) over the middle {100 * (_CRUISE[1] - _CRUISE[0]):.0f} % "
+            f"of its request and reply) over the middle {100 * (cruise[1] - cruise[0]):.0f} % "
             f"of each of {len(moves)} moves, one offset per move; readings with a round trip "
             f"over {1000 * _rtt_bound(moves):.1f} ms and residuals beyond {_OUTLIER:g} robust "
             "sigma dropped; uncertainty: the fit's standard error plus the worst case of the "
@@ -205,7 +321,7 @@ def _fit_speed(moves: list[_Move]) -> dict[str, Any]:
         ),
         "samples": sum(len(m.t) for m in moves),
     }
-    fit = _pooled_slope(_cruise_readings(moves))
+    fit = _pooled_slope(_cruise_readings(moves, cruise))
     result["samples_used"] = fit.used
     if fit.slope is None or fit.slope <= 0.0:
         result["error"] = f"only {fit.used} readings on the constant-speed part: too few to fit a speed"
@@ -214,8 +330,8 @@ def _fit_speed(moves: list[_Move]) -> dict[str, Any]:
     result["speed_deg_s"] = speed
     result["speed_uncertainty_deg_s"] = err
     # The speed at 100 % this implies (the configured full speed should match it).
-    result["implied_full_speed_deg_s"] = speed * 100.0 / WIGGLE_SPEED
-    result["implied_full_speed_uncertainty_deg_s"] = err * 100.0 / WIGGLE_SPEED
+    result["implied_full_speed_deg_s"] = speed * 100.0 / percent
+    result["implied_full_speed_uncertainty_deg_s"] = err * 100.0 / percent
     return result
 
 

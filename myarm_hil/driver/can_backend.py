@@ -37,7 +37,16 @@ from typing import TYPE_CHECKING, Any, Protocol, Self
 
 import numpy as np
 
-from myarm_hil.backend import BackendBase, Clock, JointCommand, JointLimits, JointState, UrlOptions, WallClock
+from myarm_hil.backend import (
+    BackendBase,
+    Clock,
+    Dynamics,
+    JointCommand,
+    JointLimits,
+    JointState,
+    UrlOptions,
+    WallClock,
+)
 from myarm_hil.driver import damiao
 from myarm_hil.driver.can_config import (
     BITRATE,
@@ -216,6 +225,13 @@ class CanArmBackend(BackendBase):
     def simulated(self) -> bool:
         """True when the motors are the emulator's (on a virtual bus, in this process)."""
         return self.emulator is not None
+
+    @property
+    def dynamics(self) -> Dynamics:
+        """Taken as ideal: MIT-mode motors are stiff position servos on a bus that answers
+        within a millisecond (measured on ``can://virtual`` with the example motor table at
+        --realtime: 0.40 mm / 5.0 mrad of tracking with no prediction). Not measured on motors."""
+        return Dynamics(source="can://: taken as ideal (stiff MIT-mode servos, ~1 ms bus); not measured")
 
     def truth(self) -> tuple[Array, Array]:
         if self.emulator is None:

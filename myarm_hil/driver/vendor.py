@@ -17,14 +17,15 @@ import numpy as np
 from myarm_hil.backend import (
     BackendBase,
     Clock,
+    Dynamics,
     JointCommand,
     JointLimits,
     JointState,
     UrlOptions,
     WallClock,
 )
-from myarm_hil.driver.backend import LEAD_PERIODS, VelocityEstimate, streamed_target
-from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, SERVO_ACCEL
+from myarm_hil.driver.backend import LEAD_PERIODS, VelocityEstimate, emulator_dynamics, streamed_target
+from myarm_hil.driver.protocol import DEFAULT_FULL_SPEED, QUERY_TIME, SERVO_ACCEL
 from myarm_hil.errors import BackendError, BackendNotFound, ConfigError, ConnectionFailed, LinkTimeout
 from myarm_hil.kinematics.arm import ArmModel
 
@@ -44,6 +45,14 @@ class PymycobotBackend(BackendBase):
     """The vendor library as a Backend (its joints move at most at the protocol's full speed)."""
 
     leads_by_period = True
+
+    @property
+    def dynamics(self) -> Dynamics:
+        """The myArm's assumed model (as ``serial://`` without a measurement): pymycobot waits
+        for each reply as our driver does, and streams the same led targets."""
+        return emulator_dynamics(
+            QUERY_TIME, DEFAULT_FULL_SPEED, SERVO_ACCEL, "pymycobot://: assumed, as serial:// unmeasured"
+        )
 
     def __init__(self, device: str, model: ArmModel, *, clock: Clock | None = None, url: str = "") -> None:
         limits = JointLimits(model.q_min, model.q_max, np.full(model.n, DEFAULT_FULL_SPEED))
