@@ -505,10 +505,9 @@ def test_stop_mid_run_decelerates_along_the_path_then_holds(
     assert r.ticks == 61 + ramp_ticks
     assert r.states == ["idle", "approach", "stopped"]
     after = run.records[61:]
-    # The reference's speed ramps down linearly to zero ...
-    assert [rec.speed for rec in after] == pytest.approx(
-        [1.0 - (i + 1) / ramp_ticks for i in range(ramp_ticks)], abs=1e-9
-    )
+    # The reference's speed ramps down to zero on a smoothstep of a linear phase ...
+    phase = [1.0 - (i + 1) / ramp_ticks for i in range(ramp_ticks)]
+    assert [rec.speed for rec in after] == pytest.approx([x * x * (3 - 2 * x) for x in phase], abs=1e-9)
     # ... so the commanded speed falls, and the arm keeps on its path while it slows.
     speeds = [float(np.linalg.norm(rec.sent.dq)) for rec in run.records[60:]]
     assert speeds[0] > 0.05

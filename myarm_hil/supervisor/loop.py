@@ -8,9 +8,11 @@ A fault latches: the loop holds the arm, records why, and stops; nothing but a n
 explicit reset) moves the arm again, and a new run starts from the measured position.
 
 Pause, resume and a controlled stop act on the reference's clock, not on the commands: the
-trajectory plays at a speed that ramps linearly between 1 and 0 over ``pause_ramp`` (the way a
-robot's speed slider scales its program), so the arm decelerates along its path and tracks it
-throughout; a paused arm is still commanded to its frozen reference every tick. ``estop`` is
+trajectory plays at a speed that ramps between 1 and 0 over ``pause_ramp`` (the way a robot's
+speed slider scales its program), so the arm decelerates along its path and tracks it
+throughout; the ramp is a smoothstep (3x² − 2x³ of a phase x that moves linearly), so the
+speed's rate, and with it the reference's acceleration, has no step where it starts and ends. A
+paused arm is still commanded to its frozen reference every tick. ``estop`` is
 the one immediate halt.
 """
 
@@ -104,6 +106,7 @@ class Supervisor:
         self._tau = 0.0  # the current state's reference time at the next tick [s]
         self._task_time = 0.0  # reference time played so far [s]
         self._speed = 1.0
+        self._ramp = 1.0  # the speed ramp's phase: speed = smoothstep(phase)
         # The current state's action, set on entering it: the trajectory it plays, or the grip
         # it works with the pose it holds; and whether the tool may be in the hole's channel.
         self._action: Action | None = None
@@ -159,6 +162,7 @@ class Supervisor:
         stats = RunStats(self.model)
         # Asked to stop or pause before the first tick: the arm is at rest, so no ramp.
         self._speed = 0.0 if self._stop_requested or self._pause_requested else 1.0
+        self._ramp = self._speed
         self._fire(Event.MOVE if State.MOVE in self.plan.phases else Event.START, t0)
         while self.fsm.state not in (State.DONE, State.FAULT, State.STOPPED):
             t = t0 + self._ticks * self.cfg.dt
@@ -246,12 +250,17 @@ class Supervisor:
     # ------------------------------------------------------------------ one tick
     def _ramp_speed(self) -> None:
         target = 0.0 if self._pause_requested or self._stop_requested else 1.0
+        x = self._ramp
+        if x == target:
+            return
         ramp = self.cfg.pause_ramp
         step = self.cfg.dt / ramp if ramp > 0.0 else 1.0
-        if abs(target - self._speed) <= step + 1e-9:
-            self._speed = target  # exactly: "stopped" is speed == 0.0
+        if abs(target - x) <= step + 1e-9:
+            x = target  # exactly: "stopped" is speed == 0.0
         else:
-            self._speed += step if target > self._speed else -step
+            x += step if target > x else -step
+        self._ramp = x
+        self._speed = x * x * (3.0 - 2.0 * x)
 
     def _tick(self, k: int, t: float) -> TickRecord:
         """read → update → limit → write; raises SafetyViolation / BackendError for a check that
