@@ -121,6 +121,8 @@ class Dynamics:
     servo: ``velocity`` (the joints follow the commanded velocity) or ``position`` (each command
     becomes a streamed position target, which a servo reaches on a trapezoid at most
     ``max_accel`` [rad/s²]).
+    resolution: the step of a position target on the wire [rad] (0: none); the dry run judges
+    joint margins to it.
     model_url: an in-process backend URL that plays these dynamics in simulated time (the
     planner's dry run opens it); ``""`` for the ideal simulator.
     source: where the figures come from (the URL's options, a default, a measurement), said
@@ -132,6 +134,7 @@ class Dynamics:
     lag: float = 0.0
     servo: str = "velocity"
     max_accel: float = math.inf
+    resolution: float = 0.0
     model_url: str = ""
     source: str = "ideal: the joints follow every command at once"
 

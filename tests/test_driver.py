@@ -397,14 +397,18 @@ def test_the_lead_is_lead_periods_of_the_commands_period_or_the_braking_distance
             sent = backend.emulator.targets[-1].q
             # the wire carries the nearest hundredth of a degree
             assert sent[6] == pytest.approx(q[6] + 0.4 * period, abs=math.radians(0.0051))
-        # auto: the braking distance at the speed byte's speed (0.4 rad/s → 13 % of 180°/s)
+        # auto: the braking distance at the speed byte's speed (0.4 rad/s: 12 or 13 % of 180°/s,
+        # by turns, so that the joint's speed is right on average)
         backend.lead_periods = None
-        speed = 0.13 * math.radians(180.0)
-        for period in (0.05, 0.1):  # the same lead at any rate
+        bytes_sent = []
+        for period in (0.05, 0.1, 0.05, 0.05):  # the same lead at any rate
             backend.write(JointCommand(q, dq, 0.1, 0.0, period=period))
-            sent = backend.emulator.targets[-1].q
+            record = backend.emulator.targets[-1]
+            speed = record.speed / 100.0 * math.radians(180.0)
             expected = q[6] + 0.4 * speed / (2.0 * backend.emulator.max_accel)
-            assert sent[6] == pytest.approx(expected, abs=math.radians(0.0051))
+            assert record.q[6] == pytest.approx(expected, abs=math.radians(0.0051))
+            bytes_sent.append(record.speed)
+        assert set(bytes_sent) <= {12, 13} and len(set(bytes_sent)) == 2, bytes_sent
         with pytest.raises(BackendError, match="period"):
             backend.write(JointCommand(q, dq, 0.1, 0.0, period=0.0))
 

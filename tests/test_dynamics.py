@@ -11,6 +11,8 @@ import pytest
 
 from myarm_hil.backend import Dynamics, JointCommand, SimClock, in_process, open_backend
 from myarm_hil.config import load_robot, load_scene, load_supervisor
+from myarm_hil.driver.backend import WireDither
+from myarm_hil.driver.protocol import nearest_on_wire
 from myarm_hil.errors import LinkTimeout, PlanError
 from myarm_hil.rigs import EmulatedArmBackend
 from myarm_hil.sim_backend.kinematic import KinematicSim
@@ -180,3 +182,21 @@ def test_a_slow_backend_gets_a_slower_plan() -> None:
     assert summary["peak_position_error_m"] <= 1e-3  # type: ignore[operator]
     assert summary["peak_orientation_error_rad"] <= 10e-3  # type: ignore[operator]
     assert any("slower" in m for m in said), said
+
+
+def test_the_speed_byte_is_right_on_average_and_small_corrections_reach_the_wire() -> None:
+    full = math.radians(180.0)
+    dither = WireDither()
+    for speed in (0.4, 0.05, 0.777):  # rad/s: between the 1 % steps
+        dither.reset()
+        got = [dither.byte(speed, 0.05, full) for _ in range(200)]
+        assert set(got) <= {math.floor(speed / full * 100), math.ceil(speed / full * 100)}
+        assert np.mean(got) / 100 * full == pytest.approx(speed, abs=full / 100 / 200 * 2)
+    # A target a third of a wire step from where the joint reads rounds back to it: sent one
+    # step on instead; a tenth of a step is left alone (no chatter at rest).
+    step = math.radians(0.01)
+    q_now = np.radians(np.full(7, 10.002))
+    ask = q_now + np.array([step / 3, -step / 3, step / 10, 0.0, 2 * step, 0.0, 0.0])
+    sent = dither.on_wire(ask, q_now)
+    here = np.array(nearest_on_wire(q_now.tolist()))
+    np.testing.assert_allclose(np.round((sent - here) / step), [1, -1, 0, 0, 2, 0, 0])

@@ -82,6 +82,7 @@ _GRIPPER_WATCH = 3.0
 _GRIPPER_THERE = 0.02
 # The link's settings a URL may change, with their bounds: baud, timeout [s], retries.
 _BAUD = (1200, 4_000_000)
+_WIRE_STEP = math.radians(0.01)  # [rad] a position's step on the wire
 _TIMEOUT = (0.005, 5.0)
 _RETRIES = (0, 10)
 _FULL_SPEED_DEG_S = (1.0, 2000.0)
@@ -99,6 +100,11 @@ class VelocityEstimate:
             dq = (q - self._last[1]) / (t - self._last[0])
         self._last = (t, q)
         return dq
+
+    @property
+    def last_q(self) -> Array | None:
+        """The last reading [rad], if any."""
+        return None if self._last is None else self._last[1]
 
     def reset(self) -> None:
         self._last = None
@@ -134,23 +140,74 @@ def emulator_dynamics(query_time: float, full_speed: float, servo_accel: float, 
         read_delay=query_time,
         servo="position",
         max_accel=servo_accel,
+        resolution=_WIRE_STEP,
         model_url=f"emulator://?{query}",
         source=source,
     )
 
 
+@dataclass
+class WireDither:
+    """What the wire's steps would lose, made good.
+
+    The speed byte comes in 1 % steps (1.8°/s at 180°/s), and the servos move the fastest joint
+    at the byte's speed (the others at their share of it): the ceiling alone runs the arm up to
+    a step too fast, which the feedback corrects only in part (measured on the emulator's
+    default task: the joints 2–7 mrad ahead in depart, 13 mrad of tool rotation; 2.9 mrad with
+    this). So the byte is the floor or the ceiling by turns, ``speed`` [rad] carrying how far
+    the fastest joint is behind what was asked (within a step's distance a period). Targets
+    come in hundredths of a degree: a correction smaller than half of one rounds back to where
+    the joint is, a dead band that held the arm 0.11 mm / 1.1 mrad off at the release (and
+    the cube 0.13 mm off its goal; 0.02 mm with this): :meth:`on_wire` moves such a target one
+    step on."""
+
+    speed: float = 0.0
+
+    def byte(self, speed: float, period: float, full_speed: float) -> int:
+        """The byte for the fastest joint's wanted ``speed`` [rad/s] over ``period`` [s]."""
+        step = full_speed / 100.0
+        if period <= 0.0 or speed <= 0.0 or speed > 100 * step:
+            return speed_percent([speed], full_speed)
+        percent = int(min(100, max(1, round((speed + self.speed / period) / step))))
+        self.speed = max(-step * period, min(step * period, self.speed + (speed - percent * step) * period))
+        return percent
+
+    def on_wire(self, q: Array, q_now: Array | None) -> Array:
+        """``q`` [rad] as the wire will carry it: the nearest step, or, where that is the step
+        the joint reads now (``q_now``) and ``q`` asks for a quarter of a step or more away
+        from it, the next step that way."""
+        sent = np.array(nearest_on_wire(q.tolist()))
+        if q_now is None:
+            return sent
+        here = np.array(nearest_on_wire(q_now.tolist()))
+        ask = q - q_now
+        stuck = (np.abs(sent - here) < 0.5 * _WIRE_STEP) & (np.abs(ask) >= 0.25 * _WIRE_STEP)
+        out: Array = np.where(stuck, here + np.sign(ask) * _WIRE_STEP, sent)
+        return out
+
+    def reset(self) -> None:
+        self.speed = 0.0
+
+
 def lead_seconds(
-    dq: Array, period: float, lead_periods: float | None, full_speed: float, servo_accel: float
+    dq: Array,
+    period: float,
+    lead_periods: float | None,
+    full_speed: float,
+    servo_accel: float,
+    percent: int = 0,
 ) -> float:
     """How far past its one-period target a command ``dq`` [rad/s] is aimed, in seconds of its
     motion: ``lead_periods`` periods of ``period`` [s], or (None) as far as the fastest joint
-    needs to brake from the speed byte's speed at ``servo_accel`` [rad/s²]. The servo then
-    cruises to the target and starts braking there, where the next target takes over: a fixed
-    lead overshoots slow moves (a servo speed cannot go below 1 %) and makes fast ones brake
-    early. Either way, if the stream stops the arm stops within this much motion."""
+    needs to brake from the speed byte's speed (``percent``, by default the one that covers
+    ``dq``) at ``servo_accel`` [rad/s²]. The servo then cruises to the target and starts braking
+    there, where the next target takes over: a fixed lead overshoots slow moves (a servo speed
+    cannot go below 1 %) and makes fast ones brake early. Either way, if the stream stops the
+    arm stops within this much motion."""
     if lead_periods is not None:
         return lead_periods * period
-    return speed_of_percent(speed_percent(dq, full_speed), full_speed) / (2.0 * servo_accel)
+    percent = percent or speed_percent(dq, full_speed)
+    return speed_of_percent(percent, full_speed) / (2.0 * servo_accel)
 
 
 def streamed_target(
@@ -159,13 +216,24 @@ def streamed_target(
     full_speed: float,
     servo_accel: float,
     limits: JointLimits,
+    dither: WireDither | None = None,
+    q_now: Array | None = None,
 ) -> tuple[Array, int]:
     """(position target [rad], speed byte) that stream ``command`` to a myArm: its one-period
     target led on by the commanded velocity (:func:`lead_seconds`), clipped to ``limits``, at
-    the nearest hundredth of a degree on the wire."""
-    lead = lead_seconds(command.dq, command.period, lead_periods, full_speed, servo_accel)
+    the nearest hundredth of a degree on the wire; the speed byte from ``dither`` when given,
+    else the one that covers the fastest joint."""
+    fastest = max(map(abs, command.dq.tolist()))
+    percent = (
+        dither.byte(fastest, command.period, full_speed)
+        if dither is not None
+        else speed_percent(command.dq, full_speed)
+    )
+    lead = lead_seconds(command.dq, command.period, lead_periods, full_speed, servo_accel, percent)
     target = limits.clip(command.q + command.dq * lead)
-    return np.array(nearest_on_wire(target.tolist())), speed_percent(command.dq, full_speed)
+    if dither is not None:
+        return limits.clip(dither.on_wire(target, q_now)), percent
+    return np.array(nearest_on_wire(target.tolist())), percent
 
 
 def read_dynamics(path: str) -> dict[str, float | str]:
@@ -251,6 +319,7 @@ class MyArmBackend(BackendBase):
         self.power_check_every = POWER_CHECK_EVERY
         self._reads = 0
         self._side_due = False  # a reading's side queries are still to be made
+        self._dither = WireDither()
         self._power_off = False  # what the last power check found
 
     @classmethod
@@ -341,6 +410,7 @@ class MyArmBackend(BackendBase):
             raise BackendError(f"{self.url}: the gripper reads {opening}, outside 0-100")
         self._gripper_from = self._gripper_to = opening / 100.0
         self._gripper_measured = opening / 100.0
+        self._dither.reset()
         self._side_due = False
         self._power_off = False
         self._gripper_t = -math.inf
@@ -422,13 +492,20 @@ class MyArmBackend(BackendBase):
     def _write(self, command: JointCommand) -> None:
         # The last line of defence: the wire never carries a target outside the limits.
         target, speed = streamed_target(
-            command, self.lead_periods, self.full_speed, self._servo_accel, self.limits
+            command,
+            self.lead_periods,
+            self.full_speed,
+            self._servo_accel,
+            self.limits,
+            self._dither,
+            self._velocity.last_q,
         )
         self.arm.send_angles(target, speed)
         if self._side_due:
             self._side_queries()
 
     def _hold(self) -> None:
+        self._dither.reset()
         self.arm.stop()
 
     def _set_gripper(self, opening: float) -> None:

@@ -99,9 +99,11 @@ class Verdicts:
         return out
 
 
-def judge(result: RunResult, cfg: SupervisorConfig) -> Verdicts:
+def judge(result: RunResult, cfg: SupervisorConfig, resolution: float = 0.0) -> Verdicts:
     """Each segment's statistics against the planning bounds: what failed and what asked too much
-    speed (by how much over the velocity share); a fault fails the segment it ended."""
+    speed (by how much over the velocity share); a fault fails the segment it ended. The joint
+    margin is judged to the backend's ``resolution`` [rad] (:attr:`Dynamics.resolution`): a
+    target held by feedback on readings in wire steps is a step either side of its waypoint."""
     bad: dict[str, str] = {}
     slow: dict[str, float] = {}
     for name, st in result.segment_stats.items():
@@ -112,7 +114,7 @@ def judge(result: RunResult, cfg: SupervisorConfig) -> Verdicts:
             bad[name] = (
                 f"tracking error {st.position_error * 1000:.2f} mm / {st.rotation_error * 1000:.1f} mrad"
             )
-        elif st.min_margin < cfg.plan_min_joint_margin:
+        elif st.min_margin < cfg.plan_min_joint_margin - resolution:
             bad[name] = f"joint margin {math.degrees(st.min_margin):.2f}°"
         elif st.interventions > 0:
             bad[name] = f"the safety layer changed {st.interventions} commands"
@@ -169,9 +171,10 @@ def refine(
         longest = 4.0 * scene.durations.get(name, nominal[name])
         refined[name] = _mend(model, scene, cfg, segments, name, why, longest, _before(say))
     run_cfg = cfg if cfg.rate_hz <= SEARCH_RATE_HZ else dataclasses.replace(cfg, rate_hz=SEARCH_RATE_HZ)
+    resolution = backend_factory(model, SimClock(), build(segments).q_start).dynamics.resolution
     for round_ in range(_MAX_ROUNDS):
         result = dry_run(model, scene, run_cfg, build(segments), backend_factory)
-        verdicts = judge(result, run_cfg)
+        verdicts = judge(result, run_cfg, resolution)
         # Speed is judged on segments that track: a failing one asks for speed to catch up.
         slow = {n: min(f, 2.0) for n, f in verdicts.slow.items() if n in segments and n not in verdicts.bad}
         if not verdicts.bad and not slow and result.result == "done":

@@ -334,11 +334,12 @@ class Supervisor:
             self._dq_prev = np.zeros(self.model.n)
             self._latch(t, sent.violation.code, sent.violation.message)
             return rec
+        if predictor is not None:
+            # Taken before the write: a backend may ask more after sending the command.
+            predictor.written(self.clock.now(), sent.dq)
         self.backend.write(
             JointCommand(sent.q_target, sent.dq, self.cfg.command_timeout, t, period=self.cfg.dt)
         )
-        if predictor is not None:
-            predictor.written(self.clock.now(), sent.dq)
         self._dq_prev = sent.dq
         self._last_reasons = sent.reasons
         self._tau = tau + speed * dt
