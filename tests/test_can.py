@@ -421,6 +421,10 @@ def test_the_task_runs_on_the_virtual_can_bus_from_the_command_line() -> None:
     assert summary["result"] == "done", summary["fault"]
     assert summary["cube_position_error_m"] <= 2e-3  # the wire's 0.38 mrad position step
     assert summary["min_joint_margin_rad"] > 0
+    # The plan's tracking bounds (measured 0.08 mm / 0.9 mrad here; 0.34 mm / 3.6 mrad with
+    # --realtime, where the bus and the motors' thread run in wall time).
+    assert summary["peak_position_error_m"] <= 1e-3
+    assert summary["peak_orientation_error_rad"] <= 10e-3
     report = summary["backend_report"]
     assert report["emulator_out_of_limit_targets"] == 0
     assert report["emulator_targets"] > 7 * 500
