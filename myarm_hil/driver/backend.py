@@ -67,9 +67,11 @@ log = logging.getLogger(__name__)
 # move to each target slows down before it, so a target only one period ahead makes it stop
 # and start every tick (measured on the emulator at 20 Hz: 10° of lag on a 0.8 rad/s joint
 # with no extra lead, 1.3° with one more period). None: the braking distance of the fastest
-# joint at its speed (``auto``; on the emulator's default task, peak tracking 0.85 mm /
-# 7.6 mrad against 0.97 mm / 12.8 mrad with one period). Bounded: if the stream stops, the arm
-# stops at most this much motion further on (3 periods at full speed with ``auto``).
+# joint at its speed (``auto``), which does not overshoot a slow move (the speed byte cannot go
+# below 1 %) nor make a fast one brake early; on the emulator's default task it tracks to
+# 0.40 mm / 3.1 mrad, one period to 0.28 mm / 3.9 mrad (before the speed byte was dithered:
+# 0.85 mm / 7.6 mrad against 0.97 mm / 12.8 mrad). Bounded: if the stream stops, the arm stops
+# at most this much motion further on (3 periods at full speed with ``auto``).
 LEAD_PERIODS: float | None = None
 _MAX_LEAD_PERIODS = 20.0  # the most a URL may ask for (1 s at 20 Hz)
 _QUERY_TIME = (0.0, 1.0)  # [s] what a URL may set
