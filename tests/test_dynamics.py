@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from myarm_hil.backend import Dynamics, JointCommand, SimClock, in_process, open_backend
-from myarm_hil.config import load_robot, load_scene, load_supervisor
+from myarm_hil.config import DATA_DIR, load_robot, load_scene, load_supervisor
 from myarm_hil.driver.backend import WireDither
 from myarm_hil.driver.protocol import nearest_on_wire
 from myarm_hil.errors import LinkTimeout, PlanError
@@ -200,3 +201,38 @@ def test_the_speed_byte_is_right_on_average_and_small_corrections_reach_the_wire
     sent = dither.on_wire(ask, q_now)
     here = np.array(nearest_on_wire(q_now.tolist()))
     np.testing.assert_allclose(np.round((sent - here) / step), [1, -1, 0, 0, 2, 0, 0])
+
+
+CUBE = "position = [0.175, 0.025, 0.025]\nrpy_deg = [0, 0, 0]"
+HOLE = "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 45, 0]"
+BENT = np.radians([20, 25, -10, -80, 15, -60, 30])
+
+
+@pytest.mark.parametrize(
+    ("edit", "start"),
+    [
+        ((CUBE, "position = [0.19, -0.03, 0.025]\nrpy_deg = [0, 0, -35]"), BENT),
+        ((HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [-15, 45, 0]"), None),
+        ((HOLE, "position = [0.10, 0.125, 0.10]\nrpy_deg = [0, 30, 0]"), BENT),
+    ],
+    ids=["cube-moved-and-turned-bent-start", "hole-rolled-15deg-down", "channel-tilted-30deg-bent-start"],
+)
+def test_varied_scenes_keep_the_bounds_on_the_emulated_arm(
+    tmp_path: Path, edit: tuple[str, str], start: np.ndarray | None
+) -> None:
+    text = (DATA_DIR / "scene.toml").read_text()
+    assert edit[0] in text
+    path = tmp_path / "scene.toml"
+    path.write_text(text.replace(*edit))
+    scene = load_scene(path)
+    clock = SimClock()
+    with open_backend("emulator://?pty=0", model=MODEL, clock=clock, q0=start) as backend:
+        plan = make_plan(MODEL, scene, CFG, backend.read().q, backend_factory=model_backend(backend.dynamics))
+        result = Supervisor(backend, MODEL, scene, CFG, plan, clock=clock).run()
+        resolution = backend.dynamics.resolution
+    summary = result.summary()
+    assert summary["result"] == "done", result.fault
+    assert result.peak_position_error <= 1e-3 and result.peak_rotation_error <= 10e-3
+    assert summary["cube_position_error_m"] <= 0.1e-3  # type: ignore[operator]
+    # the margin holds to the wire's step (a target held by feedback sits a step either side)
+    assert result.min_joint_margin >= CFG.plan_min_joint_margin - resolution - 1e-9
