@@ -229,10 +229,9 @@ def test_varied_scenes_keep_the_bounds_on_the_emulated_arm(
     with open_backend("emulator://?pty=0", model=MODEL, clock=clock, q0=start) as backend:
         plan = make_plan(MODEL, scene, CFG, backend.read().q, backend_factory=model_backend(backend.dynamics))
         result = Supervisor(backend, MODEL, scene, CFG, plan, clock=clock).run()
-        resolution = backend.dynamics.resolution
     summary = result.summary()
     assert summary["result"] == "done", result.fault
     assert result.peak_position_error <= 1e-3 and result.peak_rotation_error <= 10e-3
     assert summary["cube_position_error_m"] <= 0.1e-3  # type: ignore[operator]
-    # the margin holds to the wire's step (a target held by feedback sits a step either side)
-    assert result.min_joint_margin >= CFG.plan_min_joint_margin - resolution - 1e-9
+    # the place keeps a wire step beyond the margin, so the readings keep the margin
+    assert result.min_joint_margin >= CFG.plan_min_joint_margin - 1e-9

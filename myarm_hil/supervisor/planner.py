@@ -25,6 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 from myarm_hil import task
+from myarm_hil.backend import SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.errors import PlanError, UnreachableError
 from myarm_hil.kinematics.arm import (
@@ -80,7 +81,9 @@ def make_plan(
     say = progress or (lambda _m: None)
     ctx = SafetyContext.build(model, scene, cfg)
     _check_start(ctx, q_start)
-    search = PoseSearch(model, scene, cfg)
+    # The backend's position step: the place keeps it beyond the margin (PoseSearch).
+    resolution = backend_factory(model, SimClock(), q_start).dynamics.resolution if dry_run else 0.0
+    search = PoseSearch(model, scene, cfg, resolution=resolution)
     n_pairs = len(search.yaws[0]) * len(search.yaws[1])
     say(f"solving the waypoints for {n_pairs} grasp/place yaw pair{'s' if n_pairs > 1 else ''}")
     found = search.candidates()

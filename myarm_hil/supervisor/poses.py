@@ -535,11 +535,17 @@ class PoseSearch:
     for the one tried, its poses at the insertion depth (:meth:`resolve`). IK results are cached
     across both (the same pose recurs among candidates)."""
 
-    def __init__(self, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig) -> None:
+    def __init__(
+        self, model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, *, resolution: float = 0.0
+    ) -> None:
+        """``resolution`` [rad]: the backend's position step (:attr:`Dynamics.resolution`). The
+        place keeps that much more than ``insertion_margin``: on such a backend the arm holds a
+        waypoint to a step either side, and the place is the search's edge."""
         self.pc = _Planning(SafetyContext.build(model, scene, cfg))
         self.scene = scene
         self.margins = dict.fromkeys(WAYPOINTS, cfg.plan_min_joint_margin)
-        self.margins["place"] = scene.insertion_margin
+        self.place_margin = scene.insertion_margin + resolution
+        self.margins["place"] = self.place_margin
         self.depth0 = (
             scene.insertion_depth if scene.insertion_depth is not None else scene.min_insertion_depth
         )
@@ -578,7 +584,7 @@ class PoseSearch:
         ]
         depth = self.depth0
         if self.scene.insertion_depth is None:
-            depth = _deepen(self.pc, self.scene, gy, py, qs, self.depth0, notes)
+            depth = _deepen(self.pc, self.scene, gy, py, qs, self.depth0, notes, self.place_margin)
         return self.pc.task_poses(self.scene, gy, py, depth), qs, notes
 
 
@@ -590,10 +596,12 @@ def _deepen(
     qs: dict[str, Array],
     depth0: float,
     notes: list[str],
+    place_margin: float,
 ) -> float:
-    """The automatic insertion depth [m] from ``depth0`` on: the place side's solutions in ``qs``
-    are replaced by those at that depth, and a note says why it is not centred."""
-    depth, q_place, failed = _deepest(pc, scene, gy, py, qs["place"], depth0, scene.insertion_margin)
+    """The automatic insertion depth [m] from ``depth0`` on, the place keeping ``place_margin``
+    [rad]: the place side's solutions in ``qs`` are replaced by those at that depth, and a note
+    says why it is not centred."""
+    depth, q_place, failed = _deepest(pc, scene, gy, py, qs["place"], depth0, place_margin)
     qs["place"] = q_place
     # The rest of the place side again, from the deeper place (one branch for the insertion);
     # from a waypoint the quick search missed on, the thorough one before a refusal.
@@ -621,9 +629,15 @@ def _deepen(
         )
         notes.append(
             f"insertion depth {depth * 1000:.1f} mm (centred would be {centred * 1000:.1f} mm): "
-            f"deeper leaves less than {math.degrees(scene.insertion_margin):.1f}° of joint margin{at}"
+            f"deeper leaves less than {_degrees(place_margin, scene.insertion_margin)} of joint margin{at}"
         )
     return depth
+
+
+def _degrees(margin: float, asked: float) -> str:
+    """A margin [rad] as the notes print it: one decimal, two where a backend's step was added
+    to the one asked for (2.01°, not 2.0°)."""
+    return f"{math.degrees(margin):.1f}°" if margin == asked else f"{math.degrees(margin):.2f}°"
 
 
 def _limit_text(model: ArmModel, r: IKResult) -> str:
