@@ -37,7 +37,7 @@ def _layer(module: str) -> str:
     if not parts or parts[0] == "__init__":
         return "cli"  # the package's own __init__ and __main__: entry points
     head = parts[0]
-    if head.startswith("cli") or head in ("__main__",):
+    if head.startswith("cli") or head in ("__main__", "api"):
         return "cli"
     return head
 

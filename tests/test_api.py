@@ -1,0 +1,92 @@
+"""The Python API (``myarm_hil.Arm``): the README's example as a user runs it, moves on the three
+in-process backends, the task, the gripper, and a refused target with the planner's message."""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import myarm_hil
+from myarm_hil import Arm, MotionFailed
+from myarm_hil.errors import ArmError, PlanError
+
+ROOT = Path(__file__).resolve().parents[1]
+CAN_ROBOT = ROOT / "config" / "robot-can-arm.toml"
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def test_the_readmes_python_example_runs_as_a_script(tmp_path: Path) -> None:
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert blocks, "the README has a Python example"
+    script = tmp_path / "example.py"
+    script.write_text(blocks[0])
+    assert len(blocks[0].strip().splitlines()) <= 6
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run(
+        [sys.executable, str(script)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "done" in out.stdout
+
+
+@pytest.mark.parametrize(
+    ("url", "robot"),
+    [("sim://", None), ("emulator://?pty=0", None), ("can://virtual/api", CAN_ROBOT)],
+)
+def test_move_j_and_home_on_the_in_process_backends(url: str, robot: Path | None) -> None:
+    kwargs = {} if robot is None else {"robot": robot}
+    with Arm(url, **kwargs) as arm:
+        q0 = arm.q
+        goal = q0.copy()
+        goal[0] += math.radians(20.0)
+        result = arm.move_j(goal)
+        assert result.result == "done"
+        assert result.peak_position_error <= 1e-3 and result.peak_rotation_error <= 10e-3
+        np.testing.assert_allclose(arm.q, goal, atol=math.radians(0.1))
+        # the tool pose is FK of the reading: J1 turned the tool about the base's z
+        x, y = arm.tool_pose[:2, 3]
+        assert math.atan2(y, x) == pytest.approx(q0[0] + math.radians(20.0), abs=math.radians(0.2))
+        assert arm.home().result == "done"
+        np.testing.assert_allclose(arm.q, arm.model.home_q, atol=math.radians(0.1))
+
+
+def test_the_task_and_the_gripper_from_python() -> None:
+    with Arm("sim://") as arm:
+        assert arm.gripper(0.0) == pytest.approx(0.0, abs=0.02)
+        assert arm.gripper(1.0) == pytest.approx(1.0, abs=0.02)
+        result = arm.run_task()
+        assert result.result == "done"
+        assert result.insertion is not None and result.insertion.in_channel
+    assert myarm_hil.__all__ == ["Arm", "MotionFailed", "__version__"]
+
+
+def test_a_target_the_planner_refuses_raises_its_message_and_nothing_moves() -> None:
+    with Arm("sim://") as arm:
+        q0 = arm.q
+        beyond = q0.copy()
+        beyond[1] = arm.model.q_max[1]  # on the limit: inside no margin
+        with pytest.raises(
+            PlanError, match=r"J2 = 115.0° is 0.00° from its limit; the plan keeps 2.0°"
+        ) as info:
+            arm.move_j(beyond)
+        assert "Traceback" not in str(info.value)
+        np.testing.assert_allclose(arm.q, q0)
+        with pytest.raises(ArmError, match="7 finite joint positions"):
+            arm.move_j([0.0, 1.0])
+        arm.stop()  # nothing running: holds, raises nothing
+    assert issubclass(MotionFailed, ArmError)
