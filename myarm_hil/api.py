@@ -44,7 +44,7 @@ from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.dry_run import model_backend
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
-from myarm_hil.supervisor.planner import make_move_plan, make_plan
+from myarm_hil.supervisor.planner import make_line_plan, make_move_plan, make_plan
 from myarm_hil.supervisor.records import RunResult
 
 __all__ = ["Arm", "MotionFailed"]
@@ -134,6 +134,26 @@ class Arm:
             q_now,
             q_goal,
             name="home" if np.array_equal(q_goal, self.model.home_q) else "move",
+            backend_factory=model_backend(self.backend.dynamics),
+        )
+        return self._play(plan, timeout)
+
+    def move_l(self, T: Array, *, timeout: float | None = None) -> RunResult:
+        """Move the tool in a straight line (one screw motion: position and orientation
+        together) to the pose ``T`` (4×4, the base frame, m), the joints continued by IK from
+        the arm's configuration; block until it is there. Raises UnreachableError (no solution
+        on this branch within the margin) or PlanError (the joints cannot follow the line, it
+        crosses the table or the box, or the dry run fails) before motion, MotionFailed after a
+        fault."""
+        T_goal = np.asarray(T, dtype=np.float64)
+        if T_goal.shape != (4, 4) or not np.all(np.isfinite(T_goal)):
+            raise ArmError(f"move_l needs a finite 4×4 pose, got shape {T_goal.shape}")
+        plan = make_line_plan(
+            self.model,
+            self.scene,
+            self.cfg,
+            self.state().q,
+            T_goal,
             backend_factory=model_backend(self.backend.dynamics),
         )
         return self._play(plan, timeout)

@@ -15,7 +15,12 @@ import pytest
 
 import myarm_hil
 from myarm_hil import Arm, MotionFailed
-from myarm_hil.errors import ArmError, PlanError
+from myarm_hil.errors import ArmError, PlanError, UnreachableError
+from myarm_hil.kinematics.lie import pose_error
+from myarm_hil.supervisor.dry_run import model_backend
+from myarm_hil.supervisor.loop import Supervisor
+from myarm_hil.supervisor.planner import make_line_plan, make_plan
+from myarm_hil.supervisor.records import TickRecord
 
 ROOT = Path(__file__).resolve().parents[1]
 CAN_ROBOT = ROOT / "config" / "robot-can-arm.toml"
@@ -90,3 +95,52 @@ def test_a_target_the_planner_refuses_raises_its_message_and_nothing_moves() -> 
             arm.move_j([0.0, 1.0])
         arm.stop()  # nothing running: holds, raises nothing
     assert issubclass(MotionFailed, ArmError)
+
+
+@pytest.mark.parametrize("url", ["sim://", "emulator://?pty=0"])
+def test_move_l_keeps_the_tool_on_its_line_to_the_goal(url: str) -> None:
+    with Arm(url) as arm:
+        T_a = arm.tool_pose
+        T_b = T_a.copy()
+        T_b[:3, 3] += [0.02, -0.01, -0.03]
+        c, s = math.cos(0.2), math.sin(0.2)
+        T_b[:3, :3] = T_a[:3, :3] @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        # the same plan the API makes, played with a recorder: the tool stays on the line
+        plan = make_line_plan(
+            arm.model, arm.scene, arm.cfg, arm.q, T_b, backend_factory=model_backend(arm.backend.dynamics)
+        )
+        records: list[TickRecord] = []
+        sup = Supervisor(
+            arm.backend, arm.model, arm.scene, arm.cfg, plan, clock=arm.clock, sinks=[records.append]
+        )
+        assert sup.run().result == "done"
+        d = T_b[:3, 3] - T_a[:3, 3]
+        off = [np.linalg.norm(np.cross(r.T[:3, 3] - T_a[:3, 3], d)) / np.linalg.norm(d) for r in records]
+        assert max(off) < 1e-3
+        ep, er = pose_error(T_b, arm.tool_pose)
+        assert ep < 1e-3 and er < 10e-3
+        # and through the API, back to where it started
+        assert arm.move_l(T_a).result == "done"
+        ep, er = pose_error(T_a, arm.tool_pose)
+        assert ep < 1e-3 and er < 10e-3
+
+
+def test_move_l_refuses_a_pose_out_of_reach_and_a_line_into_the_box() -> None:
+    with Arm("sim://") as arm:
+        q0 = arm.q
+        far = arm.tool_pose.copy()
+        far[:3, 3] = [1.0, 0.0, 0.3]
+        with pytest.raises(UnreachableError, match=r"no IK solution that keeps 2\.0°"):
+            arm.move_l(far)
+        np.testing.assert_allclose(arm.q, q0)
+        # Above the cube (the task's pregrasp), then 5 cm straight down: the elbow would swing
+        # into the box, and the dry run's safety layer says so before anything moves.
+        plan = make_plan(arm.model, arm.scene, arm.cfg, q0, dry_run=False)
+        T = next(w.T for w in plan.waypoints if w.name == "pregrasp")
+        assert arm.move_l(T).result == "done"
+        q_above = arm.q
+        low = T.copy()
+        low[2, 3] -= 0.05
+        with pytest.raises(PlanError, match=r"dry run: keep_out: link \S+ at .* inside the box"):
+            arm.move_l(low)
+        np.testing.assert_allclose(arm.q, q_above, atol=1e-9)

@@ -148,9 +148,12 @@ def refine(
     backend_factory: BackendFactory,
     *,
     mend_once: frozenset[str] = frozenset(),
+    lines: frozenset[str] = _IN_CHANNEL,
 ) -> Plan:
     """Dry-run the plan ``build(segments)`` and mend its segments until it passes; the notes gain
     what was mended. Raises PlanError when a segment cannot be mended or after too many rounds.
+    The segments in ``lines`` (the hole's channel's, by default) keep their straight tool path:
+    they are mended with more IK-continued pieces, never as a joint-space path.
 
     The segments in ``mend_once`` are mended once at most: when one fails again, the PlanError
     is raised at once (another candidate may do without more mending, which only adds pieces and
@@ -162,14 +165,14 @@ def refine(
     nominal = {n: seg.duration for n, seg in segments.items()}
     refined: dict[str, str] = {}  # what was mended, for the notes
     # A straight tool path the joints cannot follow fails its dry run: mend it before the first.
-    lines = {
+    screws = {
         name: seg
         for name, seg in segments.items()
-        if isinstance(seg, Segment) and seg.pieces == 1 and name not in _IN_CHANNEL
+        if isinstance(seg, Segment) and seg.pieces == 1 and name not in lines
     }
-    for name, why in _broken_lines(model, lines).items():
+    for name, why in _broken_lines(model, screws).items():
         longest = 4.0 * scene.durations.get(name, nominal[name])
-        refined[name] = _mend(model, scene, cfg, segments, name, why, longest, _before(say))
+        refined[name] = _mend(model, scene, cfg, segments, name, why, longest, _before(say), lines)
     run_cfg = cfg if cfg.rate_hz <= SEARCH_RATE_HZ else dataclasses.replace(cfg, rate_hz=SEARCH_RATE_HZ)
     resolution = backend_factory(model, SimClock(), build(segments).q_start).dynamics.resolution
     for round_ in range(_MAX_ROUNDS):
@@ -214,7 +217,7 @@ def refine(
             if name in mend_once and name in refined and run_cfg.rate_hz <= SEARCH_RATE_HZ:
                 raise PlanError(name, f"dry run: {why} (after mending it: {refined[name]})")
             longest = 4.0 * scene.durations.get(name, nominal[name])
-            what = _mend(model, scene, cfg, segments, name, why, longest, said)
+            what = _mend(model, scene, cfg, segments, name, why, longest, said, lines)
             if what:
                 refined[name] = what
     raise PlanError("dry run", f"still outside the bounds after {_MAX_ROUNDS} rounds")
@@ -272,14 +275,16 @@ def _mend(
     why: str,
     longest: float,
     say: Say,
+    lines: frozenset[str] = _IN_CHANNEL,
 ) -> str:
-    """Mend the segment ``name`` that failed for ``why``: a screw path becomes the joint-space path
-    between its ends; in the hole's channel the line is cut into more pieces continued by IK;
+    """Mend the segment ``name`` that failed for ``why``: a screw path becomes the joint-space
+    path between its ends; in ``lines`` (the hole's channel's, see :func:`refine`) the line is
+    cut into more pieces continued by IK;
     a joint-space path, or a line with as many pieces as allowed, is slowed down (to ``longest``
     [s] at most). Says which; returns what was mended for the notes ('' when only slowed).
     Raises PlanError when the segment can be neither mended nor slowed."""
     seg = segments[name]
-    in_channel = name in _IN_CHANNEL and isinstance(seg, Segment)
+    in_channel = name in lines and isinstance(seg, Segment)
     if isinstance(seg, JointSegment) or (in_channel and seg.pieces >= cfg.plan_max_via_points):
         if seg.duration < longest:
             segments[name] = seg.with_duration(seg.duration * 1.5)

@@ -36,17 +36,21 @@ from myarm_hil.kinematics.arm import (
     joint_transforms,
     space_jacobian,
 )
-from myarm_hil.kinematics.lie import Array
+from myarm_hil.kinematics.ik import ik
+from myarm_hil.kinematics.lie import Array, inv_T, log6
 from myarm_hil.supervisor.dry_run import BackendFactory, Build, refine, sim_backend
 from myarm_hil.supervisor.fsm import State
 from myarm_hil.supervisor.plan import CandidateReport, Plan, Waypoint
 from myarm_hil.supervisor.poses import Candidate, PoseSearch
 from myarm_hil.supervisor.safety import Limit, SafetyContext, check_geometry, in_clearance
 from myarm_hil.supervisor.segments import (
+    LINE_PIECES,
+    cartesian_segment,
     move_segment,
+    nominal_duration,
     task_segments,
 )
-from myarm_hil.supervisor.trajectory import PathSegment, Trajectory
+from myarm_hil.supervisor.trajectory import PathSegment, Segment, Trajectory
 from myarm_hil.task import STEP_NAMES, WAYPOINTS, step, steps_of
 
 # Which motion state plays which segments, in order (segment = the waypoint it ends at).
@@ -245,3 +249,62 @@ def make_move_plan(
     if not dry_run:
         return build(segments)
     return refine(model, scene, cfg, segments, build, notes, progress or (lambda _m: None), backend_factory)
+
+
+def make_line_plan(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    q_start: Array,
+    T_goal: Array,
+    *,
+    name: str = "move_l",
+    dry_run: bool = True,
+    progress: Callable[[str], None] | None = None,
+    backend_factory: BackendFactory = sim_backend,
+) -> Plan:
+    """Plan one straight tool motion outside the task, from FK(``q_start``) to ``T_goal`` (4×4,
+    the base frame): the screw path between them, its joints continued by IK from the start
+    (:data:`~myarm_hil.supervisor.segments.LINE_PIECES` cuts, more if the dry run asks; never a
+    joint-space path, which would leave the line). The duration is the scene's for ``name`` (the
+    home step's when it has none), or longer for the plan's joint speed bound.
+
+    Raises UnreachableError when the goal has no IK solution on the start's branch within the
+    planning joint margin, PlanError when IK cannot follow the line or the dry run on
+    ``backend_factory``'s backend fails (tracking, speed, the safety layer: the table and the
+    box)."""
+    q_start = np.asarray(q_start, dtype=np.float64)
+    T_goal = np.asarray(T_goal, dtype=np.float64)
+    margin = cfg.plan_min_joint_margin
+    # Reachable at all (any branch, with restarts), then followed from the start by continuation.
+    r = ik(model, T_goal, (q_start,), min_margin=margin)
+    if not r.ok:
+        raise UnreachableError(
+            name,
+            f"the goal pose has no IK solution that keeps {math.degrees(margin):.1f}° from the "
+            f"joint limits ({r.status.value})",
+        )
+    T_start = fk(model, q_start)
+    X = log6(inv_T(T_start) @ T_goal)
+    # Cuts of at most 1 cm and 0.05 rad: each IK step starts close to its solution.
+    length = float(np.linalg.norm(X[3:])) * max(1.0, float(np.linalg.norm(T_start[:3, 3])))
+    pieces = max(LINE_PIECES, math.ceil(length / 0.01), math.ceil(float(np.linalg.norm(X[:3])) / 0.05))
+    nominal = scene.durations.get(name, scene.durations["home"])
+    line = cartesian_segment(
+        model, Segment(name, (T_start, T_goal), (q_start, r.q), nominal, cfg.time_scaling), pieces, margin
+    )
+    duration = nominal_duration(model, cfg, q_start, line.q_path[-1], nominal)
+    segments: dict[str, PathSegment] = {name: line.with_duration(duration)}
+    q_end = segments[name].q_path[-1]
+    goal = _waypoint(model, name, fk(model, q_end), q_end.copy())
+    notes: list[str] = []
+
+    def build(segs: dict[str, PathSegment]) -> Plan:
+        return Plan(
+            {State.MOVE: Trajectory((segs[name],))}, (goal,), None, q_start, cfg.rate_hz, tuple(notes)
+        )
+
+    if not dry_run:
+        return build(segments)
+    say = progress or (lambda _m: None)
+    return refine(model, scene, cfg, segments, build, notes, say, backend_factory, lines=frozenset({name}))

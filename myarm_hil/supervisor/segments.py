@@ -215,6 +215,8 @@ def rechain(
     a line continued by IK is continued again, a screw segment keeps its tool path. Raises
     PlanError as those do."""
     order = [n for n in STEP_NAMES if n in segments]
+    if name not in order:  # a motion outside the task: nothing after it
+        return
     i = order.index(name)
     if i + 1 >= len(order):
         return
