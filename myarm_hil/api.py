@@ -117,6 +117,12 @@ class Arm:
         """The tool's pose now, T_s_ee (4×4, the base frame, m)."""
         return fk(self.model, self.state().q)
 
+    @property
+    def moving(self) -> bool:
+        """True while a motion runs (in another thread than the one asking)."""
+        with self._lock:
+            return self._running is not None
+
     # ------------------------------------------------------------------ motions
     def move_j(self, q: Sequence[float] | Array, *, timeout: float | None = None) -> RunResult:
         """Move to the joint target ``q`` [rad] along a joint-space path (around the table and

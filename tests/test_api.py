@@ -8,6 +8,8 @@ import os
 import re
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -144,3 +146,27 @@ def test_move_l_refuses_a_pose_out_of_reach_and_a_line_into_the_box() -> None:
         with pytest.raises(PlanError, match=r"dry run: keep_out: link \S+ at .* inside the box"):
             arm.move_l(low)
         np.testing.assert_allclose(arm.q, q_above, atol=1e-9)
+
+
+def test_stop_from_another_thread_ends_the_motion_stopped_and_held() -> None:
+    # In wall time: the stop arrives while the 4 s move runs (the thread waits for it to start;
+    # only a thread held off for the whole move could miss it).
+    with Arm("sim://", realtime=True) as arm:
+        goal = arm.q.copy()
+        goal[0] -= math.radians(60.0)  # away from the box
+        stopper = threading.Thread(target=_stop_when_running, args=(arm,))
+        stopper.start()
+        with pytest.raises(MotionFailed, match="stopped") as info:
+            arm.move_j(goal)
+        stopper.join(timeout=10)
+        assert info.value.result.result == "stopped"
+        q_held = arm.q
+        assert abs(q_held[0] - goal[0]) > math.radians(1.0)  # it did not get there
+
+
+def _stop_when_running(arm: Arm) -> None:
+    for _ in range(2000):
+        if arm.moving:
+            arm.stop()
+            return
+        time.sleep(0.005)
