@@ -237,8 +237,28 @@ def make_move_plan(
     q_start = np.asarray(q_start, dtype=np.float64)
     q_goal = np.asarray(q_goal, dtype=np.float64)
     nominal = scene.durations.get(name, scene.durations["home"])
-    segments: dict[str, PathSegment] = {name: move_segment(model, scene, cfg, name, q_start, q_goal, nominal)}
-    goal = _waypoint(model, name, fk(model, q_goal), q_goal.copy())
+    seg = move_segment(model, scene, cfg, name, q_start, q_goal, nominal)
+    return _one_motion(model, scene, cfg, q_start, seg, dry_run, progress, backend_factory)
+
+
+def _one_motion(
+    model: ArmModel,
+    scene: SceneConfig,
+    cfg: SupervisorConfig,
+    q_start: Array,
+    seg: PathSegment,
+    dry_run: bool,
+    progress: Callable[[str], None] | None,
+    backend_factory: BackendFactory,
+    lines: frozenset[str] = frozenset(),
+) -> Plan:
+    """The plan of the one motion ``seg`` (the move state), from ``q_start`` to where ``seg``
+    ends, dry-run and mended by :func:`~myarm_hil.supervisor.dry_run.refine` (``lines``: the
+    segments whose tool path stays straight) unless ``dry_run`` is off."""
+    name = seg.name
+    q_end = seg.end_q
+    goal = _waypoint(model, name, fk(model, q_end), q_end.copy())
+    segments: dict[str, PathSegment] = {name: seg}
     notes: list[str] = []
 
     def build(segs: dict[str, PathSegment]) -> Plan:
@@ -248,7 +268,8 @@ def make_move_plan(
 
     if not dry_run:
         return build(segments)
-    return refine(model, scene, cfg, segments, build, notes, progress or (lambda _m: None), backend_factory)
+    say = progress or (lambda _m: None)
+    return refine(model, scene, cfg, segments, build, notes, say, backend_factory, lines=lines)
 
 
 def make_line_plan(
@@ -286,25 +307,26 @@ def make_line_plan(
         )
     T_start = fk(model, q_start)
     X = log6(inv_T(T_start) @ T_goal)
-    # Cuts of at most 1 cm and 0.05 rad: each IK step starts close to its solution.
-    length = float(np.linalg.norm(X[3:])) * max(1.0, float(np.linalg.norm(T_start[:3, 3])))
-    pieces = max(LINE_PIECES, math.ceil(length / 0.01), math.ceil(float(np.linalg.norm(X[:3])) / 0.05))
+    # Cuts of at most 1 cm of the tool's path (|v| of the body screw: the tool point's path
+    # length) and 0.05 rad: each IK step starts close to its solution.
+    pieces = max(
+        LINE_PIECES,
+        math.ceil(float(np.linalg.norm(X[3:])) / 0.01),
+        math.ceil(float(np.linalg.norm(X[:3])) / 0.05),
+    )
     nominal = scene.durations.get(name, scene.durations["home"])
     line = cartesian_segment(
         model, Segment(name, (T_start, T_goal), (q_start, r.q), nominal, cfg.time_scaling), pieces, margin
     )
     duration = nominal_duration(model, cfg, q_start, line.q_path[-1], nominal)
-    segments: dict[str, PathSegment] = {name: line.with_duration(duration)}
-    q_end = segments[name].q_path[-1]
-    goal = _waypoint(model, name, fk(model, q_end), q_end.copy())
-    notes: list[str] = []
-
-    def build(segs: dict[str, PathSegment]) -> Plan:
-        return Plan(
-            {State.MOVE: Trajectory((segs[name],))}, (goal,), None, q_start, cfg.rate_hz, tuple(notes)
-        )
-
-    if not dry_run:
-        return build(segments)
-    say = progress or (lambda _m: None)
-    return refine(model, scene, cfg, segments, build, notes, say, backend_factory, lines=frozenset({name}))
+    return _one_motion(
+        model,
+        scene,
+        cfg,
+        q_start,
+        line.with_duration(duration),
+        dry_run,
+        progress,
+        backend_factory,
+        lines=frozenset({name}),
+    )
