@@ -183,7 +183,7 @@ def serve_command(
             recording, painter = _serve_view(args, service, model, scene, cfg)
 
             def on_signal(signum: int, _frame: object) -> None:
-                service.shutdown(signal.Signals(signum).name)
+                service.shutdown(signal.Signals(signum).name, in_signal_handler=True)
 
             signal.signal(signal.SIGINT, on_signal)
             signal.signal(signal.SIGTERM, on_signal)

@@ -477,3 +477,44 @@ def test_a_restart_reports_the_interrupted_task(tmp_path: Path) -> None:
         assert proc.wait(timeout=20) == 0
     finally:
         finish(proc)
+
+
+class _LockedWake(threading.Event):
+    """The wake event as the loop holds it when a signal lands: inside ``wait`` or ``clear``, its
+    lock taken by the very thread the handler then runs on. Taking it there waits for ever."""
+
+    def set(self) -> None:
+        raise AssertionError("the signal handler took the wake event's lock (a self-deadlock)")
+
+
+def test_a_signal_that_lands_inside_the_wake_lock_still_ends_the_service(tmp_path: Path) -> None:
+    # CI once saw serve ignore SIGTERM for 20 s: the handler set an Event on the loop's thread
+    # while the loop was inside that Event's lock. Now the handler sets plain flags only.
+    from myarm_hil.app.service import Service
+    from myarm_hil.app.telemetry import open_session
+    from myarm_hil.backend import SimClock, open_backend
+    from myarm_hil.config import (
+        DEFAULT_ROBOT,
+        DEFAULT_SCENE,
+        DEFAULT_SUPERVISOR,
+        load_robot,
+        load_scene,
+        load_supervisor,
+    )
+
+    model, clock = load_robot(DEFAULT_ROBOT), SimClock()
+    backend = open_backend("sim://", model=model, clock=clock)
+    conf = zenoh_config(listen=[f"tcp/127.0.0.1:{free_port()}"])
+    with open_session(conf) as session, backend:
+        service = Service(
+            backend, model, load_scene(DEFAULT_SCENE), load_supervisor(DEFAULT_SUPERVISOR), session, "sig1",
+            clock=clock, journal=tmp_path / "journal.json",
+        )  # fmt: skip
+        try:
+            real_wake, service._wake = service._wake, _LockedWake()
+            service.shutdown("SIGTERM", in_signal_handler=True)  # returns: no lock taken
+            service._wake = real_wake
+            service.run()  # sees the flag within one idle period, holds the arm, returns
+        finally:
+            service.close()
+        assert backend.read().dq.tolist() == [0.0] * model.n

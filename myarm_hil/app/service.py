@@ -109,7 +109,9 @@ class Service:
         self.last_result: dict[str, object] | None = self.journal.recover()
         self._wake = threading.Event()  # an urgent command wakes the idle loop
         self.queue = CommandQueue(self._wake)
-        self._shutdown = threading.Event()
+        # A plain flag, not an Event: the signal handler sets it on the loop's own thread, maybe
+        # while the loop holds an Event's lock, and would then wait for itself for ever.
+        self._shutting_down = False
         self._planning: PlanJob | None = None  # asked for, then being made, until taken up
         self._supervisor: Supervisor | None = None
         self._last_state: JointState | None = None  # the last reading, for state while the arm is away
@@ -138,15 +140,21 @@ class Service:
             log.info("mode %s -> %s%s", before, self.mode, f" ({detail})" if detail else "")
 
     # -- lifecycle
-    def shutdown(self, reason: str = "") -> None:
-        """Ask the loop to hold the arm and return (thread- and signal-safe); ``reason`` (e.g.
-        ``SIGTERM``) goes into the last log line."""
+    def shutdown(self, reason: str = "", *, in_signal_handler: bool = False) -> None:
+        """Ask the loop to hold the arm and return; ``reason`` (e.g. ``SIGTERM``) goes into the
+        last log line.
+
+        From another thread the idle loop wakes at once. From a signal handler pass
+        ``in_signal_handler``: the handler runs on the loop's thread, perhaps inside the wake
+        event's lock, so it only sets plain flags and takes no lock; the loop sees them within one
+        idle period, and a running task at its next tick."""
         self._stop_reason = reason
-        self._shutdown.set()
-        self._wake.set()
+        self._shutting_down = True
         sup = self._supervisor
         if sup is not None:
-            sup.request_stop()
+            sup.request_stop()  # plain flags too
+        if not in_signal_handler:
+            self._wake.set()
 
     def close(self) -> None:
         self._queryable.undeclare()
@@ -160,7 +168,7 @@ class Service:
         said = f", last result {last['result']}" if last else ""
         log.info("up: %s%s, mode %s%s", self.telemetry.prefix, where, self.mode, said)
         self.telemetry.event("service", status="up", mode=self.mode, last_result=last)
-        while not self._shutdown.is_set():
+        while not self._shutting_down:
             self._answer_queries()
             if self._take_up_plan():
                 continue
@@ -435,6 +443,8 @@ class Service:
         for listener in self.plan_listeners:
             listener(plan)
         self._supervisor = sup
+        if self._shutting_down:  # asked for while the supervisor was being made: it missed it
+            sup.request_stop()
         motion = "home" if plan.poses is None else "task"
         self.journal.write({"motion": motion, "started": time.time()}, self.last_result)
         try:
