@@ -20,7 +20,7 @@ time unless ``realtime=True``; every other backend runs in wall time.
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Self
@@ -44,8 +44,9 @@ from myarm_hil.kinematics.lie import Array
 from myarm_hil.supervisor.dry_run import model_backend
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
-from myarm_hil.supervisor.planner import make_line_plan, make_move_plan, make_plan
+from myarm_hil.supervisor.planner import make_plan
 from myarm_hil.supervisor.records import RunResult
+from myarm_hil.supervisor.targets import MotionTarget, joint_target, parse_target, plan_motion, pose_target
 
 __all__ = ["Arm", "MotionFailed"]
 
@@ -128,21 +129,10 @@ class Arm:
         """Move to the joint target ``q`` [rad] along a joint-space path (around the table and
         the box for home), planned and dry-run as ``serve``'s ``home`` is; block until it is
         there (at most ``timeout`` seconds of motion, by default the supervisor's). Raises
-        PlanError / UnreachableError before motion, MotionFailed after a fault."""
-        q_goal = np.asarray(q, dtype=np.float64)
-        if q_goal.shape != (self.model.n,) or not np.all(np.isfinite(q_goal)):
-            raise ArmError(f"move_j needs {self.model.n} finite joint positions [rad], got {q!r}")
-        q_now = self.state().q
-        plan = make_move_plan(
-            self.model,
-            self.scene,
-            self.cfg,
-            q_now,
-            q_goal,
-            name="home" if np.array_equal(q_goal, self.model.home_q) else "move",
-            backend_factory=model_backend(self.backend.dynamics),
-        )
-        return self._play(plan, timeout)
+        TargetError for a malformed target, PlanError / UnreachableError before motion,
+        MotionFailed after a fault."""
+        name = "home" if np.array_equal(np.asarray(q), self.model.home_q) else "move"
+        return self._move(joint_target(self.model, q, name=name), timeout)
 
     def move_l(self, T: Array, *, timeout: float | None = None) -> RunResult:
         """Move the tool in a straight line (one screw motion: position and orientation
@@ -151,15 +141,22 @@ class Arm:
         on this branch within the margin) or PlanError (the joints cannot follow the line, it
         crosses the table or the box, or the dry run fails) before motion, MotionFailed after a
         fault."""
-        T_goal = np.asarray(T, dtype=np.float64)
-        if T_goal.shape != (4, 4) or not np.all(np.isfinite(T_goal)):
-            raise ArmError(f"move_l needs a finite 4×4 pose, got shape {T_goal.shape}")
-        plan = make_line_plan(
+        return self._move(pose_target(T, path="line"), timeout)
+
+    def move(self, target: Mapping[str, object], *, timeout: float | None = None) -> RunResult:
+        """Move to a target given as ``serve``'s ``move`` payload and the CLI's ``--target``:
+        ``{"q": [...]}`` [rad], ``{"q_deg": [...]}``, or ``{"pose": {"position": [x, y, z],
+        "rpy_deg": [r, p, y]}, "path": "joint" | "line"}`` (see
+        :mod:`myarm_hil.supervisor.targets`)."""
+        return self._move(parse_target(target, self.model), timeout)
+
+    def _move(self, target: MotionTarget, timeout: float | None) -> RunResult:
+        plan = plan_motion(
             self.model,
             self.scene,
             self.cfg,
             self.state().q,
-            T_goal,
+            target,
             backend_factory=model_backend(self.backend.dynamics),
         )
         return self._play(plan, timeout)

@@ -62,6 +62,11 @@ class UnreachableError(PlanError):
     """A waypoint has no IK solution inside the joint limits (with the required margin)."""
 
 
+class TargetError(ArmError):
+    """A motion target that is not one (wrong shape, not finite, not a rigid pose, an unknown
+    form); the message says what is allowed."""
+
+
 class BackendError(ArmError):
     """A backend failed."""
 

@@ -17,7 +17,7 @@ import pytest
 
 import myarm_hil
 from myarm_hil import Arm, MotionFailed
-from myarm_hil.errors import ArmError, PlanError, UnreachableError
+from myarm_hil.errors import ArmError, PlanError, TargetError, UnreachableError
 from myarm_hil.kinematics.lie import pose_error
 from myarm_hil.supervisor.dry_run import model_backend
 from myarm_hil.supervisor.loop import Supervisor
@@ -93,8 +93,10 @@ def test_a_target_the_planner_refuses_raises_its_message_and_nothing_moves() -> 
             arm.move_j(beyond)
         assert "Traceback" not in str(info.value)
         np.testing.assert_allclose(arm.q, q0)
-        with pytest.raises(ArmError, match="7 finite joint positions"):
+        with pytest.raises(TargetError, match=r'"q" must be 7 finite numbers \(joint positions \[rad\]\)'):
             arm.move_j([0.0, 1.0])
+        with pytest.raises(TargetError, match="a pose must be a rigid transform"):
+            arm.move_l(np.diag([2.0, 1.0, 1.0, 1.0]))
         arm.stop()  # nothing running: holds, raises nothing
     assert issubclass(MotionFailed, ArmError)
 

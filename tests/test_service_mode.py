@@ -80,3 +80,18 @@ def test_the_table_reaches_every_mode_and_every_ready_mode_plans() -> None:
     assert set(TRANSITIONS.values()) == set(ServiceMode)
     assert all(TRANSITIONS[(m, E.PLAN)] is M.PLANNING for m in READY)
     assert {m for (m, e) in TRANSITIONS if e is E.PLAN} == set(READY)
+
+
+def test_a_jog_starts_from_every_ready_mode_and_ends_in_idle() -> None:
+    for mode in READY:
+        st = ServiceState(mode=mode)
+        st.fire(E.JOG)
+        assert st.published == "jogging"
+        for refused in (E.PLAN, E.RUN, E.DONE, E.RESET):
+            assert not st.accepts(refused)
+        st.fire(E.JOG_END)
+        assert st.published == "idle"
+    st = ServiceState()
+    st.fire(E.JOG)
+    st.fire(E.FAULT, fault=Fault("estop", "emergency stop requested"))
+    assert st.mode is M.FAULT and not st.accepts(E.JOG)

@@ -8,13 +8,16 @@ from collections.abc import Callable
 
 from myarm_hil.errors import ArmError
 from myarm_hil.supervisor.plan import Plan
+from myarm_hil.supervisor.targets import MotionTarget
 
 
 class PlanJob:
-    """A plan asked for (``motion``: ``task`` or ``home``); :meth:`start` makes it."""
+    """A plan asked for (``motion``: ``task``, ``home`` or ``move`` to ``target``); :meth:`start`
+    makes it."""
 
-    def __init__(self, motion: str) -> None:
+    def __init__(self, motion: str, target: MotionTarget | None = None) -> None:
         self.motion = motion
+        self.target = target
         self.cancelled = False  # a stop or a fault came first: the plan is thrown away
         self.plan: Plan | None = None
         self.error = ""  # why no plan could be made (an ArmError's message)

@@ -11,7 +11,10 @@ that waited longer than its client's ``timeout_s`` (payload; default 2 s) is ans
 (64 KiB, 16 deep); a key not of the form ``myarm/<id>/cmd/<name>`` is an ``unknown_command``.
 
 - ``start``: plan from the measured position and run the task; ``home``: plan and run one
-  joint-space motion to the model's home configuration (outside the task);
+  joint-space motion to the model's home configuration (outside the task); ``move``: plan and
+  run one motion to a joint target or a tool pose (``{"q": [...]}``, ``{"q_deg": [...]}`` or
+  ``{"pose": {"position": [...], "rpy_deg": [...]}, "path": "joint" | "line"}``, the forms of
+  :mod:`myarm_hil.supervisor.targets`, planned and refused as the Python API's ``Arm.move``);
 - ``pause`` / ``resume``: decelerate along the path and hold there / carry on from there;
 - ``stop``: a controlled stop (decelerate along the path, then hold); ``estop``: hold now and
   latch a fault; ``reset``: clear a fault and hold the measured position (after a link,
@@ -57,19 +60,21 @@ from myarm_hil.app.service_mode import READY, ServiceEvent, ServiceMode, Service
 from myarm_hil.app.telemetry import Telemetry, state_dict, tick_summary
 from myarm_hil.backend import Backend, Clock, JointState, SimClock
 from myarm_hil.config import SceneConfig, SupervisorConfig
-from myarm_hil.errors import ArmError, InvalidTransition
+from myarm_hil.errors import ArmError, InvalidTransition, SafetyViolation, TargetError
 from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin
 from myarm_hil.supervisor.dry_run import model_backend
 from myarm_hil.supervisor.fsm import Transition
+from myarm_hil.supervisor.jog import JogCommand, Jogger, JogTick, parse_jog
 from myarm_hil.supervisor.loop import Supervisor
 from myarm_hil.supervisor.plan import Plan
-from myarm_hil.supervisor.planner import make_move_plan, make_plan
+from myarm_hil.supervisor.planner import make_plan
 from myarm_hil.supervisor.records import Fault, TickRecord
+from myarm_hil.supervisor.targets import JointTarget, parse_target, plan_motion
 from myarm_hil.task import GRIPPER_CLOSED, GRIPPER_OPEN
 
 log = logging.getLogger(__name__)
 
-COMMANDS = ("start", "pause", "resume", "stop", "estop", "reset", "home", "gripper", "status")
+COMMANDS = ("start", "pause", "resume", "stop", "estop", "reset", "home", "move", "gripper", "status")
 GRIPPER_ACTIONS = {"open": GRIPPER_OPEN, "close": GRIPPER_CLOSED}
 _IDLE_PERIOD = 0.1  # state rate while no task runs [s]
 _QUERIES_PER_TICK = 20
@@ -77,6 +82,7 @@ _QUERIES_PER_TICK = 20
 _RECONNECT_ON = ("backend", "overrun", "tracking")
 _AT_HOME = 2e-3  # no joint farther than this from home: already there [rad]
 _LOGGED_PAYLOAD = 200  # a command's payload in the log is cut to this many characters
+_MAX_JOG_BYTES = 4096  # a jog message is a few numbers
 
 
 class Service:
@@ -118,6 +124,13 @@ class Service:
         # Told of every plan about to run (serve's Rerun view draws its waypoints and path).
         self.plan_listeners: list[Callable[[Plan], None]] = []
         self._queryable = session.declare_queryable(f"{self.telemetry.prefix}/cmd/**", self.queue.offer)
+        # Jogging: a stream of puts, the newest kept (a Zenoh thread writes, this loop reads).
+        self._jog_lock = threading.Lock()
+        self._jog_latest: JogCommand | None = None
+        self._jog_bad = ""  # why the last bad jog message was refused, until said
+        self._jog_refused_t = -math.inf  # when a refused jog was last said (once a second)
+        self._jogger: Jogger | None = None
+        self._jog_sub = session.declare_subscriber(f"{self.telemetry.prefix}/jog", self._on_jog)
 
     @property
     def mode(self) -> str:
@@ -153,11 +166,15 @@ class Service:
         sup = self._supervisor
         if sup is not None:
             sup.request_stop()  # plain flags too
+        jog = self._jogger
+        if jog is not None:
+            jog.stop()
         if not in_signal_handler:
             self._wake.set()
 
     def close(self) -> None:
         self._queryable.undeclare()
+        self._jog_sub.undeclare()
         self.telemetry.close()
 
     def run(self) -> None:
@@ -170,7 +187,7 @@ class Service:
         self.telemetry.event("service", status="up", mode=self.mode, last_result=last)
         while not self._shutting_down:
             self._answer_queries()
-            if self._take_up_plan():
+            if self._take_up_plan() or self._take_up_jog():
                 continue
             self._publish_idle()
             self._wake.wait(_IDLE_PERIOD)
@@ -296,6 +313,15 @@ class Service:
         self._planning = PlanJob("home")
         return {"mode": "planning", "at_home": False}
 
+    def _cmd_move(self, args: dict[str, object], ans: Answering) -> dict[str, object]:
+        try:
+            target = parse_target(args, self.model)
+        except TargetError as exc:
+            raise _Refused("bad_payload", f"move: {exc}") from None
+        self._idle_or_refuse("move")
+        self._planning = PlanJob("move", target)
+        return {"mode": "planning"}
+
     def _cmd_pause(self, args: dict[str, object], ans: Answering) -> dict[str, object]:
         sup = self._running("pause")
         if sup.paused:
@@ -323,6 +349,10 @@ class Service:
         return {"mode": self.mode, "action": action, "target": GRIPPER_ACTIONS[action]}
 
     def _cmd_stop(self, args: dict[str, object], ans: Answering) -> dict[str, object]:
+        jog = self._jogger
+        if jog is not None:
+            jog.stop()  # a ramp down at the acceleration bound, then hold
+            return {"mode": "stopping"}
         sup = self._supervisor
         if sup is None:
             if self._planning is not None:
@@ -352,7 +382,11 @@ class Service:
         }
 
     def _cmd_reset(self, args: dict[str, object], ans: Answering) -> dict[str, object]:
-        if self._supervisor is not None or self.state.mode is ServiceMode.PLANNING:
+        if (
+            self._supervisor is not None
+            or self._jogger is not None
+            or self.state.mode is ServiceMode.PLANNING
+        ):
             raise _Refused("busy", f"a motion is running or being planned (mode {self.mode}): stop it first")
         if self.fault is not None and self.fault.code in _RECONNECT_ON:
             # The link or the power went: connect again (the start-up probe powers the arm on).
@@ -387,7 +421,7 @@ class Service:
             self._latch(Fault("plan", job.error))
         else:
             assert job.plan is not None
-            self._run_task(job.plan)
+            self._run_task(job.plan, job.motion)
         return True
 
     def _start_planning(self, job: PlanJob) -> None:
@@ -403,16 +437,14 @@ class Service:
         model, scene, cfg = self.model, self.scene, self.cfg
         # The dry run plays the backend's model: a plan that passes holds on this arm.
         factory = model_backend(self.backend.dynamics)
-        if job.motion == "home":
-            job.start(
-                lambda: make_move_plan(
-                    model, scene, cfg, q_start, model.home_q, name="home", backend_factory=factory
-                )
-            )
-        else:
+        if job.motion == "task":
             job.start(lambda: make_plan(model, scene, cfg, q_start, backend_factory=factory))
+            return
+        # home and move: one motion, planned as the Python API's move_j / move_l plan it.
+        target = job.target if job.target is not None else JointTarget(model.home_q, "home")
+        job.start(lambda: plan_motion(model, scene, cfg, q_start, target, backend_factory=factory))
 
-    def _run_task(self, plan: Plan) -> None:
+    def _run_task(self, plan: Plan, motion: str) -> None:
         def between_ticks(rec: TickRecord) -> None:
             # No mode from rec: it is the state the tick began in, and on_transition has already
             # moved the mode on (setting it back here made each transition A -> B -> A -> B).
@@ -445,7 +477,6 @@ class Service:
         self._supervisor = sup
         if self._shutting_down:  # asked for while the supervisor was being made: it missed it
             sup.request_stop()
-        motion = "home" if plan.poses is None else "task"
         self.journal.write({"motion": motion, "started": time.time()}, self.last_result)
         try:
             result = sup.run()
@@ -463,6 +494,125 @@ class Service:
             self._latch(result.fault)
         else:
             self._fire(ServiceEvent.DONE if result.result == "done" else ServiceEvent.STOPPED)
+
+    # -- jogging
+    def _on_jog(self, sample: Any) -> None:
+        """A jog message (Zenoh's thread): checked, then the newest kept; a bad one is said once a
+        second (a put has no reply)."""
+        try:
+            raw = bytes(sample.payload.to_bytes())
+            if len(raw) > _MAX_JOG_BYTES:
+                raise TargetError(f"jog: a message is at most {_MAX_JOG_BYTES} bytes, got {len(raw)}")
+            obj = json.loads(raw.decode("utf-8"))
+            if not isinstance(obj, dict):
+                raise TargetError(f"jog: a message is a JSON object, got {type(obj).__name__}")
+            cmd = parse_jog(obj, self.model.n, self.clock.now())
+        except (TargetError, ValueError, UnicodeDecodeError, RecursionError) as exc:
+            with self._jog_lock:
+                self._jog_bad = str(exc)
+            self._wake.set()
+            return
+        with self._jog_lock:
+            self._jog_latest = cmd
+            jog = self._jogger
+        if jog is not None:
+            jog.offer(cmd)
+        else:
+            self._wake.set()
+
+    def _take_up_jog(self) -> bool:
+        """Start a jog session when a fresh jog came in and the arm is free; say why not
+        otherwise. True when a session ran (the loop goes round again)."""
+        with self._jog_lock:
+            cmd, self._jog_latest = self._jog_latest, None
+            bad, self._jog_bad = self._jog_bad, ""
+        now = self.clock.now()
+        if bad:
+            self._jog_refused(now, "bad_payload", bad)
+        if cmd is None or now - cmd.t > self.cfg.jog_timeout:
+            return False
+        if self.fault is not None:
+            self._jog_refused(now, "faulted", f"a fault is latched ({self.fault.code}): send reset first")
+            return False
+        if self.state.mode not in READY or self._planning is not None:
+            self._jog_refused(now, "busy", f"a motion is running or being planned (mode {self.mode})")
+            return False
+        self._run_jog(cmd)
+        return True
+
+    def _jog_refused(self, now: float, code: str, message: str) -> None:
+        if now - self._jog_refused_t >= 1.0:
+            self._jog_refused_t = now
+            log.info("jog refused: %s: %s", code, message)
+            self.telemetry.event("jog", status="refused", code=code, message=message, mode=self.mode)
+
+    def _run_jog(self, first: JogCommand) -> None:
+        held_before = [""]
+
+        def publish(tick: JogTick) -> None:
+            if tick.held != held_before[0]:
+                held_before[0] = tick.held
+                if tick.held:
+                    log.info("jog held: %s: %s", tick.held, tick.message)
+                    self.telemetry.event("jog", status="held", code=tick.held, message=tick.message)
+            st = JointState(tick.q, tick.dq_read, tick.gripper, tick.t)
+            self._last_state = st
+            self.telemetry.state_seq += 1
+            msg = state_dict(
+                self.telemetry.state_seq,
+                tick.t,
+                self.mode,
+                st,
+                tick.q_target,
+                tick.T_s_ee,
+                status="held" if tick.held else "jogging",
+                reasons=list(tick.reasons),
+                cond=tick.cond,
+                fault=self.fault,
+                margin=joint_margin(self.model, tick.q),
+            )
+            self.telemetry.publish_state(msg)
+
+        jog = Jogger(
+            self.backend,
+            self.model,
+            self.scene,
+            self.cfg,
+            self.clock,
+            sinks=[publish],
+            between_ticks=lambda: self._answer_queries(_QUERIES_PER_TICK),
+        )
+        jog.offer(first)
+        with self._jog_lock:
+            self._jogger = jog
+        if self._shutting_down:
+            jog.stop()
+        self._fire(ServiceEvent.JOG)
+        self.telemetry.event("jog", status="started", mode=self.mode)
+        try:
+            result = jog.run()
+        except SafetyViolation as exc:
+            self._latch(Fault(exc.code, exc.message))
+            return
+        except ArmError as exc:
+            self._latch(Fault("backend", str(exc)))
+            return
+        finally:
+            with self._jog_lock:
+                self._jogger = None
+        if self.state.mode is not ServiceMode.JOGGING:
+            return  # estop latched a fault while it ran
+        self._fire(ServiceEvent.JOG_END, result.result)
+        self.telemetry.event(
+            "jog",
+            status=result.result,
+            ticks=result.ticks,
+            held_ticks=result.held_ticks,
+            last_held=result.last_held,
+            rest_after_s=result.rest_after,
+            max_late_s=result.max_late,
+            mode=self.mode,
+        )
 
     def _hold(self) -> bool:
         """Hold the arm; False (and logged) when the backend fails: a dead link is a fault to
@@ -492,6 +642,9 @@ class Service:
         sup = self._supervisor
         if sup is not None:
             sup.request_stop(immediate=True)
+        jog = self._jogger
+        if jog is not None:
+            jog.stop(immediate=True)
 
     def _publish_idle(self) -> None:
         try:

@@ -1,8 +1,9 @@
 """The service's own state machine: what ``serve`` is doing, beside the task's FSM.
 
-idle → planning (a ``start`` or ``home`` was accepted and a thread makes its plan) → running (a
-Supervisor holds the arm) → done or stopped (how the motion ended); planning → idle when a
-``stop`` throws the plan away; idle, done and stopped are ready for the next motion. fault
+idle → planning (a ``start``, ``home`` or ``move`` was accepted and a thread makes its plan) →
+running (a Supervisor holds the arm) → done or stopped (how the motion ended); planning → idle
+when a ``stop`` throws the plan away; idle, done and stopped are ready for the next motion, or
+for jogging (a jog stream moves the arm) → idle when the stream stops and the arm is at rest. fault
 (latched, with its :class:`~myarm_hil.supervisor.records.Fault`) is reachable from every mode
 and only ``reset`` leaves it, to idle. While running, the task's own FSM
 (:mod:`myarm_hil.supervisor.fsm`, the Supervisor's) says where the motion is, and its state is
@@ -22,6 +23,7 @@ class ServiceMode(enum.Enum):
     IDLE = "idle"
     PLANNING = "planning"
     RUNNING = "running"
+    JOGGING = "jogging"
     DONE = "done"
     STOPPED = "stopped"
     FAULT = "fault"
@@ -35,6 +37,8 @@ class ServiceEvent(enum.Enum):
     STOPPED = "stopped"  # the motion ended stopped
     FAULT = "fault"  # a fault latched: estop, the backend, the plan or the motion
     RESET = "reset"
+    JOG = "jog"  # a jog stream began moving the arm
+    JOG_END = "jog_end"  # the stream stopped (or a stop) and the arm is at rest
 
 
 # Nothing runs and no fault is latched: a motion may start, the gripper may move.
@@ -46,6 +50,8 @@ TRANSITIONS: dict[tuple[ServiceMode, ServiceEvent], ServiceMode] = {
     (ServiceMode.PLANNING, ServiceEvent.DROP): ServiceMode.IDLE,
     (ServiceMode.RUNNING, ServiceEvent.DONE): ServiceMode.DONE,
     (ServiceMode.RUNNING, ServiceEvent.STOPPED): ServiceMode.STOPPED,
+    **{(m, ServiceEvent.JOG): ServiceMode.JOGGING for m in READY},
+    (ServiceMode.JOGGING, ServiceEvent.JOG_END): ServiceMode.IDLE,
     # Again from fault too: a second estop replaces the fault it latched.
     **{(m, ServiceEvent.FAULT): ServiceMode.FAULT for m in ServiceMode},
     **{(m, ServiceEvent.RESET): ServiceMode.IDLE for m in (*READY, ServiceMode.FAULT)},

@@ -48,6 +48,12 @@ class SupervisorConfig:
     plan_max_position_error: float = 0.001
     plan_max_rotation_error: float = 0.01
     plan_max_via_points: int = 64
+    jog_timeout: float = 0.1
+    jog_joint_speed: float = 0.3
+    jog_linear_speed: float = 0.05
+    jog_angular_speed: float = 0.3
+    jog_slow_distance: float = 0.03
+    jog_slow_angle: float = math.radians(10.0)
 
     @property
     def dt(self) -> float:
@@ -91,6 +97,14 @@ _PLAN = {
     "plan_max_rotation_error": Num("max_rotation_error", 0.0, 3.0, lo_open=True, unit="rad"),
 }
 _VIA_POINTS = Num("max_via_points", 1, 1024)
+_JOG = {
+    "jog_timeout": Num("timeout_s", 0.001, 5.0, unit="s"),
+    "jog_joint_speed": Num("joint_speed", 0.0, 10.0, lo_open=True, unit="rad/s"),
+    "jog_linear_speed": Num("linear_speed", 0.0, 2.0, lo_open=True, unit="m/s"),
+    "jog_angular_speed": Num("angular_speed", 0.0, 10.0, lo_open=True, unit="rad/s"),
+    "jog_slow_distance": Num("slow_distance", 0.0, 0.5, lo_open=True, unit="m"),
+    "jog_slow_angle": Num("slow_angle_deg", 0.0, 90.0, lo_open=True, unit="deg"),
+}
 
 
 def load_supervisor(
@@ -116,6 +130,7 @@ def load_supervisor(
         **_limits(top.table("limits", required=False), d),
         **_workspace(top.table("workspace", required=False), d),
         **_plan(top.table("plan", required=False), d),
+        **_jog(top.table("jog", required=False), d),
     }
     top.finish()
     return SupervisorConfig(source=file, **fields)
@@ -193,4 +208,10 @@ def _plan(pl: Table, d: dict[str, Any]) -> dict[str, Any]:
         via, d["plan_max_via_points"], f"must be a whole number in [{via.lo}, {via.hi}]"
     )
     pl.finish()
+    return out
+
+
+def _jog(jg: Table, d: dict[str, Any]) -> dict[str, float]:
+    out = jg.nums(_JOG, d)
+    jg.finish()
     return out

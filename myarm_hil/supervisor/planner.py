@@ -272,6 +272,21 @@ def _one_motion(
     return refine(model, scene, cfg, segments, build, notes, say, backend_factory, lines=lines)
 
 
+def reach(model: ArmModel, cfg: SupervisorConfig, T_goal: Array, q_start: Array, name: str) -> Array:
+    """The joints [rad] that put the tool at ``T_goal`` (4×4, the base frame), by IK seeded at
+    ``q_start`` (then restarts), keeping the planning joint margin; UnreachableError naming
+    ``name`` when there is none."""
+    margin = cfg.plan_min_joint_margin
+    r = ik(model, T_goal, (np.asarray(q_start, dtype=np.float64),), min_margin=margin)
+    if not r.ok:
+        raise UnreachableError(
+            name,
+            f"the goal pose has no IK solution that keeps {math.degrees(margin):.1f}° from the "
+            f"joint limits ({r.status.value})",
+        )
+    return r.q
+
+
 def make_line_plan(
     model: ArmModel,
     scene: SceneConfig,
@@ -298,13 +313,7 @@ def make_line_plan(
     T_goal = np.asarray(T_goal, dtype=np.float64)
     margin = cfg.plan_min_joint_margin
     # Reachable at all (any branch, with restarts), then followed from the start by continuation.
-    r = ik(model, T_goal, (q_start,), min_margin=margin)
-    if not r.ok:
-        raise UnreachableError(
-            name,
-            f"the goal pose has no IK solution that keeps {math.degrees(margin):.1f}° from the "
-            f"joint limits ({r.status.value})",
-        )
+    q_goal = reach(model, cfg, T_goal, q_start, name)
     T_start = fk(model, q_start)
     X = log6(inv_T(T_start) @ T_goal)
     # Cuts of at most 1 cm of the tool's path (|v| of the body screw: the tool point's path
@@ -316,7 +325,7 @@ def make_line_plan(
     )
     nominal = scene.durations.get(name, scene.durations["home"])
     line = cartesian_segment(
-        model, Segment(name, (T_start, T_goal), (q_start, r.q), nominal, cfg.time_scaling), pieces, margin
+        model, Segment(name, (T_start, T_goal), (q_start, q_goal), nominal, cfg.time_scaling), pieces, margin
     )
     duration = nominal_duration(model, cfg, q_start, line.q_path[-1], nominal)
     return _one_motion(
