@@ -28,9 +28,11 @@ pytestmark = pytest.mark.timeout(120)
 @pytest.mark.parametrize("full_speed_deg_s", [60.0, 100.0, 180.0])
 def test_the_wiggle_measures_the_configured_full_speed(full_speed_deg_s: float) -> None:
     # The emulator's default query delay (20 ms, as the real controller): the read pattern a
-    # user of `check --move` gets.
-    url = f"emulator://?full_speed_deg_s={full_speed_deg_s:g}"
-    backend = open_backend(url, model=MODEL, clock=WallClock())
+    # user of `check --move` gets. The driver and the firmware by direct calls in simulated
+    # time: on the pty in wall time a loaded machine left 5 readings in the fastest wiggle's
+    # cruise (a verdict the scheduler decided); the pty run is the test below.
+    url = f"emulator://?pty=0&full_speed_deg_s={full_speed_deg_s:g}"
+    backend = open_backend(url, model=MODEL, clock=SimClock())
     assert isinstance(backend, MyArmBackend)
     with backend:
         report = bring_up_report(backend, move=True, samples=5)
@@ -43,6 +45,18 @@ def test_the_wiggle_measures_the_configured_full_speed(full_speed_deg_s: float) 
     assert wiggle["samples_used"] <= wiggle["samples"]
     assert wiggle["range_deg"] == pytest.approx([-2.0, 2.0])
     assert 0.0 <= wiggle["implied_full_speed_uncertainty_deg_s"] < 0.05 * full_speed_deg_s
+
+
+def test_the_wiggle_on_a_real_pty_in_wall_time_measures_the_speed() -> None:
+    # The slowest setting: the most readings in each cruise, so the fit has enough even when
+    # the machine is loaded; the bound is the one the fit states, not a count of readings.
+    backend = open_backend("emulator://?full_speed_deg_s=60", model=MODEL, clock=WallClock())
+    assert isinstance(backend, MyArmBackend)
+    with backend:
+        wiggle = bring_up_report(backend, move=True, samples=5)["wiggle"]
+    assert "error" not in wiggle, wiggle
+    assert "fit" in wiggle["method"] and wiggle["samples_used"] >= 3, wiggle
+    assert wiggle["implied_full_speed_deg_s"] == pytest.approx(60.0, rel=0.10), wiggle
 
 
 @pytest.mark.parametrize(
