@@ -130,6 +130,9 @@ class Service:
         self._jog_bad = ""  # why the last bad jog message was refused, until said
         self._jog_refused_t = -math.inf  # when a refused jog was last said (once a second)
         self._jogger: Jogger | None = None
+        # After a stop ended a jog, the stream that is still coming is not obeyed: jogging starts
+        # again only once it has paused for a jog timeout (the keys let go).
+        self._jog_stopped_t: float | None = None
         self._jog_sub = session.declare_subscriber(f"{self.telemetry.prefix}/jog", self._on_jog)
 
     @property
@@ -352,6 +355,8 @@ class Service:
         jog = self._jogger
         if jog is not None:
             jog.stop()  # a ramp down at the acceleration bound, then hold
+            with self._jog_lock:  # and the stream still coming is not obeyed (below)
+                self._jog_stopped_t, self._jog_latest = self.clock.now(), None
             return {"mode": "stopping"}
         sup = self._supervisor
         if sup is None:
@@ -513,6 +518,9 @@ class Service:
             self._wake.set()
             return
         with self._jog_lock:
+            if self._jog_stopped_t is not None:
+                self._jog_stopped_t = cmd.t  # still streaming: the stop holds
+                return
             self._jog_latest = cmd
             jog = self._jogger
         if jog is not None:
@@ -523,10 +531,12 @@ class Service:
     def _take_up_jog(self) -> bool:
         """Start a jog session when a fresh jog came in and the arm is free; say why not
         otherwise. True when a session ran (the loop goes round again)."""
+        now = self.clock.now()
         with self._jog_lock:
             cmd, self._jog_latest = self._jog_latest, None
             bad, self._jog_bad = self._jog_bad, ""
-        now = self.clock.now()
+            if self._jog_stopped_t is not None and now - self._jog_stopped_t > self.cfg.jog_timeout:
+                self._jog_stopped_t = None  # the stream paused: the next one is obeyed
         if bad:
             self._jog_refused(now, "bad_payload", bad)
         if cmd is None or now - cmd.t > self.cfg.jog_timeout:
@@ -602,6 +612,9 @@ class Service:
                 self._jogger = None
         if self.state.mode is not ServiceMode.JOGGING:
             return  # estop latched a fault while it ran
+        if result.result == "stopped":
+            with self._jog_lock:
+                self._jog_stopped_t, self._jog_latest = self.clock.now(), None
         self._fire(ServiceEvent.JOG_END, result.result)
         self.telemetry.event(
             "jog",
