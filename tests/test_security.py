@@ -462,3 +462,48 @@ def test_mutual_tls_example_names_each_client_by_its_certificate(tmp_path: Path)
         for session in sessions.values():
             session.close()
         finish(serve)
+
+
+@pytest.mark.parametrize("topology", ["peer", "router"])
+def test_an_operator_may_jog_the_arm_and_a_monitor_may_not(topology: str) -> None:
+    s = open_site(topology)
+    watcher = operator = monitor_s = None
+    try:
+        watcher = zenoh.open(client("monitor", s.entry))
+        states: list[list[float]] = []
+        lock = threading.Lock()
+
+        def on_state(sample: Any) -> None:
+            with lock:
+                states.append(json.loads(sample.payload.to_string())["q"])
+
+        sub = watcher.declare_subscriber("myarm/r7/state", on_state)
+        wait_until(lambda: len(states) > 0, 20, lambda: "no state")
+        operator = zenoh.open(client("operator", s.entry))
+        monitor_s = zenoh.open(client("monitor", s.entry))
+        assert command(operator, "status")["ok"] is True  # both linked and served
+
+        def stream(session: Any) -> list[float]:
+            with lock:
+                before = len(states)
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:
+                session.put("myarm/r7/jog", json.dumps({"joints": [1, 0, 0, 0, 0, 0, 0]}))
+                time.sleep(0.02)
+            # The states that came after the stream: the service has had the messages by now.
+            wait_until(lambda: len(states) > before + 15, 20, lambda: "state stopped arriving")
+            with lock:
+                return states[-1]
+
+        q0 = states[-1]
+        assert stream(monitor_s) == q0, "a monitor's jog moved the arm"
+        q1 = stream(operator)
+        assert q1[0] > q0[0] + 0.01 and q1[1:] == q0[1:], (q0, q1)
+        sub.undeclare()
+    finally:
+        for sess in (monitor_s, operator, watcher):
+            if sess is not None:
+                sess.close()
+        finish(s.serve)
+        if s.router is not None:
+            s.router.close()

@@ -193,11 +193,14 @@ class Service:
             if self._take_up_plan() or self._take_up_jog():
                 continue
             self._publish_idle()
+            waited = time.monotonic()
             self._wake.wait(_IDLE_PERIOD)
             self._wake.clear()
             if isinstance(self.clock, SimClock):
-                # Simulated time passes while idle too (the gripper moves, readings stay fresh).
-                self.clock.sleep_until(self.clock.now() + _IDLE_PERIOD)
+                # Simulated time passes while idle too (the gripper moves, readings stay fresh),
+                # as much as the wall clock did: a jog that woke the loop is not already old.
+                waited = min(time.monotonic() - waited, _IDLE_PERIOD)
+                self.clock.sleep_until(self.clock.now() + waited)
         held = "arm held" if self._hold() else "the hold failed"
         log.info("down: %s, mode %s, %s", self._stop_reason or "shutdown", self.mode, held)
         self.telemetry.announce_down(mode=self.mode)
