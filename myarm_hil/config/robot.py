@@ -14,14 +14,20 @@ from myarm_hil.config.reader import DEFAULT_ROBOT, Num, Table, check_number, fie
 from myarm_hil.kinematics.arm import ArmModel, ChainPoint
 from myarm_hil.kinematics.lie import Array, make_T
 
-_RADIUS = Num("radius", 0.0, 0.2, unit="m")
+RADIUS = Num("radius", 0.0, 0.2, unit="m")
+DQ_MAX = Num("dq_max", 0.0, 10.0, lo_open=True, unit="rad/s")
 
 
 def load_robot(path: str | Path = DEFAULT_ROBOT) -> ArmModel:
-    """Read a robot file into an :class:`ArmModel` (screw axes 6×n rows [ω; v], M 4×4, SI).
+    """Read a robot file into an :class:`ArmModel` (screw axes 6×n rows [ω; v], M 4×4, SI): a
+    robot TOML file, or a ``.urdf`` with its sidecar (:mod:`myarm_hil.config.urdf`).
 
     Raises ConfigError naming the file, the key, the value and what is allowed.
     """
+    if Path(path).suffix.lower() == ".urdf":
+        from myarm_hil.config.urdf import load_urdf
+
+        return load_urdf(path)
     file, top = read_toml(path, "robot")
     r = top.table("robot")
     name = r.raw("name")
@@ -35,8 +41,8 @@ def load_robot(path: str | Path = DEFAULT_ROBOT) -> ArmModel:
     q_min_deg, q_max_deg = _joint_limits(r, n)
     dq_max = r.vector("dq_max", n)
     for i, x in enumerate(dq_max):
-        if not 0.0 < x <= 10.0:
-            raise r.fail(f"dq_max[{i}]", float(x), "must be in (0, 10] rad/s")
+        if not DQ_MAX.lo < x <= DQ_MAX.hi:
+            raise r.fail(f"dq_max[{i}]", float(x), f"must be in ({DQ_MAX.lo:g}, {DQ_MAX.hi:g}] rad/s")
     home_deg = r.vector("home_q_deg", n)
     outside = np.nonzero((home_deg <= q_min_deg) | (home_deg >= q_max_deg))[0]
     if outside.size:
@@ -51,8 +57,8 @@ def load_robot(path: str | Path = DEFAULT_ROBOT) -> ArmModel:
     tool.finish()
     d = field_defaults(ArmModel)
     links = r.table("links", required=False)
-    radius = links.num(_RADIUS, d["link_radius"])
-    chain = d["chain"] if links.absent("chain") else _chain(links, n)
+    radius = links.num(RADIUS, d["link_radius"])
+    chain = d["chain"] if links.absent("chain") else chain_points(links, n)
     links.finish()
     r.finish()
     top.raw("can", None)  # a CAN arm's motor table: read by load_can_arm
@@ -105,8 +111,8 @@ def _joint_limits(r: Table, n: int) -> tuple[Array, Array]:
     return q_min_deg, q_max_deg
 
 
-def _chain(links: Table, n: int) -> tuple[ChainPoint, ...]:
-    """The ``chain`` list of centre-line points."""
+def chain_points(links: Table, n: int) -> tuple[ChainPoint, ...]:
+    """The ``chain`` list of centre-line points (each moved by 0..n joints)."""
     items = links.raw("chain")
     if not isinstance(items, list):
         raise links.fail("chain", items, "must be a list of tables {name, joints, position}")

@@ -291,6 +291,20 @@ def rpy_to_R(roll: float, pitch: float, yaw: float) -> Array:
     return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
 
 
+def R_to_rpy(R: Array) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) [rad] with R = R_z(yaw) · R_y(pitch) · R_x(roll): the inverse of
+    :func:`rpy_to_R` (pitch in [−π/2, π/2]; at pitch ±π/2 the yaw is taken 0, the roll carries the
+    rest)."""
+    pitch = math.atan2(-float(R[2, 0]), math.hypot(float(R[0, 0]), float(R[1, 0])))
+    if math.hypot(float(R[0, 0]), float(R[1, 0])) < 1e-12:  # gimbal lock: only roll ∓ yaw is fixed
+        return math.atan2(-float(R[1, 2]), float(R[1, 1])), pitch, 0.0
+    return (
+        math.atan2(float(R[2, 1]), float(R[2, 2])),
+        pitch,
+        math.atan2(float(R[1, 0]), float(R[0, 0])),
+    )
+
+
 def orthonormalize(R: Array) -> Array:
     """The nearest rotation matrix to R (SVD), for rotations typed with rounded entries."""
     U, _, Vt = np.linalg.svd(R)
