@@ -24,6 +24,7 @@ def parser() -> argparse.ArgumentParser:
     _add_serve(sub)
     _add_monitor(sub)
     _add_files(sub)
+    _add_urdf(sub)
     # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
     sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)
     return p
@@ -31,7 +32,7 @@ def parser() -> argparse.ArgumentParser:
 
 def _common(sp: argparse.ArgumentParser) -> None:
     """The robot, scene and supervisor files, the rate and --json: run, plan and serve."""
-    sp.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
+    sp.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML or .urdf")
     sp.add_argument("--scene", type=Path, default=DEFAULT_SCENE, help="scene TOML")
     sp.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML")
     sp.add_argument(
@@ -72,7 +73,7 @@ def _add_check(sub: Any) -> None:
     """``check``: the bring-up report of an arm behind our driver."""
     check = sub.add_parser("check", help="bring-up report of an arm behind our driver")
     check.add_argument("--backend", required=True, metavar="URL", help="serial:///dev/ttyAMA0 or emulator://")
-    check.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
+    check.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML or .urdf")
     check.add_argument("--move", action="store_true", help="also wiggle the wrist joint ±2° at low speed")
     check.add_argument(
         "--dynamics",
@@ -154,4 +155,15 @@ def _add_files(sub: Any) -> None:
     files = sub.add_parser("files", help="list the shipped robot, scene and deployment files, or copy them")
     files.add_argument(
         "--copy", type=Path, default=None, metavar="DIR", help="copy them into DIR to edit (never overwrites)"
+    )
+
+
+def _add_urdf(sub: Any) -> None:
+    """``urdf``: the robot model written as a URDF with its sidecar."""
+    urdf = sub.add_parser(
+        "urdf", help="write the robot model as a URDF (cylinder links) and its sidecar TOML"
+    )
+    urdf.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML or .urdf")
+    urdf.add_argument(
+        "--out", type=Path, default=None, metavar="FILE", help="the URDF to write (default NAME.urdf here)"
     )
