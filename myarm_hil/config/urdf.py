@@ -262,12 +262,10 @@ def _path(file: str, side: Sidecar, base: str, tool: str, parent_joint: dict[str
     while link != base:
         j = parent_joint.get(link)
         if j is None:
-            raise ConfigError(
-                side.file if side.tool_link else file,
-                "tool_link",
-                tool,
-                f"is not below base_link {base!r}: choose links on one branch of the tree",
-            )
+            why = f"is not below base_link {base!r}: choose links on one branch of the tree"
+            if side.table is not None:
+                raise side.table.fail("tool_link", tool, why)
+            raise ConfigError(file, "tool_link", tool, why)
         joints.append(j)
         link = j.parent
     joints.reverse()
