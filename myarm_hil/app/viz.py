@@ -8,7 +8,10 @@ Entities (``<root>`` is empty for a run, ``robots/<id>`` for each robot a monito
 
 - ``<root>/world/…``: ``table``, ``box`` with its ``hole``, ``workspace``, ``waypoints``
   (named), ``path/desired`` (static), ``path/actual`` (growing), ``robot/links`` and
-  ``robot/joints`` (FK of the configured model), ``tool`` (frame axes), ``cube``;
+  ``robot/joints`` (FK of the configured model: the centre line the safety layer checks),
+  ``robot/urdf`` (the arm drawn from its URDF, :mod:`myarm_hil.app.urdf_view`: a .urdf robot's
+  own geometry, a TOML robot's cylinders; without it, a warning in ``events`` and the centre line
+  alone), ``tool`` (frame axes), ``cube``;
 - ``<root>/plots/…``: ``joint_velocity`` (commanded, with the saturation bound),
   ``joint_position/J<i>`` (with its limits), ``tracking`` (position [mm], orientation [mrad]),
   ``effort`` ‖θ̇‖, ``condition`` cond(J), ``safety`` (the scale factor; reasons go to the log),
@@ -32,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from myarm_hil.app.rerun_spec import parse_spec, rerun_module
+from myarm_hil.app.urdf_view import UrdfArm
 from myarm_hil.config import SceneConfig, SupervisorConfig
 from myarm_hil.kinematics.arm import ArmModel, link_points
 from myarm_hil.kinematics.lie import Array, quaternion_to_R, quaternion_xyzw
@@ -164,6 +168,7 @@ class Painter:
         self._since_flush = 0
         self._state: str | None = None
         self._reasons: tuple[str, ...] = ()
+        self._urdf: UrdfArm | None = None
 
     # ------------------------------------------------------------------ static
     def static_scene(self, plan: Plan | None = None) -> None:
@@ -175,6 +180,11 @@ class Painter:
 
     def _scene_objects(self) -> None:
         rr, rec, p, sc, cfg = self.rr, self.rec, self.p, self.scene, self.cfg
+        urdf = UrdfArm.open(rr, rec, self.model, p)
+        if isinstance(urdf, str):
+            self.log_text(f"robot: no URDF view ({urdf}); drawn as its centre line", "WARN")
+        else:
+            self._urdf = urdf
         lo, hi = np.array(cfg.workspace_min), np.array(cfg.workspace_max)
         rec.log(
             f"{p}world/table",
@@ -286,6 +296,8 @@ class Painter:
         pts = link_points(self.model, q, samples_per_link=1)
         rec.log(f"{p}world/robot/links", rr.LineStrips3D([pts], radii=self.model.link_radius * 0.5))
         rec.log(f"{p}world/robot/joints", rr.Points3D(pts, radii=self.model.link_radius * 0.6))
+        if self._urdf is not None:
+            self._urdf.update(q)
         rec.log(f"{p}world/tool", rr.Transform3D(translation=T_s_ee[:3, 3], mat3x3=T_s_ee[:3, :3]))
         rec.log(f"{p}plots/gripper", rr.Scalars(gripper))
         p_ee = T_s_ee[:3, 3].copy()
