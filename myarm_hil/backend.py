@@ -10,8 +10,9 @@ hardware library.
 ``BusABC.recv`` → ``_recv_internal``): its public methods check once what every backend must
 refuse (use before ``connect``, a malformed command, a gripper opening outside [0, 1]) and
 then call the backend's ``_connect`` / ``_read`` / ``_write`` / ``_hold`` / ``_set_gripper`` /
-``_close``. :class:`UrlOptions` reads a backend URL's options, once, each with its type, bounds
-and unit.
+``_close`` (and ``_release_servos`` / ``_engage_servos`` where the arm can be let go for a person
+to guide it: a cobot's teach mode). :class:`UrlOptions` reads a backend URL's options, once,
+each with its type, bounds and unit.
 
 A command is valid for ``valid_for`` seconds only: a backend that hears nothing newer halts by
 itself (MoveIt Servo's incoming_command_timeout, the UR RTDE watchdog).
@@ -19,6 +20,7 @@ itself (MoveIt Servo's incoming_command_timeout, the UR RTDE watchdog).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import math
 import time
@@ -30,7 +32,7 @@ from urllib.parse import parse_qsl, urlsplit
 
 import numpy as np
 
-from myarm_hil.errors import BackendError, BackendNotFound, ConfigError, NotConnected
+from myarm_hil.errors import ArmError, BackendError, BackendNotFound, ConfigError, NotConnected
 from myarm_hil.kinematics.lie import Array, all_finite
 
 
@@ -233,6 +235,29 @@ class Backend(Protocol):
         """Move the gripper to ``opening``, 0 closed … 1 open; BackendError outside [0, 1]."""
         ...
 
+    @property
+    def can_release(self) -> bool:
+        """Whether :meth:`release_servos` can let this arm's joints go."""
+        ...
+
+    @property
+    def released(self) -> bool:
+        """True between :meth:`release_servos` and :meth:`engage_servos`."""
+        ...
+
+    def release_servos(self) -> None:
+        """Let every joint go (a cobot's teach mode: UR's teachMode, the myArm's
+        RELEASE_ALL_SERVOS, torque off on CAN motors) so that a person can guide the arm; call it
+        with the arm at rest. Reads keep measuring the arm; ``write`` raises BackendError and sends
+        nothing until :meth:`engage_servos`; ``hold`` and ``close`` engage first. Nothing when
+        already released; BackendError on a backend that cannot release (``can_release``)."""
+        ...
+
+    def engage_servos(self) -> None:
+        """Hold every joint again where it is measured now (the end of teach mode); nothing when
+        not released."""
+        ...
+
     def report(self) -> dict[str, object]:
         """Diagnostics for the run's summary (link counters, motor temperatures); may be empty."""
         ...
@@ -266,6 +291,7 @@ class BackendBase:
         self.n_joints = n_joints
         self.limits = limits
         self._connected = False
+        self._released = False
 
     @property
     def connected(self) -> bool:
@@ -280,18 +306,33 @@ class BackendBase:
         """Ideal, unless the backend says otherwise (every backend here does)."""
         return Dynamics(source="not stated by this backend: taken as ideal")
 
+    @property
+    def can_release(self) -> bool:
+        """A backend can release its servos when it supplies ``_release_servos``."""
+        return type(self)._release_servos is not BackendBase._release_servos
+
+    @property
+    def released(self) -> bool:
+        return self._released
+
     # -- the public methods: the checks, then the backend's part
     def connect(self) -> None:
         if self._connected:
             return
         self._connect()
         self._connected = True
+        self._released = False
 
     def close(self) -> None:
         try:
+            if self._released and self._connected:
+                # A released arm left so would drop (a real one under its own weight): held first.
+                with contextlib.suppress(ArmError):
+                    self.engage_servos()
             self._close()
         finally:
             self._connected = False
+            self._released = False
 
     def reconnect(self) -> None:
         self.close()
@@ -303,11 +344,39 @@ class BackendBase:
 
     def write(self, command: JointCommand) -> None:
         self.require_connected()
+        if self._released:
+            # Never a target to a released arm: some servos take one as a command to engage and
+            # jump to it, from wherever the person left the arm.
+            raise BackendError(
+                f"{self.url}: the servos are released (teach mode): engage_servos() before commanding motion"
+            )
         self._write(self._checked(command))
 
     def hold(self) -> None:
         self.require_connected()
+        if self._released:
+            self.engage_servos()  # holds where the arm is measured now
+            return
         self._hold()
+
+    def release_servos(self) -> None:
+        self.require_connected()
+        if not self.can_release:
+            raise BackendError(
+                f"{self.url}: this backend cannot release its servos (no teach mode); "
+                "its arm can be moved only by commands"
+            )
+        if self._released:
+            return
+        self._release_servos()
+        self._released = True
+
+    def engage_servos(self) -> None:
+        self.require_connected()
+        if not self._released:
+            return
+        self._engage_servos()
+        self._released = False
 
     def set_gripper(self, opening: float) -> None:
         self.require_connected()
@@ -377,6 +446,13 @@ class BackendBase:
         raise NotImplementedError
 
     def _set_gripper(self, opening: float) -> None:
+        raise NotImplementedError
+
+    # Optional: a backend that can let its joints go supplies both (``can_release`` sees it).
+    def _release_servos(self) -> None:
+        raise NotImplementedError
+
+    def _engage_servos(self) -> None:
         raise NotImplementedError
 
 

@@ -4,7 +4,7 @@ This is the one module that imports both :mod:`myarm_hil.driver` and
 :mod:`myarm_hil.sim_backend` (the drivers know no emulator, the emulators no driver beyond the
 wire codecs). :func:`~myarm_hil.backend.open_backend` opens these URLs here:
 
-- ``emulator://?query_delay=0.02&motion_ack=0&full_speed_deg_s=180&max_accel_deg_s2=600&pty=1``:
+- ``emulator://?query_delay=0.02&motion_ack=0&full_speed_deg_s=180&max_accel_deg_s2=600&pty=1&hand=FILE``:
   our serial driver talking through a real pseudo-terminal to the firmware emulator, in the
   same process. Everything the real arm would exercise — framing, the link's timeouts and
   draining, the start-up probe, streamed targets — runs byte for byte. query_delay [s]: the
@@ -16,6 +16,9 @@ wire codecs). :func:`~myarm_hil.backend.open_backend` opens these URLs here:
   arm that the planner's dry run plays (``EmulatedArmBackend.dynamics``).
 - ``can://virtual/<channel>``: the CAN backend on python-can's virtual bus with the DM motor
   emulator answering on it (``emulator=0``: a bare virtual bus, opened by the CAN backend itself).
+
+``hand=FILE`` (on both, and on ``sim://``): a :mod:`~myarm_hil.sim_backend.hand` file, the
+person's hand that guides the released arm (``myarm-hil teach`` against an emulator).
 """
 
 from __future__ import annotations
@@ -23,18 +26,21 @@ from __future__ import annotations
 import contextlib
 import math
 from typing import Any, Self
+from urllib.parse import urlencode
 
-from myarm_hil.backend import Clock, Dynamics, UrlOptions, WallClock
+from myarm_hil.backend import Clock, Dynamics, UrlOptions, WallClock, in_process, parse_url
 from myarm_hil.driver import protocol
 from myarm_hil.driver.backend import MyArmBackend, emulator_dynamics, full_speed_option
 from myarm_hil.driver.can_backend import CanArmBackend, EmulatorFactory
+from myarm_hil.driver.can_config import CanArmConfig
 from myarm_hil.driver.link import SerialLink
 from myarm_hil.driver.protocol import Frame
-from myarm_hil.errors import ArmError, LinkTimeout
+from myarm_hil.errors import ArmError, ConfigError, LinkTimeout
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array
 from myarm_hil.sim_backend.dm_emulator import DmBusEmulator
 from myarm_hil.sim_backend.emulator import FirmwareEmulator
+from myarm_hil.sim_backend.hand import load_hand
 
 _QUERY_DELAY = (0.0, 1.0)  # [s] what an emulator:// URL may ask for
 _MAX_ACCEL_DEG_S2 = (10.0, 100_000.0)
@@ -140,7 +146,7 @@ class EmulatedArmBackend(MyArmBackend):
         ``link_timeout``: see the constructor; ``q0`` [rad]: where the arm starts (a dry run
         starts where the arm is), else the robot's home."""
         options = UrlOptions(
-            url, ("query_delay", "motion_ack", "full_speed_deg_s", "max_accel_deg_s2", "pty")
+            url, ("query_delay", "motion_ack", "full_speed_deg_s", "max_accel_deg_s2", "pty", "hand")
         )
         direct = not options.flag("pty", True)
         clock = clock if clock is not None else WallClock()
@@ -152,6 +158,7 @@ class EmulatedArmBackend(MyArmBackend):
             "max_accel": None if accel is None else math.radians(accel),
             "q0": q0,
             "clock": clock.now if direct else None,
+            "hand": load_hand(options.text("hand", ""), model.n) if "hand" in options else None,
         }
         emulator = FirmwareEmulator(
             model,
@@ -225,6 +232,23 @@ class VirtualCanArm(CanArmBackend):
         clock: Clock | None = None,
         emulator_factory: EmulatorFactory | None = None,
     ) -> Self:
-        """As :meth:`CanArmBackend.from_url`, the emulator a :class:`DmBusEmulator` by default."""
-        factory = emulator_factory if emulator_factory is not None else DmBusEmulator
-        return super().from_url(url, model=model, clock=clock, emulator_factory=factory)
+        """As :meth:`CanArmBackend.from_url`, the emulator a :class:`DmBusEmulator` by default;
+        ``hand=FILE``: its hand (ConfigError with ``emulator=0``: no emulated arm to move)."""
+        scheme, target, options = parse_url(url)
+        hand_file = options.pop("hand", None)
+        if hand_file is None:
+            factory = emulator_factory if emulator_factory is not None else DmBusEmulator
+            return super().from_url(url, model=model, clock=clock, emulator_factory=factory)
+        if emulator_factory is not None or not in_process(url):
+            raise ConfigError(
+                "--backend", "hand", hand_file, "moves the motor emulator's arm: not with emulator=0"
+            )
+        hand = load_hand(hand_file, model.n)
+
+        def with_hand(model: ArmModel, arm: CanArmConfig, *, channel: str, clock: Clock) -> DmBusEmulator:
+            return DmBusEmulator(model, arm, channel=channel, clock=clock, hand=hand)
+
+        bare = f"{scheme}://{target}" + (f"?{urlencode(options)}" if options else "")
+        backend = super().from_url(bare, model=model, clock=clock, emulator_factory=with_hand)
+        backend.url = url  # the URL as given, hand and all
+        return backend

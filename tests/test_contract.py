@@ -15,10 +15,21 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from myarm_hil.backend import Backend, Clock, JointCommand, JointState, SimClock, WallClock, open_backend
+from myarm_hil.backend import (
+    Backend,
+    BackendBase,
+    Clock,
+    JointCommand,
+    JointLimits,
+    JointState,
+    SimClock,
+    WallClock,
+    open_backend,
+)
 from myarm_hil.config import DATA_DIR, load_robot
 from myarm_hil.errors import BackendError, NotConnected
 from myarm_hil.kinematics.arm import ArmModel
+from myarm_hil.sim_backend.hand import Hand
 
 DT = 0.05
 KINDS = ["sim", "emulator", "can"]
@@ -188,3 +199,87 @@ def test_a_target_beyond_the_limits_stops_at_the_limit(rig: Rig) -> None:
         s = rig.backend.read()
     assert rig.truth()[0] <= rig.model.q_max[0] + 2 * rig.tol
     assert s.q[0] <= rig.model.q_max[0] + 2 * rig.tol
+
+
+# -------------------------------------------------------------------------- teach mode
+
+# Where the hand takes each joint from home [rad]: inside both robot files' limits.
+HAND_OFFSET = np.array([0.25, -0.15, 0.1, 0.2, -0.1, 0.15, 0.3])
+HAND_MOVE = 0.4  # [s]
+
+
+def _give_hand(rig: Rig, hand: Hand) -> None:
+    arm = rig.backend if rig.kind == "sim" else rig.backend.emulator  # type: ignore[attr-defined]
+    arm.hand = hand
+
+
+def test_released_joints_follow_the_hand_not_commands_and_engaged_they_hold(rig: Rig) -> None:
+    b = rig.backend
+    assert b.can_release and not b.released
+    home = b.read().q
+    target = home + HAND_OFFSET
+    _give_hand(rig, Hand([target], move_time=HAND_MOVE))
+    b.release_servos()
+    assert b.released
+    b.release_servos()  # again: nothing
+    # A write while released is refused and sends nothing: the joints stay with the hand.
+    with pytest.raises(BackendError, match="released"):
+        b.write(JointCommand(home - HAND_OFFSET, -HAND_OFFSET, 1.0, rig.clock.now(), period=DT))
+    halfway = b.read().q
+    rig.wait(HAND_MOVE + 0.3)
+    s = b.read()  # reads keep measuring the person's motion
+    assert not np.allclose(halfway, target, atol=0.01)
+    np.testing.assert_allclose(s.q, target, atol=rig.tol)
+    np.testing.assert_allclose(rig.truth(), target, atol=rig.tol)
+    b.engage_servos()
+    assert not b.released
+    held = b.read().q
+    np.testing.assert_allclose(held, target, atol=rig.tol)
+    rig.wait(0.3)
+    np.testing.assert_allclose(rig.truth(), held, atol=2 * rig.tol)  # held where measured
+    moved = rig.stream(np.full(b.n_joints, -0.1), 0.3)  # and commanded again
+    assert np.all(moved.q < held - 0.01)
+
+
+def test_released_without_a_hand_it_stays_and_hold_engages_it(rig: Rig) -> None:
+    b = rig.backend
+    q0 = rig.truth()
+    b.release_servos()
+    with pytest.raises(BackendError, match="released"):
+        b.write(JointCommand(q0 + 0.2, np.full(b.n_joints, 4.0), 1.0, rig.clock.now(), period=DT))
+    rig.wait(0.3)
+    np.testing.assert_allclose(rig.truth(), q0, atol=rig.tol)
+    b.hold()  # holding a released arm engages it where it is
+    assert not b.released
+    s = rig.stream(np.full(b.n_joints, 0.1), 0.3)
+    assert np.all(s.q > q0 + 0.01)
+
+
+def test_a_released_arm_is_engaged_by_close(unconnected: Rig) -> None:
+    b = unconnected.backend
+    with b:
+        b.release_servos()
+    assert not b.released
+    if unconnected.kind == "emulator":
+        assert np.all(b.emulator.servo_enabled)  # type: ignore[attr-defined]
+    if unconnected.kind == "sim":
+        assert not b._any_limp  # type: ignore[attr-defined]
+
+
+class _Stiff(BackendBase):
+    """A backend without a teach mode (no _release_servos)."""
+
+    def _connect(self) -> None:
+        pass
+
+    def _close(self) -> None:
+        pass
+
+
+def test_a_backend_that_cannot_release_says_so() -> None:
+    model = load_robot()
+    b = _Stiff("stiff://", model.n, JointLimits(model.q_min, model.q_max, model.dq_max))
+    assert not b.can_release
+    with b, pytest.raises(BackendError, match=r"stiff://: this backend cannot release its servos"):
+        b.release_servos()
+    assert not b.released

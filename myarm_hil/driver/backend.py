@@ -510,6 +510,25 @@ class MyArmBackend(BackendBase):
         self._dither.reset()
         self.arm.stop()
 
+    def _release_servos(self) -> None:
+        # RELEASE_ALL_SERVOS, read back: a person must not push against servos that still hold.
+        self._dither.reset()
+        self.arm.release_all_servos()
+        if self.arm.all_servos_enabled():
+            self.arm.focus_all_servos()
+            raise BackendError(
+                f"{self.url}: the controller still reports every servo enabled after RELEASE_ALL_SERVOS"
+            )
+
+    def _engage_servos(self) -> None:
+        # FOCUS_SERVO 0: every servo holds where it is now, where the person left the arm.
+        self.arm.focus_all_servos()
+        self._dither.reset()
+        if not self.arm.all_servos_enabled():
+            raise BackendError(
+                f"{self.url}: not every servo reports enabled after FOCUS_SERVO 0: the arm may be limp"
+            )
+
     def _set_gripper(self, opening: float) -> None:
         self.arm.set_gripper_value(round(opening * 100))
         t = self.clock.now()

@@ -22,7 +22,10 @@ one period from now: moved on by the time since the reading, at most two periods
 table's limits: nothing outside them reaches the bus), the velocity as feed-forward, and the table's kp / kd.
 A position target cannot run away: if the stream stops, each motor stops at its last target.
 ``hold`` sends targets at the last measured position with zero velocity; ``close`` disables
-every motor (they go limp: park the arm first).
+every motor (they go limp: park the arm first). ``release_servos`` turns the joints' torque off for
+a person to guide the arm: MIT frames with kp = 0 and a little damping (kd a tenth of the table's,
+:data:`RELEASE_KD_SHARE`), the motors still enabled and answering; ``engage_servos`` reads them and
+holds each where it is with the table's kp and kd.
 """
 
 from __future__ import annotations
@@ -77,6 +80,9 @@ CAN_ERR_BUSOFF = 0x40  # error class bit of a SocketCAN error frame (linux/can/e
 _MAX_LATE_PERIODS = 2.0
 _SETTLE = 5.0  # [s, wall]: how long an in-process emulator's thread may take to hear a frame
 _OPTIONS = ("bitrate", "timeout", "retries", "refresh", "motors", "emulator")
+# Released, a joint's motor gets kp = 0 and this share of the table's kd: no torque toward any
+# target, but enough damping that the arm does not swing free under the person's hand.
+RELEASE_KD_SHARE = 0.1
 
 
 class BusEmulator(Protocol):
@@ -118,12 +124,16 @@ class _Motor:
         # half of one step of the wire's position and velocity [rad, rad/s]
         self.half_q = self.model.pmax / ((1 << 16) - 1)
         self.half_v = self.model.vmax / ((1 << 12) - 1)
-        self.kp_wire = kp + 0.5 * damiao.KP_MAX / ((1 << 12) - 1)  # the gains rounded the same way
-        self.kd_wire = kd + 0.5 * damiao.KD_MAX / ((1 << 12) - 1)
+        self.kp_wire, self.kd_wire = gains_on_wire(kp, kd)
 
     @property
     def label(self) -> str:
         return f"{self.name} (CAN id 0x{self.can_id:02X})"
+
+
+def gains_on_wire(kp: float, kd: float) -> tuple[float, float]:
+    """kp, kd moved on by half a wire step: the codec's truncation then rounds them (0 stays 0)."""
+    return kp + 0.5 * damiao.KP_MAX / ((1 << 12) - 1), kd + 0.5 * damiao.KD_MAX / ((1 << 12) - 1)
 
 
 def _joint_motor(m: CanMotor) -> _Motor:
@@ -393,6 +403,24 @@ class CanArmBackend(BackendBase):
         held = [m for m in self.motors if math.isfinite(p_motor[m])]
         self._roundtrip("holding", lambda m: self._command(m, p_motor[m], 0.0), held, strict=False)
 
+    def _release_servos(self) -> None:
+        # Every answer is checked: a motor that did not hear it would still hold against the person.
+        assert self._q_motor is not None
+        p_motor = dict(zip(self.motors, self._q_motor.tolist(), strict=True))
+        self._roundtrip(
+            "releasing",
+            lambda m: self._command(m, p_motor[m], 0.0, gains_on_wire(0.0, RELEASE_KD_SHARE * m.kd)),
+            self.motors,
+        )
+
+    def _engage_servos(self) -> None:
+        # Where the person left each joint, then held there with the table's gains.
+        self._roundtrip("reading", self._request_state, self._all, retries=self.arm.retries)
+        self._store_positions()
+        assert self._q_motor is not None
+        p_motor = dict(zip(self.motors, self._q_motor.tolist(), strict=True))
+        self._roundtrip("engaging", lambda m: self._command(m, p_motor[m], 0.0), self.motors)
+
     def _set_gripper(self, opening: float) -> None:
         gm, g = self.gripper, self.arm.gripper
         if gm is None or g is None:
@@ -405,10 +433,11 @@ class CanArmBackend(BackendBase):
         if self._bus is None:
             raise NotConnected(f"{self.url}: not connected (call connect() first)")
 
-    def _command(self, m: _Motor, p: float, v: float) -> None:
+    def _command(self, m: _Motor, p: float, v: float, gains: tuple[float, float] | None = None) -> None:
         # The codec truncates to the step below, as Damiao's does: half a step first rounds to
         # the nearest instead (a truncated target would sit up to one step short, every tick).
-        frame = damiao.encode_mit(MitCommand(p + m.half_q, v + m.half_v, m.kp_wire, m.kd_wire), m.model)
+        kp, kd = (m.kp_wire, m.kd_wire) if gains is None else gains
+        frame = damiao.encode_mit(MitCommand(p + m.half_q, v + m.half_v, kp, kd), m.model)
         m.last_frame = frame
         self._send(m.can_id, frame)
 

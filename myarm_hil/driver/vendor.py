@@ -127,6 +127,13 @@ class PymycobotBackend(BackendBase):
     def _hold(self) -> None:
         self._arm.stop()
 
+    def _release_servos(self) -> None:
+        self._arm.release_all_servos()  # no reply to wait for (the library returns None)
+
+    def _engage_servos(self) -> None:
+        # focus_all_servos: every servo holds where it is, as FOCUS_SERVO 0 does for our driver.
+        self._arm.focus_all_servos()
+
     def _set_gripper(self, opening: float) -> None:
         self._arm.set_gripper_state(0 if opening >= 0.5 else 1, 50)
         self._gripper = opening

@@ -11,10 +11,13 @@ as shipped.
 Motor model: an enabled motor in MIT mode with kp > 0 is a stiff position servo: it moves to
 each target over the time since the target before (the stream's period, within 1 ms … 0.5 s;
 never faster than the model's top speed), then stays there, so a stream that stops leaves every
-joint at its last target. The velocity in the frame is recorded, not used. kp = 0 makes it limp
-(it stays where it is: the kinematic arm has no gravity). A disabled motor, or one in an error
-state, does not move and ignores MIT commands. Angles on the bus are the motors' (direction and
-zero offset from the motor table); the simulator's are the joints'.
+joint at its last target. The velocity in the frame is recorded, not used. kp = 0 makes it limp:
+it follows no target and stays where it is (the kinematic arm has no gravity), unless the
+:attr:`DmBusEmulator.hand` moves it (the hand takes the arm when its first motor goes limp, and
+lets go when the last is stiff again); the next frame with kp > 0 holds it at that frame's
+target. A disabled motor, or one in an error state, does not move and ignores MIT commands.
+Angles on the bus are the motors' (direction and zero offset from the motor table); the
+simulator's are the joints'.
 
 Faults (:meth:`DmBusEmulator.inject`): ``silent`` (a motor stops answering and hearing: its
 wire is cut), ``drop`` (a motor's next ``count`` answers are lost), ``error`` (a motor goes into
@@ -44,6 +47,7 @@ from myarm_hil.driver.damiao import Feedback, ParamOp, Rid, Special
 from myarm_hil.errors import ConfigError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array
+from myarm_hil.sim_backend.hand import Hand
 from myarm_hil.sim_backend.kinematic import GRIPPER_TIME, KinematicSim
 
 log = logging.getLogger(__name__)
@@ -79,6 +83,7 @@ class _EmulatedMotor:
     mode: int = damiao.MIT_MODE
     silent: bool = False
     drop: int = 0
+    limp: bool = False  # kp = 0 in its last MIT frame
     params: dict[int, float] = field(default_factory=dict)  # the registers
 
     def __post_init__(self) -> None:
@@ -103,12 +108,13 @@ class DmBusEmulator:
         clock: Clock | None = None,
         q0: Array | None = None,
         gripper_time: float = GRIPPER_TIME,
+        hand: Hand | None = None,
     ) -> None:
         self.model = model
         self.arm = arm
         self.channel = channel
         self.clock: Clock = clock if clock is not None else SimClock()
-        self.sim = KinematicSim(model, clock=self.clock, q0=q0, gripper_time=gripper_time)
+        self.sim = KinematicSim(model, clock=self.clock, q0=q0, gripper_time=gripper_time, hand=hand)
         self.sim.connect()  # the motors' arm is there whether or not the bus is (faults may come first)
         self.motors = [
             _EmulatedMotor(
@@ -174,6 +180,16 @@ class DmBusEmulator:
         """The arm's joint positions and velocities now [rad, rad/s]."""
         with self._lock:
             return self.sim.truth()
+
+    @property
+    def hand(self) -> Hand | None:
+        """The person's hand on the limp joints (:mod:`~myarm_hil.sim_backend.hand`); None: nobody."""
+        return self.sim.hand
+
+    @hand.setter
+    def hand(self, hand: Hand | None) -> None:
+        with self._lock:
+            self.sim.hand = hand
 
     def motor_state(self, joint: int) -> int:
         """A joint motor's state code (1 enabled, 0 disabled, else an error)."""
@@ -337,14 +353,21 @@ class DmBusEmulator:
         # stream's period), within [1 ms, 0.5 s]: a first target after a pause takes 0.5 s.
         period = min(max(t - self._last_t[i], 1e-3), 0.5)
         self._last_t[i] = t
+        self._set_limp(m, cmd.kp <= 0.0)
         if cmd.kp > 0.0:
             self._goal[i] = q
             self._drive(period)
         else:
             self._stop_joint(i)
 
+    def _set_limp(self, m: _EmulatedMotor, limp: bool) -> None:
+        if m.limp != limp:
+            m.limp = limp
+            self.sim.limp(np.array([j.limp for j in self.motors]))
+
     def _stop_motor(self, m: _EmulatedMotor) -> None:
         if m.index >= 0:
+            self._set_limp(m, False)
             self._stop_joint(m.index)
 
     def _stop_joint(self, i: int) -> None:
@@ -355,7 +378,7 @@ class DmBusEmulator:
         """One command to the simulator: every joint to its goal in one command period (no
         faster than its motor's top speed), all arriving together."""
         q = self.sim.truth()[0]
-        moving = np.array([m.state == damiao.STATE_ENABLED for m in self.motors])
+        moving = np.array([m.state == damiao.STATE_ENABLED and not m.limp for m in self.motors])
         err = np.where(moving, self._goal, q) - q
         duration = max(period, float(np.max(np.abs(err) / self._vmax)))
         t = self.clock.now()

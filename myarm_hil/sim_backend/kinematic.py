@@ -5,11 +5,18 @@ what real servos add when asked: a first-order velocity lag, a command latency, 
 (a command expires after its ``valid_for``; then the joints stop). Time comes from a
 :class:`~myarm_hil.backend.Clock`, so the same simulator runs in simulated or in real time.
 
-URL: ``sim://?q0=home|zero|d1,d2,...(deg)&lag=S&latency=S&read_delay=S&gripper_time=S&inject=KIND@S``
+URL: ``sim://?q0=home|zero|d1,d2,...(deg)&lag=S&latency=S&read_delay=S&gripper_time=S&inject=KIND@S&hand=FILE``
 (``read_delay``: a read takes this long, its position sampled when it began, as a serial
 query's; ``inject``: the fault KIND, default parameters, S seconds after connecting; for demos
-and end-to-end tests of ``serve``). :attr:`KinematicSim.dynamics` states the lag, latency and
-read delay, and the URL that plays them again (the planner's dry run opens it).
+and end-to-end tests of ``serve``; ``hand``: a :mod:`~myarm_hil.sim_backend.hand` file, the
+person who guides the released arm).
+
+Released joints (:meth:`~myarm_hil.backend.Backend.release_servos`, or :meth:`KinematicSim.limp`
+for some of them) ignore every command: they stay where they are (there is no gravity here), or
+follow the :attr:`KinematicSim.hand` when it has them.
+
+:attr:`KinematicSim.dynamics` states the lag, latency and read delay, and the URL that plays them
+again (the planner's dry run opens it).
 
 Fault injection (:meth:`KinematicSim.inject`), for tests and the fault matrix, mirrors the
 firmware emulator's: ``disconnect`` (every call raises ConnectionFailed until a reconnect),
@@ -43,6 +50,7 @@ from myarm_hil.backend import (
 from myarm_hil.errors import BackendError, ConfigError, ConnectionFailed, LinkTimeout
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import Array, within
+from myarm_hil.sim_backend.hand import Hand, load_hand
 
 FAULTS: dict[str, set[str]] = {
     "disconnect": set(),
@@ -83,6 +91,7 @@ class KinematicSim(BackendBase):
         read_delay: float = READ_DELAY,
         gripper_time: float = GRIPPER_TIME,
         url: str = "sim://",
+        hand: Hand | None = None,
     ) -> None:
         # The integrator clamps to the model's limits and follows any velocity.
         super().__init__(url, model.n, JointLimits(model.q_min, model.q_max, np.full(model.n, np.inf)))
@@ -115,6 +124,9 @@ class KinematicSim(BackendBase):
         self._last_state: JointState | None = None
         self._scheduled: list[tuple[float, str]] = []
         self._t_connect = self._t
+        self.hand = hand  # the person's hand on the released joints (None: nobody guides them)
+        self._limp = np.zeros(model.n, dtype=bool)
+        self._any_limp = False  # the integrator's test each step, without a numpy call
 
     @classmethod
     def from_url(
@@ -123,7 +135,7 @@ class KinematicSim(BackendBase):
         """``sim://?q0=...&lag=S&latency=S&read_delay=S&gripper_time=S&inject=KIND@S`` (module docstring);
         ``q0`` [rad], when given, is the start instead of the URL's (a dry run starts where the
         arm is). ConfigError for an unknown option or a bad value."""
-        options = UrlOptions(url, ("q0", "lag", "latency", "read_delay", "gripper_time", "inject"))
+        options = UrlOptions(url, ("q0", "lag", "latency", "read_delay", "gripper_time", "inject", "hand"))
         sim = cls(
             model,
             clock=clock,
@@ -133,6 +145,7 @@ class KinematicSim(BackendBase):
             read_delay=options.number("read_delay", READ_DELAY, 0.0, _MAX_TIME_OPTION, "s"),
             gripper_time=options.number("gripper_time", GRIPPER_TIME, 0.0, _MAX_TIME_OPTION, "s"),
             url=url,
+            hand=load_hand(options.text("hand", ""), model.n) if "hand" in options else None,
         )
         if "inject" in options:
             sim.schedule(*_injection(options.text("inject", "")))
@@ -272,6 +285,36 @@ class KinematicSim(BackendBase):
         self._active = None
         self._dq = np.zeros(self.n_joints)
 
+    def _release_servos(self) -> None:
+        self._due()
+        self.limp(np.ones(self.n_joints, dtype=bool))
+
+    def _engage_servos(self) -> None:
+        self._due()
+        self.limp(np.zeros(self.n_joints, dtype=bool))
+
+    def limp(self, joints: Array) -> None:
+        """Release the joints of the (n,) bool mask ``joints``, engage the others (which hold
+        where they are). When the first joint goes limp the :attr:`hand` takes the arm; when the
+        last is engaged it lets go."""
+        mask = np.array(joints, dtype=bool)
+        if mask.shape != (self.n_joints,):
+            raise BackendError(f"{self.url}: limp() needs {self.n_joints} flags, got {mask.shape}")
+        self._advance(self.clock.now())
+        was = bool(self._limp.any())
+        newly_held = self._limp & ~mask
+        self._limp = mask
+        self._any_limp = bool(mask.any())
+        self._dq = np.where(newly_held | mask, 0.0, self._dq)
+        if newly_held.any():  # an engaged joint holds: no command from before the release applies
+            self._queue.clear()
+            self._active = None
+        if self.hand is not None:
+            if mask.any() and not was:
+                self.hand.grab(self._q)
+            elif was and not mask.any():
+                self.hand.let_go()
+
     def _set_gripper(self, opening: float) -> None:
         self._due()
         self._advance(self.clock.now())
@@ -308,6 +351,15 @@ class KinematicSim(BackendBase):
         else:
             dq_new = target
             q = self._q + target * h
+        if self._any_limp:  # released joints: where the hand has them, else where they were
+            hand = self.hand
+            if hand is not None and hand.holding:
+                hand.advance(h)
+                q = np.where(self._limp, hand.q, q)
+                dq_new = np.where(self._limp, hand.dq, dq_new)
+            else:
+                q = np.where(self._limp, self._q, q)
+                dq_new = np.where(self._limp, 0.0, dq_new)
         # A joint that reaches its limit stops there (the common case, none does, in floats).
         lo, hi = self._q_min_list, self._q_max_list
         if not within(q.tolist(), lo, hi):

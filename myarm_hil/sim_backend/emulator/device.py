@@ -28,6 +28,7 @@ from myarm_hil.sim_backend.emulator.faults import Fault, damage, make_fault
 from myarm_hil.sim_backend.emulator.firmware import RECORD_LIMIT, Firmware, TargetRecord
 from myarm_hil.sim_backend.emulator.servo import BoolArray, Servos
 from myarm_hil.sim_backend.emulator.transport import Link, LinkLoop, Reply
+from myarm_hil.sim_backend.hand import Hand
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +51,7 @@ class FirmwareEmulator:
         q0: (n,) initial joint positions [rad]; default ``model.home_q``.
         clock: its time source [s], ``time.monotonic`` by default; with another one (a
             simulated clock) it answers only :meth:`exchange`, not a pty or a socket.
+        hand: the person's hand that moves the released servos (:attr:`hand`); None: nobody.
 
     Raises ConfigError for any argument out of its range.
     """
@@ -66,6 +68,7 @@ class FirmwareEmulator:
         power_on: bool = True,
         q0: Array | Sequence[float] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        hand: Hand | None = None,
     ) -> None:
         if model.n != N_JOINTS:
             raise _bad("model.n", model.n, f"the myArm protocol carries {N_JOINTS} joints")
@@ -94,6 +97,7 @@ class FirmwareEmulator:
             fresh_mode=int(fresh_mode),
             powered=bool(power_on),
         )
+        servos.hand = hand
         self._lock = threading.RLock()
         self._fw = Firmware(
             model, servos, full_speed=self.full_speed, motion_ack=bool(motion_ack), now=clock()
@@ -261,6 +265,17 @@ class FirmwareEmulator:
         """The firmware brought up to date (call with the lock held)."""
         self._fw.advance(self._clock())
         return self._fw
+
+    @property
+    def hand(self) -> Hand | None:
+        """The person's hand on the released servos (:mod:`~myarm_hil.sim_backend.hand`): it
+        takes the arm at each release and moves the released joints; None: nobody guides them."""
+        return self._fw.servos.hand
+
+    @hand.setter
+    def hand(self, hand: Hand | None) -> None:
+        with self._lock:
+            self._now().servos.hand = hand
 
     @property
     def motion_ack(self) -> bool:

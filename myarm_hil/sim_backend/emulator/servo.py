@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from myarm_hil.kinematics.lie import Array
+from myarm_hil.sim_backend.hand import Hand
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +101,9 @@ class Servos:
         powered: start powered, every servo focused (holding).
 
     A released servo (or every servo, unpowered) stops where it is and ignores targets; once
-    focused (or powered) again it holds its measured position. Targets here are already
+    focused (or powered) again it holds its measured position. A :attr:`hand`, when given, takes
+    the arm when its first servo is released and moves the released ones (a person guiding the
+    arm); it lets go when every servo is focused again. Targets here are already
     clamped to the firmware limits by the caller.
     """
 
@@ -129,6 +132,7 @@ class Servos:
         self.fresh_mode = int(fresh_mode)
         self.paused = False
         self._resume: tuple[Array, Array] | None = None  # the target a RESUME goes back to
+        self.hand: Hand | None = None
 
     # ------------------------------------------------------------------ state
 
@@ -181,8 +185,15 @@ class Servos:
         # Never past a limit, but a joint left outside a limit moved by set_limit is not
         # teleported: the bound is widened to where it already is.
         lo, hi = np.minimum(self.q_min, self.q), np.maximum(self.q_max, self.q)
+        hand = self.hand if self.hand is not None and self.hand.holding else None
+        if hand is not None:
+            hand.advance(h)
+            q_hand, dq_hand = hand.q, hand.dq
         for i in range(len(self.q)):
-            if held[i]:
+            if hand is not None and not self.focused[i]:  # the person's hand moves it
+                self.q[i], self.v[i] = q_hand[i], dq_hand[i]
+                self.x[i] = self.q[i]
+            elif held[i]:
                 if h > 0.0:
                     self.q[i], self.v[i], _ = profile_step(
                         self.q[i], self.v[i], self.x[i], self.vmax[i], self.max_accel, h
@@ -256,15 +267,21 @@ class Servos:
         self._resume = None
 
     def release(self, joints: slice) -> None:
+        was_focused = bool(np.all(self.focused))
         self.focused[joints] = False
         self.v[joints] = 0.0
         self.x[joints] = self.q[joints]
+        if self.hand is not None and was_focused and not np.all(self.focused):
+            self.hand.grab(self.q)
 
     def focus(self, joints: slice) -> None:
         """Focus (hold) ``joints``; a newly focused one holds where it is."""
         newly = ~self.focused[joints]
         self.x[joints] = np.where(newly, self.q[joints], self.x[joints])
+        self.v[joints] = np.where(newly, 0.0, self.v[joints])
         self.focused[joints] = True
+        if self.hand is not None and np.all(self.focused):
+            self.hand.let_go()
 
     def set_limit(self, i: int, value: float, *, upper: bool) -> None:
         """Joint ``i`` (0-based) gets the firmware limit ``value`` [rad]; raises ValueError if it
