@@ -11,7 +11,7 @@ key it bounds. The shipped files are in ``myarm_hil/data/`` (:data:`DATA_DIR`).
 
 from myarm_hil.config.reader import DATA_DIR, DEFAULT_ROBOT, DEFAULT_SCENE, DEFAULT_SUPERVISOR, shipped_files
 from myarm_hil.config.robot import load_robot
-from myarm_hil.config.scene import SceneConfig, load_scene
+from myarm_hil.config.scene import SceneConfig, load_scene, with_poses
 from myarm_hil.config.supervisor import SupervisorConfig, load_supervisor
 
 __all__ = [
@@ -25,4 +25,5 @@ __all__ = [
     "load_scene",
     "load_supervisor",
     "shipped_files",
+    "with_poses",
 ]

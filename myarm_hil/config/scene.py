@@ -5,6 +5,7 @@ the task's motion distances and its segment durations (SI: m, rad, s; ``_deg`` k
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,7 +14,7 @@ import numpy as np
 
 from myarm_hil.config.reader import DEFAULT_SCENE, Num, Table, field_defaults, read_toml
 from myarm_hil.errors import ConfigError
-from myarm_hil.kinematics.lie import Array, make_T, rpy_to_R
+from myarm_hil.kinematics.lie import Array, R_to_rpy, make_T, rpy_to_R
 from myarm_hil.task import STEP_NAMES
 
 # Nominal segment durations [s], by step; the planner stretches any that would ask too much speed.
@@ -247,3 +248,57 @@ def _yaw(t: Table, name: str, default: float | None) -> float | None:
     if isinstance(value, bool) or value not in (0, 90, 180, 270):
         raise t.fail(name, value, 'must be "auto" or one of 0, 90, 180, 270 (the cube\'s symmetries)')
     return math.radians(float(value))
+
+
+# ------------------------------------------------------------------------- writing poses back
+
+_HEADER = re.compile(r"^\s*\[\s*([A-Za-z0-9_.-]+)\s*\]\s*(#.*)?$")
+_POSE_KEY = re.compile(r"^(\s*)(position|rpy_deg)(\s*=\s*)(.*)$")
+_ONE_LINE = re.compile(r"^\[[^\[\]]*\](\s*#.*)?\s*$")
+
+
+def pose_lines(T: Array) -> dict[str, str]:
+    """A pose's ``position`` [m] and ``rpy_deg`` as a scene file writes them (to the micrometre
+    and the ten-thousandth of a degree)."""
+    rpy = np.degrees(R_to_rpy(T[:3, :3]))
+    return {
+        "position": "[" + ", ".join(f"{round(float(x), 6) + 0.0:.6f}" for x in T[:3, 3]) + "]",
+        "rpy_deg": "[" + ", ".join(f"{round(float(x), 4) + 0.0:.4f}" for x in rpy) + "]",
+    }
+
+
+def with_poses(text: str, file: str, poses: dict[str, Array]) -> str:
+    """The scene file's ``text`` with the ``position`` and ``rpy_deg`` of each table named in
+    ``poses`` (e.g. ``cube``, ``hole``: a 4×4 pose each) written anew, everything else (other
+    keys, comments, order) as it was; ``rpy_deg`` is added after ``position`` where the table
+    has none. ConfigError naming ``file`` and the key when a table or its ``position`` is missing
+    or a pose key is not written on one line."""
+    lines = text.splitlines()
+    table = ""
+    seen: dict[str, set[str]] = {name: set() for name in poses}
+    position_at: dict[str, int] = {}
+    for i, line in enumerate(lines):
+        header = _HEADER.match(line)
+        if header:
+            table = header.group(1)
+            continue
+        key = _POSE_KEY.match(line)
+        if table not in poses or key is None:
+            continue
+        indent, name, eq, value = key.groups()
+        one = _ONE_LINE.match(value)
+        if one is None:
+            raise ConfigError(
+                file, f"{table}.{name}", value, "teach rewrites it: write it on one line, [x, y, z]"
+            )
+        lines[i] = f"{indent}{name}{eq}{pose_lines(poses[table])[name]}{one.group(1) or ''}"
+        seen[table].add(name)
+        if name == "position":
+            position_at[table] = i
+    for name in poses:
+        if "position" not in seen[name]:
+            raise ConfigError(file, f"{name}.position", "<missing>", "teach writes the taught pose there")
+    for name in sorted(position_at, key=position_at.__getitem__, reverse=True):
+        if "rpy_deg" not in seen[name]:
+            lines.insert(position_at[name] + 1, f"rpy_deg = {pose_lines(poses[name])['rpy_deg']}")
+    return "\n".join(lines) + "\n"

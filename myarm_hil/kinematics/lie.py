@@ -291,6 +291,15 @@ def rpy_to_R(roll: float, pitch: float, yaw: float) -> Array:
     return rot_z(yaw) @ rot_y(pitch) @ rot_x(roll)
 
 
+def R_to_rpy(R: Array) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) [rad] with ``rpy_to_R(roll, pitch, yaw) == R``, pitch in [-π/2, π/2];
+    at pitch ±π/2 (gimbal lock) the roll is 0 and the yaw carries the rest."""
+    pitch = math.asin(max(-1.0, min(1.0, -float(R[2, 0]))))
+    if abs(float(R[2, 0])) > 1.0 - 1e-12:
+        return 0.0, pitch, math.atan2(-float(R[0, 1]), float(R[1, 1]))
+    return math.atan2(float(R[2, 1]), float(R[2, 2])), pitch, math.atan2(float(R[1, 0]), float(R[0, 0]))
+
+
 def orthonormalize(R: Array) -> Array:
     """The nearest rotation matrix to R (SVD), for rotations typed with rounded entries."""
     U, _, Vt = np.linalg.svd(R)
