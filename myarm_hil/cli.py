@@ -1,6 +1,6 @@
 """Command line: ``myarm-hil run | plan | check | files`` here, ``serve | monitor`` in
-:mod:`myarm_hil.cli_service`, ``emulate`` (the firmware emulator, with a parser of its own); the
-grammar in :mod:`myarm_hil.cli_args`.
+:mod:`myarm_hil.cli_service`, ``teach`` in :mod:`myarm_hil.cli_teach`, ``emulate`` (the
+firmware emulator, with a parser of its own); the grammar in :mod:`myarm_hil.cli_args`.
 
 Every failure the user can fix (a bad file, an unreachable scene, an unknown backend) ends in
 one line ``myarm-hil: error: ...`` and exit code 2, never a traceback. ``run`` exits 0 only
@@ -61,6 +61,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _guarded(args, lambda: _check(args))
     if args.command == "files":
         return _guarded(args, lambda: _files(args.copy))
+    if args.command == "teach":
+        from myarm_hil.cli_teach import teach_command
+
+        return teach_command(args)
     try:
         model = load_robot(args.robot)
         scene = load_scene(args.scene)

@@ -24,6 +24,7 @@ def parser() -> argparse.ArgumentParser:
     _add_serve(sub)
     _add_monitor(sub)
     _add_files(sub)
+    _add_teach(sub)
     # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
     sub.add_parser("emulate", help="firmware emulator on a pty or a TCP port", add_help=False)
     return p
@@ -147,6 +148,22 @@ def _add_monitor(sub: Any) -> None:
     mon.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML (for --rerun)")
     mon.add_argument("--scene", type=Path, default=DEFAULT_SCENE, help="scene TOML (for --rerun)")
     mon.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML (for --rerun)")
+
+
+def _add_teach(sub: Any) -> None:
+    """``teach``: the scene's cube and hole taught by guiding the released arm."""
+    teach = sub.add_parser("teach", help="teach the scene's cube and hole by guiding the released arm")
+    teach.add_argument("--backend", required=True, metavar="URL", help="the arm (emulators: hand=FILE)")
+    teach.add_argument("--out", type=Path, required=True, metavar="FILE", help="the scene TOML to write")
+    teach.add_argument(
+        "--scene", type=Path, default=DEFAULT_SCENE, help="base scene TOML (its box, table, timing are kept)"
+    )
+    teach.add_argument("--robot", type=Path, default=DEFAULT_ROBOT, help="robot model TOML")
+    teach.add_argument("--config", type=Path, default=DEFAULT_SUPERVISOR, help="supervisor TOML")
+    teach.add_argument(
+        "--yes", action="store_true", help="release a real arm's servos without asking (it goes limp)"
+    )
+    teach.add_argument("--json", action="store_true", help="print one JSON object as the last line of stdout")
 
 
 def _add_files(sub: Any) -> None:
