@@ -129,6 +129,7 @@ class Arm:
         the box for home), planned and dry-run as ``serve``'s ``home`` is; block until it is
         there (at most ``timeout`` seconds of motion, by default the supervisor's). Raises
         PlanError / UnreachableError before motion, MotionFailed after a fault."""
+        self._require_engaged()
         q_goal = np.asarray(q, dtype=np.float64)
         if q_goal.shape != (self.model.n,) or not np.all(np.isfinite(q_goal)):
             raise ArmError(f"move_j needs {self.model.n} finite joint positions [rad], got {q!r}")
@@ -151,6 +152,7 @@ class Arm:
         on this branch within the margin) or PlanError (the joints cannot follow the line, it
         crosses the table or the box, or the dry run fails) before motion, MotionFailed after a
         fault."""
+        self._require_engaged()
         T_goal = np.asarray(T, dtype=np.float64)
         if T_goal.shape != (4, 4) or not np.all(np.isfinite(T_goal)):
             raise ArmError(f"move_l needs a finite 4×4 pose, got shape {T_goal.shape}")
@@ -171,6 +173,7 @@ class Arm:
     def run_task(self, *, timeout: float | None = None) -> RunResult:
         """Plan the pick-and-place task of the scene from the measured position and run it to
         ``done`` (MotionFailed otherwise)."""
+        self._require_engaged()
         plan = make_plan(
             self.model,
             self.scene,
@@ -195,6 +198,28 @@ class Arm:
                 raise BackendError(f"the gripper reads {got:.2f}, not {opening:.2f}, after {timeout:g} s")
             self.clock.sleep_until(self.clock.now() + self.cfg.dt)
 
+    @property
+    def released(self) -> bool:
+        """True while the servos are released (:meth:`release_servos`)."""
+        return self.backend.released
+
+    def release_servos(self) -> None:
+        """Let the arm go limp for a person to guide it (teach mode); ``q`` and ``tool_pose``
+        go on reading it, and every motion is refused until :meth:`engage_servos`. ArmError
+        while a motion runs; BackendError on a backend that cannot release."""
+        with self._lock:
+            if self._running is not None:
+                raise ArmError("a motion is running: stop it before releasing the servos")
+            self.backend.release_servos()
+
+    def engage_servos(self) -> None:
+        """Hold the arm again where it is (after :meth:`release_servos`; nothing otherwise)."""
+        self.backend.engage_servos()
+
+    def _require_engaged(self) -> None:
+        if self.backend.released:
+            raise ArmError("the servos are released: engage_servos() before a motion")
+
     def stop(self, *, immediate: bool = False) -> None:
         """Stop the motion that is running (from another thread): decelerate along the path and
         hold, or with ``immediate`` hold at the next tick. The motion's call raises MotionFailed
@@ -211,6 +236,7 @@ class Arm:
             self.backend, self.model, self.scene, self.cfg, plan, clock=self.clock, max_time=timeout
         )
         with self._lock:
+            self._require_engaged()  # again: released from another thread while planning
             self._running = sup
         try:
             result = sup.run()

@@ -170,3 +170,20 @@ def _stop_when_running(arm: Arm) -> None:
             arm.stop()
             return
         time.sleep(0.005)
+
+
+def test_released_from_python_the_arm_reads_and_refuses_motion_until_engaged() -> None:
+    from myarm_hil.sim_backend.hand import Hand
+
+    with Arm("emulator://?pty=0") as arm:
+        target = arm.q + np.radians([10, -5, 5, 10, 0, 5, 20])
+        arm.backend.emulator.hand = Hand([target], move_time=0.5)  # type: ignore[attr-defined]
+        arm.release_servos()
+        assert arm.released
+        arm.clock.sleep_until(arm.clock.now() + 1.0)
+        np.testing.assert_allclose(arm.q, target, atol=math.radians(0.011))  # the hand moved it
+        with pytest.raises(ArmError, match="the servos are released"):
+            arm.move_j(arm.q + 0.1)
+        arm.engage_servos()
+        assert not arm.released
+        assert arm.move_j(arm.q - np.radians([0, 0, 0, 5, 0, 0, 0])).result == "done"
