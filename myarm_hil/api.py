@@ -151,6 +151,7 @@ class Arm:
         return self._move(parse_target(target, self.model), timeout)
 
     def _move(self, target: MotionTarget, timeout: float | None) -> RunResult:
+        self._require_engaged()
         plan = plan_motion(
             self.model,
             self.scene,
@@ -168,6 +169,7 @@ class Arm:
     def run_task(self, *, timeout: float | None = None) -> RunResult:
         """Plan the pick-and-place task of the scene from the measured position and run it to
         ``done`` (MotionFailed otherwise)."""
+        self._require_engaged()
         plan = make_plan(
             self.model,
             self.scene,
@@ -192,6 +194,28 @@ class Arm:
                 raise BackendError(f"the gripper reads {got:.2f}, not {opening:.2f}, after {timeout:g} s")
             self.clock.sleep_until(self.clock.now() + self.cfg.dt)
 
+    @property
+    def released(self) -> bool:
+        """True while the servos are released (:meth:`release_servos`)."""
+        return self.backend.released
+
+    def release_servos(self) -> None:
+        """Let the arm go limp for a person to guide it (teach mode); ``q`` and ``tool_pose``
+        go on reading it, and every motion is refused until :meth:`engage_servos`. ArmError
+        while a motion runs; BackendError on a backend that cannot release."""
+        with self._lock:
+            if self._running is not None:
+                raise ArmError("a motion is running: stop it before releasing the servos")
+            self.backend.release_servos()
+
+    def engage_servos(self) -> None:
+        """Hold the arm again where it is (after :meth:`release_servos`; nothing otherwise)."""
+        self.backend.engage_servos()
+
+    def _require_engaged(self) -> None:
+        if self.backend.released:
+            raise ArmError("the servos are released: engage_servos() before a motion")
+
     def stop(self, *, immediate: bool = False) -> None:
         """Stop the motion that is running (from another thread): decelerate along the path and
         hold, or with ``immediate`` hold at the next tick. The motion's call raises MotionFailed
@@ -208,6 +232,7 @@ class Arm:
             self.backend, self.model, self.scene, self.cfg, plan, clock=self.clock, max_time=timeout
         )
         with self._lock:
+            self._require_engaged()  # again: released from another thread while planning
             self._running = sup
         try:
             result = sup.run()

@@ -1,6 +1,7 @@
 """Command line: ``myarm-hil run | plan | check | files`` here, ``serve | monitor`` in
-:mod:`myarm_hil.cli_service`, ``urdf`` in :mod:`myarm_hil.cli_urdf`, ``emulate`` (the firmware
-emulator, with a parser of its own); the grammar in :mod:`myarm_hil.cli_args`.
+:mod:`myarm_hil.cli_service`, ``urdf`` in :mod:`myarm_hil.cli_urdf`, ``teach`` in
+:mod:`myarm_hil.cli_teach`, ``emulate`` (the firmware emulator, with a parser of its own);
+the grammar in :mod:`myarm_hil.cli_args`.
 
 Every failure the user can fix (a bad file, an unreachable scene, an unknown backend) ends in
 one line ``myarm-hil: error: ...`` and exit code 2, never a traceback. ``run`` exits 0 only
@@ -65,6 +66,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from myarm_hil.cli_urdf import urdf_command
 
         return _guarded(args, lambda: urdf_command(args))
+    if args.command == "teach":
+        from myarm_hil.cli_teach import teach_command
+
+        return teach_command(args)
     try:
         model = load_robot(args.robot)
         scene = load_scene(args.scene)
