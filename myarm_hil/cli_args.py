@@ -141,6 +141,14 @@ def _add_monitor(sub: Any) -> None:
         "--send", default=None, metavar="CMD", help="send one command (needs --robot-id), print the reply"
     )
     mon.add_argument("--payload", default="{}", metavar="JSON", help="payload of --send")
+    mon.add_argument(
+        "--jog",
+        action="store_true",
+        help="jog the robot from the keyboard (needs --robot-id; keys: see stderr)",
+    )
+    mon.add_argument(
+        "--jog-frame", choices=("base", "tool"), default="base", help="frame of the twist keys (t switches)"
+    )
     mon.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     mon.add_argument(
         "--lost-after", type=float, default=0.3, metavar="S", help="heartbeat silence that means lost"

@@ -7,10 +7,12 @@ commands can change without touching the task commands.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ipaddress
 import json
 import logging
 import sys
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any
 
 from myarm_hil.backend import Clock, SimClock, WallClock, open_backend, parse_url
@@ -90,6 +92,8 @@ def monitor_command(args: argparse.Namespace) -> int:
                 )
             if args.send:
                 return _send(monitor, args)
+            if args.jog:
+                return _jog(monitor, session, args, stop, where)
             _watch(monitor, args, stop, where)
         finally:
             monitor.close()
@@ -127,14 +131,23 @@ def _send(monitor: Monitor, args: argparse.Namespace) -> int:
     return 0 if reply.get("ok") else 1
 
 
-def _watch(monitor: Monitor, args: argparse.Namespace, stop: _Signalled, where: str) -> None:
-    """Report what the monitor sees (a status line a second) until a signal or ``--duration``."""
+def _watch(
+    monitor: Monitor,
+    args: argparse.Namespace,
+    stop: _Signalled,
+    where: str,
+    between: Callable[[], bool] | None = None,
+) -> None:
+    """Report what the monitor sees (a status line a second) until a signal or ``--duration``,
+    or until ``between`` (called every 20 ms) returns False."""
     import time
 
     t0 = time.monotonic()
     last_status = 0.0
     said_nothing_seen = False
     while not stop.seen and (args.duration is None or time.monotonic() - t0 < args.duration):
+        if between is not None and not between():
+            return
         now = time.monotonic()
         monitor.poll(status=now - last_status >= 1.0)
         if now - last_status >= 1.0:
@@ -144,6 +157,82 @@ def _watch(monitor: Monitor, args: argparse.Namespace, stop: _Signalled, where: 
             who = f"robot {args.robot_id}" if args.robot_id else "robot"
             print(f"myarm-hil: no {who} seen in {NOTHING_SEEN_S:g} s ({where})", file=sys.stderr, flush=True)
         time.sleep(0.02)
+
+
+def _jog(monitor: Monitor, session: Any, args: argparse.Namespace, stop: _Signalled, where: str) -> int:
+    """``monitor --robot-id ID --jog``: watch as usual, and jog the robot from the keyboard
+    (:mod:`myarm_hil.app.keyjog`); stdin is read a key at a time (a terminal in cbreak mode, so
+    a key needs no Enter; a pipe as it comes)."""
+    import queue
+    import threading
+
+    from myarm_hil.app.keyjog import HELP, JogStreamer, KeyMap
+
+    if not args.robot_id:
+        raise ArmError("--jog needs --robot-id: the robot the keys move")
+    keymap = KeyMap(load_robot(args.robot).n, frame=args.jog_frame)
+    publisher = session.declare_publisher(f"myarm/{args.robot_id}/jog")
+    streamer = JogStreamer(publisher.put)
+    keys: queue.Queue[str] = queue.Queue()
+
+    def read_keys() -> None:
+        while True:
+            key = sys.stdin.read(1)
+            keys.put(key if key else "\x04")  # end of input: quit
+            if not key:
+                return
+
+    def between() -> bool:
+        while True:
+            try:
+                key = keys.get_nowait()
+            except queue.Empty:
+                return True
+            action = keymap.action(key)
+            if action is None:
+                continue
+            if action.quit:
+                return False
+            if action.note:
+                print(action.note, file=sys.stderr, flush=True)
+            if action.command:
+                streamer.halt()
+                reply = monitor.send(args.robot_id, action.command)
+                print(f"{args.robot_id} {action.command}: {json.dumps(reply)}", flush=True)
+            if action.jog is not None:
+                streamer.press(action.jog)
+
+    print(HELP, file=sys.stderr, flush=True)
+    with _cbreak(sys.stdin):
+        threading.Thread(target=read_keys, name="keys", daemon=True).start()
+        try:
+            _watch(monitor, args, stop, where, between)
+        finally:
+            streamer.close()
+            publisher.undeclare()
+    return 0
+
+
+@contextlib.contextmanager
+def _cbreak(stream: Any) -> Iterator[None]:
+    """A terminal in cbreak mode (a key is read without Enter, Ctrl-C still a signal) while
+    inside; anything else (a pipe) as it is."""
+    try:
+        import termios
+        import tty
+
+        fd = stream.fileno()
+        saved = termios.tcgetattr(fd) if stream.isatty() else None
+    except (ImportError, OSError, ValueError, AttributeError):
+        saved = None
+    if saved is None:
+        yield
+        return
+    tty.setcbreak(fd)
+    try:
+        yield
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
 
 def serve_command(
