@@ -66,7 +66,8 @@ class Arm:
     """One arm behind a backend URL, as a context manager (``with Arm(url) as arm:``).
 
     ``robot``, ``scene``, ``config``: the robot, scene and supervisor files (the shipped ones by
-    default, as on the command line); ``realtime``: run an in-process backend in wall time.
+    default, as on the command line); ``realtime``: run an in-process backend in wall time;
+    ``rate_hz``: the control rate instead of the supervisor file's.
     Connecting powers the arm up and reads it; leaving the ``with`` holds it and closes the link.
     """
 
@@ -78,10 +79,11 @@ class Arm:
         scene: str | Path = DEFAULT_SCENE,
         config: str | Path = DEFAULT_SUPERVISOR,
         realtime: bool = False,
+        rate_hz: float | None = None,
     ) -> None:
         self.model: ArmModel = load_robot(robot)
         self.scene: SceneConfig = load_scene(scene)
-        self.cfg: SupervisorConfig = load_supervisor(config)
+        self.cfg: SupervisorConfig = load_supervisor(config, rate_hz=rate_hz)
         self.clock: Clock = WallClock() if realtime or not in_process(backend) else SimClock()
         self.backend: Backend = open_backend(backend, model=self.model, clock=self.clock)
         self._running: Supervisor | None = None

@@ -34,7 +34,7 @@ from myarm_hil.config import (
     load_supervisor,
     shipped_files,
 )
-from myarm_hil.errors import ArmError, ConfigError, PlanError
+from myarm_hil.errors import AlreadyThere, ArmError, ConfigError, PlanError
 from myarm_hil.kinematics.arm import ArmModel
 from myarm_hil.kinematics.lie import log3, pose_error
 from myarm_hil.supervisor.dry_run import model_backend
@@ -71,6 +71,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return teach_command(args)
     try:
+        if args.command == "move":
+            return _move(args)
         model = load_robot(args.robot)
         scene = load_scene(args.scene)
         cfg = load_supervisor(args.config, rate_hz=args.rate)
@@ -97,6 +99,66 @@ def main(argv: Sequence[str] | None = None) -> int:
         if getattr(args, "json", False):
             print(json.dumps({"result": "interrupted"}))
         return EXIT_INTERRUPTED
+
+
+def _move(args: argparse.Namespace) -> int:
+    """``move``: one motion to a target, through the Python API (:class:`myarm_hil.Arm`): planned,
+    dry-run on the backend's model and played as ``serve``'s ``move``. 0 when it got there."""
+    from myarm_hil.api import Arm, MotionFailed
+
+    if args.home:
+        target: dict[str, object] | None = None
+    elif args.q_deg is not None:
+        target = {"q_deg": _degrees(args.q_deg)}
+    else:
+        try:
+            parsed = json.loads(args.target)
+        except ValueError as exc:
+            raise ArmError(
+                f"--target: not JSON ({exc}); e.g. '{{\"q_deg\": [0, 0, 0, -90, 0, -90, 0]}}'"
+            ) from None
+        if not isinstance(parsed, dict):
+            raise ArmError(f"--target must be a JSON object, got {type(parsed).__name__}")
+        target = parsed
+    with Arm(
+        args.backend,
+        robot=args.robot,
+        scene=args.scene,
+        config=args.config,
+        realtime=args.realtime,
+        rate_hz=args.rate,
+    ) as arm:
+        try:
+            result: RunResult | None = arm.home() if target is None else arm.move(target)
+        except MotionFailed as exc:
+            result = exc.result
+            print(f"myarm-hil: {exc}", file=sys.stderr)
+        except AlreadyThere:
+            result = None
+        q = arm.q
+        T_s_ee = arm.tool_pose
+    where = f"the tool at {np.round(T_s_ee[:3, 3], 4).tolist()} m"
+    if result is None:
+        print(f"move: already there, {where}")
+        if args.json:
+            print(json.dumps({"result": "done", "ticks": 0, "q_deg": [math.degrees(x) for x in q]}))
+        return 0
+    summary = {
+        **result.summary(),
+        "q_deg": [round(math.degrees(x), 4) for x in q],
+        "tool_position_m": [float(x) for x in T_s_ee[:3, 3]],
+    }
+    print(f"move: {result.result} after {result.ticks} ticks, {where}")
+    if args.json:
+        print(json.dumps(summary))
+    return 0 if result.result == "done" else 1
+
+
+def _degrees(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ArmError(f"--q-deg must be comma-separated degrees, got {text!r}") from None
 
 
 def _guarded(args: argparse.Namespace, body: Callable[[], int]) -> int:

@@ -24,6 +24,7 @@ def parser() -> argparse.ArgumentParser:
     _add_serve(sub)
     _add_monitor(sub)
     _add_files(sub)
+    _add_move(sub)
     _add_urdf(sub)
     _add_teach(sub)
     # Parsed by the emulator itself (see `myarm-hil emulate --help`); listed here for --help.
@@ -56,6 +57,23 @@ def _add_run(sub: Any) -> None:
     run.add_argument(
         "--plots", type=Path, default=None, metavar="DIR", help="write the run's figures as PNG files here"
     )
+
+
+def _add_move(sub: Any) -> None:
+    """``move``: one motion outside the task (the Python API's ``Arm.move``)."""
+    mv = sub.add_parser("move", help="move the arm to a joint target or a tool pose, planned and checked")
+    _common(mv)
+    mv.add_argument("--backend", default="sim://", metavar="URL", help="backend URL (default sim://)")
+    mv.add_argument("--realtime", action="store_true", help="pace the simulator in wall-clock time")
+    to = mv.add_mutually_exclusive_group(required=True)
+    to.add_argument(
+        "--target",
+        metavar="JSON",
+        help='{"q": [...]} rad, {"q_deg": [...]}, or {"pose": {"position": [x, y, z], "rpy_deg": [r, p, y]}, '
+        '"path": "joint" | "line"}',
+    )
+    to.add_argument("--q-deg", metavar="D1,D2,...", help="joint target in degrees")
+    to.add_argument("--home", action="store_true", help="the robot file's home configuration")
 
 
 def _add_plan(sub: Any) -> None:

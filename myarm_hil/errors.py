@@ -58,6 +58,10 @@ class PlanError(ArmError):
         super().__init__(f"{where}: {reason}")
 
 
+class AlreadyThere(PlanError):
+    """A motion to where the arm already is: nothing to plan (a caller may take it as done)."""
+
+
 class UnreachableError(PlanError):
     """A waypoint has no IK solution inside the joint limits (with the required margin)."""
 

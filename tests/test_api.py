@@ -3,6 +3,7 @@ in-process backends, the task, the gripper, and a refused target with the planne
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -72,6 +73,59 @@ def test_move_j_and_home_on_the_in_process_backends(url: str, robot: Path | None
         np.testing.assert_allclose(arm.q, arm.model.home_q, atol=math.radians(0.1))
 
 
+@pytest.mark.parametrize(("url", "robot"), [("emulator://?pty=0", None), ("can://virtual/apit", CAN_ROBOT)])
+def test_the_task_from_python_on_the_arm_like_backends(url: str, robot: Path | None) -> None:
+    with Arm(url, **({} if robot is None else {"robot": robot})) as arm:
+        result = arm.run_task()
+        assert result.result == "done" and result.peak_position_error <= 1e-3
+        assert result.insertion is not None and result.insertion.in_channel
+
+
+def cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "myarm_hil.cli", *args],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+
+
+def test_the_clis_move_is_the_apis_move() -> None:
+    out = cli("move", "--q-deg", "20,10,0,-80,0,-90,0", "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout.splitlines()[-1])
+    assert summary["result"] == "done" and summary["states"] == ["idle", "move", "done"]
+    np.testing.assert_allclose(summary["q_deg"], [20, 10, 0, -80, 0, -90, 0], atol=0.1)
+    with Arm("sim://") as arm:
+        assert arm.move({"q_deg": [20, 10, 0, -80, 0, -90, 0]}).ticks == summary["ticks"]
+    # Already there: nothing to do, and that is success.
+    out = cli("move", "--home")
+    assert out.returncode == 0 and out.stdout.startswith("move: already there"), (out.stdout, out.stderr)
+
+
+@pytest.mark.parametrize(
+    "target",
+    [
+        '{"pose": {"position": [0.6, 0.0, 0.2], "rpy_deg": [180, 0, 0]}}',
+        '{"pose": {"position": [0.6, 0.0, 0.2], "rpy_deg": [180, 0, 0]}, "path": "line"}',
+        '{"q": [0, 1]}',
+        '{"pose": {"position": [0.1, 0, 0.1]}}',
+    ],
+)
+def test_a_refused_target_says_the_same_from_python_and_the_cli(target: str) -> None:
+    with Arm("sim://") as arm, pytest.raises(ArmError) as info:
+        arm.move(json.loads(target))
+    out = cli("move", "--target", target)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and str(info.value) in out.stderr, (
+        str(info.value),
+        out.stderr,
+    )
+
+
 def test_the_task_and_the_gripper_from_python() -> None:
     with Arm("sim://") as arm:
         assert arm.gripper(0.0) == pytest.approx(0.0, abs=0.02)
@@ -101,9 +155,12 @@ def test_a_target_the_planner_refuses_raises_its_message_and_nothing_moves() -> 
     assert issubclass(MotionFailed, ArmError)
 
 
-@pytest.mark.parametrize("url", ["sim://", "emulator://?pty=0"])
-def test_move_l_keeps_the_tool_on_its_line_to_the_goal(url: str) -> None:
-    with Arm(url) as arm:
+@pytest.mark.parametrize(
+    ("url", "robot"),
+    [("sim://", None), ("emulator://?pty=0", None), ("can://virtual/apil", CAN_ROBOT)],
+)
+def test_move_l_keeps_the_tool_on_its_line_to_the_goal(url: str, robot: Path | None) -> None:
+    with Arm(url, **({} if robot is None else {"robot": robot})) as arm:
         T_a = arm.tool_pose
         T_b = T_a.copy()
         T_b[:3, 3] += [0.02, -0.01, -0.03]

@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from myarm_hil.config import SceneConfig, SupervisorConfig
-from myarm_hil.errors import PlanError
+from myarm_hil.errors import AlreadyThere, PlanError
 from myarm_hil.kinematics.arm import ArmModel, fk, joint_margin, joint_transforms
 from myarm_hil.kinematics.ik import ik
 from myarm_hil.kinematics.lie import Array, exp6, inv_T, log6
@@ -166,7 +166,7 @@ def move_segment(
             f"limit; the plan keeps {math.degrees(cfg.plan_min_joint_margin):.1f}°",
         )
     if float(np.max(np.abs(q_goal - q_start))) < 1e-6:
-        raise PlanError(name, "already there (no joint moves more than 1 µrad)")
+        raise AlreadyThere(name, "already there (no joint moves more than 1 µrad)")
     if np.array_equal(q_goal, model.home_q):
         return joint_space_segment(model, scene, cfg, name, q_start, q_goal, nominal)
     _check_straight_move(model, scene, cfg, q_start, q_goal, name)
