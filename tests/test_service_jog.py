@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
-from test_service import Serve, StateLog, ask  # noqa: E402
+from test_service import Serve, StateLog, ask, finish, start_serve  # noqa: E402
 from test_service import served_realtime as served_realtime  # noqa: E402  (a fixture)
 from test_service_robust import Events  # noqa: E402
 
@@ -204,3 +204,22 @@ def test_commands_during_a_jog_are_answered_and_a_stop_ends_it(client: Client) -
         th.join(timeout=10)
     finish_ok = client.states.wait(lambda m: m["mode"] == "idle", 20, "not idle")
     assert finish_ok["safety"]["status"] == "held"
+
+
+def test_jogging_into_a_joint_limit_over_zenoh_is_held_at_its_margin() -> None:
+    # J1 starts 8° short of its margin band: a jog at 0.4 rad/s for 2 s would pass it by 38°.
+    q0_deg = [-151.0, 0, 0, -90, 0, -90, 0]
+    proc, endpoint = start_serve(backend=f"sim://?q0={','.join(str(x) for x in q0_deg)}")
+    c = Client(endpoint)
+    try:
+        c.stream({"joints": [-0.4, 0, 0, 0, 0, 0, 0], "units": "si"}, 2.0)
+        c.wait_idle_after_jog()
+        band = CTX.limits.q_lo[0]
+        qs = np.array([q_of(m) for _, m in c.states.items])
+        assert qs[:, 0].min() >= band - 1e-9, math.degrees(qs[:, 0].min() - band)
+        assert qs[-1, 0] - band < math.radians(0.5), math.degrees(qs[-1, 0] - band)
+        reasons = {r for _, m in c.states.items for r in m["safety"]["reasons"]}
+        assert "slowed" in reasons, reasons
+    finally:
+        c.close()
+        finish(proc)
