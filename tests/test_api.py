@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_run import run_cli
 
 import myarm_hil
 from myarm_hil import Arm, MotionFailed
@@ -82,15 +83,7 @@ def test_the_task_from_python_on_the_arm_like_backends(url: str, robot: Path | N
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "myarm_hil.cli", *args],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    return run_cli(*args, timeout=120)
 
 
 def test_the_clis_move_is_the_apis_move() -> None:

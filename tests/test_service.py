@@ -19,6 +19,8 @@ from typing import Any
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
+from cli_run import run_cli  # noqa: E402
+
 from myarm_hil.app.telemetry import zenoh_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -80,19 +82,6 @@ def start_serve(
         pytest.fail(f"serve exited before it was ready: {proc.log()[-3:]}")
     assert json.loads(line)["serving"] == f"myarm/{robot_id}"
     return proc, endpoint
-
-
-def run_cli(*args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
-    """``myarm-hil ARGS`` as a real process, to completion."""
-    return subprocess.run(
-        [sys.executable, "-m", "myarm_hil.cli", *args],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
 
 
 def finish(proc: subprocess.Popen[str]) -> None:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -17,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cli_run import cli_env, run_cli
 
 from myarm_hil.backend import BackendBase, JointCommand, JointLimits, JointState, SimClock, open_backend
 from myarm_hil.cli_teach import rejected_path, teach
@@ -49,23 +49,8 @@ CASES = {
 }
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return env
-
-
 def cli(*args: str, stdin: str = "", timeout: float = 180.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "myarm_hil.cli", *args],
-        cwd=ROOT,
-        env=_env(),
-        input=stdin,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        check=False,
-    )
+    return run_cli(*args, stdin=stdin, timeout=timeout)
 
 
 def scene_file(tmp_path: Path, cube: str, hole: str) -> Path:
@@ -225,7 +210,7 @@ def test_ctrl_c_at_a_prompt_holds_the_arm_and_exits_130(tmp_path: Path) -> None:
             str(tmp_path / "x.toml"),
         ],
         cwd=ROOT,
-        env=_env(),
+        env=cli_env(),
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -245,7 +230,7 @@ def test_on_a_real_arm_the_release_is_refused_unless_confirmed(tmp_path: Path) -
     emu = subprocess.Popen(
         [sys.executable, "-m", "myarm_hil.cli", "emulate", "--pty"],
         cwd=ROOT,
-        env=_env(),
+        env=cli_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
