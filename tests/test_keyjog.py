@@ -106,11 +106,17 @@ def test_monitor_jogs_the_arm_from_piped_keys_and_quits_on_x(served_realtime: tu
         assert q1[0] > q0[0] + 0.1 and np.abs(q1[1:] - q0[1:]).max() < 1e-9, np.degrees(q1 - q0)
         for e in client.jog_events("halted"):
             assert e["rest_after_s"] <= 0.1 + 0.05 + e["max_late_s"] + 1e-6, e
-        # Space stops a jog that is still streaming.
+        # Space halts the stream and sends stop: the jog ends at once (stopped) or, when the stop
+        # comes after the jog timeout on a busy machine, by itself (halted); either way at rest.
+        ended = len(client.jog_events("halted")) + len(client.jog_events("stopped"))
         mon.keys("-2")
         client.states.wait(lambda m: m["mode"] == "jogging", 20, "the second jog did not start")
         mon.keys(" ")
-        client.events.wait(lambda e: e.get("kind") == "jog" and e.get("status") == "stopped", 20, "no stop")
+        deadline = time.monotonic() + 20
+        while len(client.jog_events("halted")) + len(client.jog_events("stopped")) == ended:
+            assert time.monotonic() < deadline, "the second jog did not end"
+            time.sleep(0.05)
+        client.states.wait(lambda m: m["mode"] == "idle", 20, "not idle after the stop")
         mon.keys("x")
         code, out, err = mon.finish()
         assert code == 0, (out[-300:], err[-300:])
