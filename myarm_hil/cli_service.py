@@ -58,6 +58,8 @@ def monitor_command(args: argparse.Namespace) -> int:
         zenoh_config,
     )
 
+    if args.jog and not args.robot_id:
+        raise ArmError("--jog needs --robot-id: the robot the keys move")  # before anything connects
     if args.rerun:
         from myarm_hil.app.rerun_spec import check_spec
 
@@ -168,8 +170,6 @@ def _jog(monitor: Monitor, session: Any, args: argparse.Namespace, stop: _Signal
 
     from myarm_hil.app.keyjog import HELP, JogStreamer, KeyMap
 
-    if not args.robot_id:
-        raise ArmError("--jog needs --robot-id: the robot the keys move")
     keymap = KeyMap(load_robot(args.robot).n, frame=args.jog_frame)
     publisher = session.declare_publisher(f"myarm/{args.robot_id}/jog")
     streamer = JogStreamer(publisher.put)
