@@ -614,6 +614,12 @@ def _print_summary(result: RunResult, plan: Plan) -> None:
         f"commanded acceleration ≤ {result.max_joint_acceleration:.2f} rad/s², "
         f"jerk ≤ {result.max_joint_jerk:.1f} rad/s³"
     )
+    median, p99, worst = result.start_late
+    if worst > 0.0:  # wall time: how well the loop kept its rate
+        print(
+            f"  timing     ticks began late by {median * 1000:.3f} ms (median), {p99 * 1000:.3f} ms (p99), "
+            f"{worst * 1000:.3f} ms (max); {result.overruns} overruns (a period or more late)"
+        )
     if result.safety_interventions:
         print(f"  safety     {result.safety_interventions}")
     for note in plan.notes:

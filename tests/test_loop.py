@@ -749,3 +749,37 @@ def test_paused_time_does_not_count_toward_the_timeout(
     # 2 s played + 5 s from pause to resume (the ramps lose half their length each way, and
     # the pause-to-resume span includes the down ramp).
     assert r.ticks == pytest.approx(41 + 100, abs=2)
+
+
+@dataclass
+class LateClock(SimClock):
+    """Simulated time whose every wake-up comes ``late(k)`` seconds after the time asked for
+    (a loaded host, told exactly): the loop's lateness figures, decided by the test."""
+
+    late: Callable[[int], float] = lambda k: 0.0
+    wakes: int = 0
+
+    def sleep_until(self, t: float) -> None:
+        self.wakes += 1
+        self.t = max(self.t, t + self.late(self.wakes))
+
+
+def test_the_ticks_start_lateness_and_overruns_are_in_the_summary(
+    model: ArmModel, scene: SceneConfig, cfg: SupervisorConfig, plan: Plan
+) -> None:
+    nominal = _run(model, scene, cfg, plan).result.summary()
+    assert nominal["tick_start_late_s"] == {"median": 0.0, "p99": 0.0, "max": 0.0}  # simulated time
+    assert nominal["overruns"] == 0
+    # Every tick 1 ms late, every 50th a whole period and a millisecond late.
+    dt = cfg.dt
+    clock = LateClock(late=lambda k: dt + 1e-3 if k % 50 == 0 else 1e-3)
+    sim = KinematicSim(model, clock=clock, q0=plan.q_start)
+    with sim:
+        result = Supervisor(sim, model, scene, cfg, plan, clock=clock).run()
+    s = result.summary()
+    late = s["tick_start_late_s"]
+    assert isinstance(late, dict)
+    assert late["median"] == pytest.approx(1e-3) and late["max"] == pytest.approx(dt + 1e-3)
+    assert s["overruns"] == result.ticks // 50, (s["overruns"], result.ticks)
+    assert late["p99"] == pytest.approx(dt + 1e-3)  # 2 % of the ticks are that late
+    json.dumps(s)  # and it is JSON

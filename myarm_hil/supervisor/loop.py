@@ -46,7 +46,15 @@ from myarm_hil.supervisor.fsm import (
 )
 from myarm_hil.supervisor.plan import Plan
 from myarm_hil.supervisor.predict import Predictor, lag_command
-from myarm_hil.supervisor.records import FAULT_LOG_TICKS, Fault, RunResult, RunStats, Sink, TickRecord
+from myarm_hil.supervisor.records import (
+    FAULT_LOG_TICKS,
+    Fault,
+    RunResult,
+    RunStats,
+    Sink,
+    TickRecord,
+    start_lateness,
+)
 from myarm_hil.supervisor.safety import Limit, SafetyContext, SafetyResult, limit_command
 from myarm_hil.supervisor.scene import insertion_shortfall, measure_insertion
 from myarm_hil.supervisor.trajectory import Hold, Reference, Trajectory
@@ -103,6 +111,7 @@ class Supervisor:
         # Generous cap on running (not paused) time: every phase plus gripper waits, twice over.
         self.max_time = max_time if max_time is not None else 2.0 * plan.duration + 30.0
         self._ticks = 0
+        self._late: list[float] = []  # how late each tick began after its due time [s]
         self._tau = 0.0  # the current state's reference time at the next tick [s]
         self._task_time = 0.0  # reference time played so far [s]
         self._speed = 1.0
@@ -182,6 +191,7 @@ class Supervisor:
         try:
             self.clock.sleep_until(t)
             late = self.clock.now() - t
+            self._late.append(late)
             if late > self.cfg.overrun:
                 # The loop stalled: the backend has halted on its own watchdog by now.
                 self._latch(
@@ -240,6 +250,8 @@ class Supervisor:
             insertion=None if self.plan.poses is None else measure_insertion(self.scene, self.T_s_cube),
             max_joint_acceleration=stats.max_acceleration,
             max_joint_jerk=stats.max_jerk,
+            start_late=start_lateness(self._late),
+            overruns=sum(late >= self.cfg.dt for late in self._late),
         )
 
     @property

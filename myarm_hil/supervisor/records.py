@@ -101,6 +101,10 @@ class RunResult:
     # The commanded joint acceleration and jerk, largest over the joints and the run (RunStats).
     max_joint_acceleration: float = 0.0  # [rad/s²]
     max_joint_jerk: float = 0.0  # [rad/s³]
+    # How late the ticks began after their due times [s]: median, p99, max (0 in simulated time);
+    # and the overruns, the ticks that began a period or more late (a period missed).
+    start_late: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    overruns: int = 0
 
     @property
     def states(self) -> list[str]:
@@ -143,7 +147,18 @@ class RunResult:
                 for tr in self.transitions
             ],
             "safety_interventions": dict(self.safety_interventions),
+            "tick_start_late_s": dict(zip(("median", "p99", "max"), self.start_late, strict=True)),
+            "overruns": self.overruns,
         }
+
+
+def start_lateness(late: list[float]) -> tuple[float, float, float]:
+    """Median, 99th percentile (nearest rank) and max of the ticks' start lateness [s]."""
+    if not late:
+        return (0.0, 0.0, 0.0)
+    ordered = sorted(late)
+    n = len(ordered)
+    return (ordered[n // 2], ordered[min(n - 1, math.ceil(0.99 * n) - 1)], ordered[-1])
 
 
 @dataclass
