@@ -494,3 +494,20 @@ def test_bad_motor_tables(tmp_path: Path, can_model: ArmModel, old: str, new: st
     bad.write_text(text.replace(old, new, 1))
     with pytest.raises(ConfigError, match=match):
         load_can_arm(bad, load_robot(bad) if "joint order" not in match else can_model)
+
+
+def test_at_500_hz_a_slow_joint_follows_through_the_wires_position_steps() -> None:
+    # 3° of J6 over the move's 4 s is 0.013 rad/s: 26 µrad a period at 500 Hz, a fifth of the
+    # 16-bit step over ±4 rad (122 µrad). A target one period ahead of the reading rounded back
+    # to it and the joint stalled: 1.23 mm peak and 0.41° short at the end before the stream
+    # carried on from its last target.
+    from myarm_hil import Arm
+
+    with Arm("can://virtual/t500", robot=CAN_ROBOT, rate_hz=500) as arm:
+        goal = arm.q.copy()
+        goal[0] += math.radians(20)
+        goal[5] += math.radians(3)
+        result = arm.move_j(goal)
+        assert result.result == "done" and result.ticks == 2001
+        assert result.peak_position_error < 0.1e-3, result.peak_position_error
+        assert np.degrees(np.abs(arm.q - goal)).max() < 0.02

@@ -189,6 +189,9 @@ class CanArmBackend(BackendBase):
         self._q_motor: Array | None = None  # last measured motor angles [rad]
         self._gripper_angle: float | None = None
         self._t_read: float | None = None  # when the last reading was taken [s]
+        # The motor targets last streamed [rad], unrounded: the next carries on from them.
+        self._p_sent: Array | None = None
+        self._q_step = np.array([2.0 * m.half_q for m in self.motors])  # the wire's position step [rad]
         self._sent = 0  # frames sent since the bus was opened (the in-process emulator's count)
         self.stats = {"frames_sent": 0, "frames_received": 0, "refresh_retries": 0, "foreign_frames": 0}
 
@@ -389,7 +392,20 @@ class CanArmBackend(BackendBase):
             late = min(max(self.clock.now() - self._t_read, 0.0), _MAX_LATE_PERIODS * command.period)
         # The last line of defence: the bus never carries a target outside the limits.
         target = self.limits.clip(command.q + dq * late)
-        p_motor = dict(zip(self.motors, (self.direction * target + self.zero).tolist(), strict=True))
+        p_want = self.direction * target + self.zero
+        if self._p_sent is not None:
+            # A target one period ahead of the reading moves a slow joint less than the 16-bit
+            # step at high rates (0.12 mrad over ±4 rad: 0.06 rad/s at 500 Hz), so it rounds back
+            # to where the motor reads and the joint stalls until its error grows (1.6 mm at the
+            # tool at 500 Hz). The stream carries on from the last target instead, unrounded, as
+            # long as that stays within two steps of the reading's target: its steps then
+            # average the commanded speed, and the reading's feedback still closes the loop.
+            q_carried = self.limits.clip(self.direction * (self._p_sent - self.zero) + dq * command.period)
+            carried = self.direction * q_carried + self.zero
+            near = np.abs(carried - p_want) <= 2.0 * self._q_step
+            p_want = np.where(near, carried, p_want)
+        self._p_sent = p_want
+        p_motor = dict(zip(self.motors, p_want.tolist(), strict=True))
         v_motor = dict(zip(self.motors, (self.direction * dq).tolist(), strict=True))
         # Each motor answers its command: a motor that did not hear it is a fault now.
         self._roundtrip("commanding", lambda m: self._command(m, p_motor[m], v_motor[m]), self.motors)
@@ -397,6 +413,7 @@ class CanArmBackend(BackendBase):
     def _hold(self) -> None:
         """Every joint's motor told to stay at its last measured position (a silent motor does
         not keep the others from being held)."""
+        self._p_sent = None  # the next stream starts from the reading
         if self._q_motor is None:
             return
         p_motor = dict(zip(self.motors, self._q_motor.tolist(), strict=True))
@@ -405,6 +422,7 @@ class CanArmBackend(BackendBase):
 
     def _release_servos(self) -> None:
         # Every answer is checked: a motor that did not hear it would still hold against the person.
+        self._p_sent = None
         assert self._q_motor is not None
         p_motor = dict(zip(self.motors, self._q_motor.tolist(), strict=True))
         self._roundtrip(
