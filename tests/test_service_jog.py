@@ -24,6 +24,7 @@ from test_service_robust import Events  # noqa: E402
 from myarm_hil.app.telemetry import zenoh_config  # noqa: E402
 from myarm_hil.config import load_robot, load_scene, load_supervisor  # noqa: E402
 from myarm_hil.kinematics.arm import fk, joint_transforms  # noqa: E402
+from myarm_hil.kinematics.lie import R_to_rpy  # noqa: E402
 from myarm_hil.supervisor.safety import SafetyContext, body_clearance  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
@@ -143,7 +144,10 @@ def test_move_to_a_joint_target_and_a_pose_over_zenoh(client: Client) -> None:
     np.testing.assert_allclose(q_of(done), np.radians(target), atol=2e-3)
     # A pose 3 cm down, in a straight line, from there (up, J6 would leave its margin).
     T = fk(MODEL, np.radians(target))
-    pose = {"position": (T[:3, 3] + [0, 0, -0.03]).tolist(), "rpy_deg": _rpy_deg(T[:3, :3])}
+    pose = {
+        "position": (T[:3, 3] + [0, 0, -0.03]).tolist(),
+        "rpy_deg": np.degrees(R_to_rpy(T[:3, :3])).tolist(),
+    }
     assert ask(client.session, "move", json.dumps({"pose": pose, "path": "line"}))["ok"]
     client.states.wait(lambda m: m["mode"] == "planning", 30, "not planning")
     done = client.states.wait(lambda m: m["mode"] == "done", 60, "the line did not end done")
@@ -161,15 +165,6 @@ def test_a_move_the_planner_refuses_says_what_the_api_says(client: Client) -> No
         fault["code"] == "plan"
         and "move: the goal pose has no IK solution that keeps 2.0°" in fault["message"]
     )
-
-
-def _rpy_deg(R: np.ndarray) -> list[float]:
-    """Fixed-axis x-y-z angles of R [deg] (away from pitch ±90°)."""
-    return [
-        math.degrees(math.atan2(R[2, 1], R[2, 2])),
-        math.degrees(-math.asin(max(-1.0, min(1.0, R[2, 0])))),
-        math.degrees(math.atan2(R[1, 0], R[0, 0])),
-    ]
 
 
 def test_commands_during_a_jog_are_answered_and_a_stop_ends_it(client: Client) -> None:

@@ -40,14 +40,15 @@ from myarm_hil.kinematics.arm import (
 )
 from myarm_hil.kinematics.lie import Array, all_finite
 from myarm_hil.supervisor.controller import Gains, control
+from myarm_hil.supervisor.loop import STALE_PERIODS
 from myarm_hil.supervisor.safety import SafetyContext, SafetyResult, body_clearance, limit_command
+from myarm_hil.supervisor.targets import finite_numbers, shown
 from myarm_hil.supervisor.trajectory import Reference
 
 FRAMES = ("base", "tool")
 UNITS = ("unitless", "si")
 _KEYS = ("joints", "twist", "frame", "units")
 _AT_REST = 1e-9  # a commanded speed below this is rest [rad/s]
-_STALE_PERIODS = 3.0  # a reading older than this many periods is stale (as the task loop)
 
 
 @dataclass(frozen=True, eq=False)
@@ -275,7 +276,7 @@ class Jogger:
         state = self.backend.read()
         if state.faults:
             raise BackendError("backend reports: " + ", ".join(state.faults))
-        if t - state.t > _STALE_PERIODS * self.cfg.dt:
+        if t - state.t > STALE_PERIODS * self.cfg.dt:
             raise BackendError(f"stale joint state: {t - state.t:.3f} s old")
         if not (all_finite(state.q) and all_finite(state.dq)):
             raise SafetyViolation("bad_reading", f"joint reading is not finite: q = {state.q}")
@@ -319,20 +320,10 @@ def _gains(cfg: SupervisorConfig) -> Gains:
 
 
 def _numbers(value: object, n: int, what: str, unitless: bool) -> Array:
-    items: list[object] = []
-    ok = isinstance(value, Sequence) and not isinstance(value, str | bytes)
-    if ok:
-        items = list(value)  # type: ignore[call-overload]
-        ok = len(items) == n and all(isinstance(x, int | float) and not isinstance(x, bool) for x in items)
-    arr = np.array(items, dtype=np.float64) if ok else np.zeros(0)
-    if not ok or not np.all(np.isfinite(arr)):
+    arr = finite_numbers(value, n)
+    if arr is None:
         unit = "each in [-1, 1]" if unitless else "SI: rad/s, m/s"
-        raise TargetError(f'jog: "{what}" must be {n} finite numbers ({unit}), got {_shown(value)}')
+        raise TargetError(f'jog: "{what}" must be {n} finite numbers ({unit}), got {shown(value)}')
     if unitless and float(np.max(np.abs(arr))) > 1.0:
-        raise TargetError(f'jog: a unitless "{what}" has every component in [-1, 1], got {_shown(value)}')
+        raise TargetError(f'jog: a unitless "{what}" has every component in [-1, 1], got {shown(value)}')
     return arr
-
-
-def _shown(value: object) -> str:
-    shown = repr(value)
-    return shown if len(shown) <= 80 else shown[:77] + "..."

@@ -64,7 +64,7 @@ log = logging.getLogger(__name__)
 # How close to its commanded opening [0 closed … 1 open] the gripper counts as there.
 _GRIPPER_TOL = 0.02
 # A reading older than this many control periods is stale: the link is not keeping up.
-_STALE_PERIODS = 3.0
+STALE_PERIODS = 3.0
 # A joint reading that moved more than this since the last one is an encoder glitch, not motion:
 # 1.5 × the joint's speed limit over the time between readings (at least one period), plus 1°.
 _JUMP_SPEED_FACTOR = 1.5
@@ -393,7 +393,7 @@ class Supervisor:
         if state.faults:
             raise BackendError("backend reports: " + ", ".join(state.faults))
         age = self.clock.now() - state.t
-        if age > _STALE_PERIODS * self.cfg.dt:
+        if age > STALE_PERIODS * self.cfg.dt:
             raise BackendError(f"stale joint state: {age:.3f} s old")
         self._check_reading(state)
         return state

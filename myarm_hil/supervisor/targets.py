@@ -70,7 +70,7 @@ def pose_target(T: object, *, path: str = "joint", name: str = "move") -> PoseTa
     try:
         arr = np.array(T, dtype=np.float64)
     except (TypeError, ValueError):
-        raise TargetError(f"a pose must be a 4×4 matrix of numbers, got {_shown(T)}") from None
+        raise TargetError(f"a pose must be a 4×4 matrix of numbers, got {shown(T)}") from None
     if arr.shape != (4, 4) or not np.all(np.isfinite(arr)):
         raise TargetError(f"a pose must be a finite 4×4 matrix, got shape {arr.shape}")
     R = arr[:3, :3]
@@ -101,7 +101,7 @@ def parse_target(args: Mapping[str, object], model: ArmModel) -> MotionTarget:
             return joint_target(model, args["q"])
         return JointTarget(np.radians(_numbers(args["q_deg"], model.n, "q_deg", "joint positions [deg]")))
     if not isinstance(path, str):
-        raise TargetError(f'"path" must be one of {", ".join(PATHS)}, got {_shown(path)}')
+        raise TargetError(f'"path" must be one of {", ".join(PATHS)}, got {shown(path)}')
     return pose_target(_pose(args["pose"]), path=path)
 
 
@@ -153,7 +153,7 @@ def _pose(obj: object) -> Array:
     """T_s_ee of a ``{"position": ..., <orientation>: ...}`` object."""
     if not isinstance(obj, Mapping):
         raise TargetError(
-            f'"pose" must be an object {{"position": [x, y, z], "rpy_deg": [r, p, y]}}, got {_shown(obj)}'
+            f'"pose" must be an object {{"position": [x, y, z], "rpy_deg": [r, p, y]}}, got {shown(obj)}'
         )
     unknown = sorted(set(obj) - {"position", *_ORIENTATIONS})
     if unknown:
@@ -178,20 +178,28 @@ def _pose(obj: object) -> Array:
 
 
 def _numbers(value: object, n: int, what: str, unit: str) -> Array:
-    items: list[object] = []
+    arr = finite_numbers(value, n)
+    if arr is None:
+        raise TargetError(f'"{what}" must be {n} finite numbers ({unit}), got {shown(value)}')
+    return arr
+
+
+def finite_numbers(value: object, n: int) -> Array | None:
+    """``value`` as ``n`` finite floats (a list of JSON numbers, or an array), else None (a
+    string, a bool, the wrong count, NaN): the callers say what was wanted."""
     ok = isinstance(value, Sequence | np.ndarray) and not isinstance(value, str | bytes)
-    if ok:
-        items = list(value)  # type: ignore[call-overload]
-        ok = len(items) == n and all(
-            isinstance(x, int | float | np.floating | np.integer) and not isinstance(x, bool) for x in items
-        )
-    if ok:
-        arr = np.array(items, dtype=np.float64)
-        if np.all(np.isfinite(arr)):
-            return arr
-    raise TargetError(f'"{what}" must be {n} finite numbers ({unit}), got {_shown(value)}')
+    if not ok:
+        return None
+    items = list(value)  # type: ignore[call-overload]
+    if len(items) != n or not all(
+        isinstance(x, int | float | np.floating | np.integer) and not isinstance(x, bool) for x in items
+    ):
+        return None
+    arr = np.array(items, dtype=np.float64)
+    return arr if np.all(np.isfinite(arr)) else None
 
 
-def _shown(value: object) -> str:
-    shown = repr(value)
-    return shown if len(shown) <= 80 else shown[:77] + "..."
+def shown(value: object) -> str:
+    """``repr(value)``, cut to 80 characters for a message."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
